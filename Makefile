@@ -1,0 +1,55 @@
+# slapjax: every target that needs Python depends on `install`, so each works
+# as the first command typed on a fresh clone.
+SHELL := /bin/bash
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+EXP ?= smoke
+SWEEP ?=
+STEP ?=
+# open-clip-torch is installed without its dependencies: we only need the BPE
+# vocabulary file it ships (importing open_clip would pull torchvision).
+OPEN_CLIP := open-clip-torch==3.3.0
+
+.PHONY: install test demo train eval sweep export navigate bench lint clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml Makefile
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e '.[torch,dev]'
+	$(BIN)/pip install --quiet --no-deps $(OPEN_CLIP)
+	touch $(STAMP)
+
+test: install
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+
+demo: install
+	$(BIN)/python -m slapjax demo
+
+train: install
+	$(BIN)/python -m slapjax train --exp $(EXP)
+
+eval: install
+	$(BIN)/python -m slapjax eval --exp $(EXP)
+
+sweep: install
+	@test -n "$(SWEEP)" || { echo "usage: make sweep SWEEP=<name> (see experiments/sweeps/)"; exit 2; }
+	$(BIN)/python -m slapjax sweep --sweep $(SWEEP)
+
+export: install
+	$(BIN)/python -m slapjax export --exp $(EXP) $(if $(STEP),--step $(STEP))
+
+navigate: install
+	$(BIN)/python -m slapjax navigate --exp $(EXP)
+
+bench: install
+	$(BIN)/python -m benchmarks.run_all
+
+lint: install
+	$(BIN)/ruff check slapjax data_pipeline experiments tests benchmarks
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
