@@ -23,6 +23,7 @@ Conventions of a `TakeSpec`:
   * `segments` are keystep segments with times in seconds relative to the
     take's first video frame.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,30 +33,30 @@ import numpy as np
 
 @dataclasses.dataclass
 class Segment:
-  start_time: float
-  end_time: float
-  step_unique_id: int
-  step_id: int
-  step_name: str
-  step_description: str
-  is_essential: bool = True
+    start_time: float
+    end_time: float
+    step_unique_id: int
+    step_id: int
+    step_name: str
+    step_description: str
+    is_essential: bool = True
 
 
 @dataclasses.dataclass
 class TakeSpec:
-  take_name: str                 # e.g. "synth_k03_2"; capture name = take_name minus "_<idx>"
-  take_uid: str
-  university_name: str           # kitchen = (university_name, physical_setting_uid)
-  physical_setting_uid: int
-  task_name: str                 # scenario, e.g. "Cooking Noodles"
-  frames: np.ndarray             # uint8 [N, H, W, 3], upright
-  fps: float
-  frame_device_time_ns: np.ndarray  # int64 [N]
-  traj_time_us: np.ndarray       # int64 [M]
-  T_world_device: np.ndarray     # float64 [M, 4, 4]
-  velocity_device: np.ndarray    # float64 [M, 3]
-  segments: list[Segment]
-  T_device_rgb: np.ndarray | None = None
-  aria_id: str = "aria01"
-  split: str = "train"           # which keystep file: "train" or "val"
-  parent_task_name: str = "Cooking"
+    take_name: str  # e.g. "synth_k03_2"; capture name = take_name minus "_<idx>"
+    take_uid: str
+    university_name: str  # kitchen = (university_name, physical_setting_uid)
+    physical_setting_uid: int
+    task_name: str  # scenario, e.g. "Cooking Noodles"
+    frames: np.ndarray  # uint8 [N, H, W, 3], upright
+    fps: float
+    frame_device_time_ns: np.ndarray  # int64 [N]
+    traj_time_us: np.ndarray  # int64 [M]
+    T_world_device: np.ndarray  # float64 [M, 4, 4]
+    velocity_device: np.ndarray  # float64 [M, 3]
+    segments: list[Segment]
+    T_device_rgb: np.ndarray | None = None
+    aria_id: str = "aria01"
+    split: str = "train"  # which keystep file: "train" or "val"
+    parent_task_name: str = "Cooking"

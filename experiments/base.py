@@ -14,82 +14,83 @@ Switches in `arg`: `runlocal` shrinks everything to run on a laptop CPU;
 `data=` the TFDS directory written by `python -m data_pipeline build`;
 `clip=` a CLIP checkpoint (Hugging Face folder or OpenAI .pt) for the towers.
 """
+
 from slapjax.config import parse_arg
 
 import ml_collections
 
 
 def get_config(arg=None):
-  arg = parse_arg(arg, runlocal=False, data="", clip="")
-  c = ml_collections.ConfigDict()
-  c.seed = 0
+    arg = parse_arg(arg, runlocal=False, data="", clip="")
+    c = ml_collections.ConfigDict()
+    c.seed = 0
 
-  # Prepared data: what `prepare` keeps and how `build` splits it.
-  c.data = dict(
-      dir=arg.data,                 # TFDS dir from `python -m data_pipeline build`
-      egoexo_root="",               # only for messages: where raw takes come from
-      image_size=224,
-      velocity_threshold=0.1,       # m/s; still frames only
-      seen_fraction=0.8,            # tasks per take: 80% seen, 20% unseen
-      heldout_fraction=0.1,         # consecutive block of each take's images
-      split_seed=0,
-      rephrase=True,                # sample rephrasings as the task text when training
-      kitchens="",                  # comma-separated kitchens to train on ("" = all)
-      exclude_kitchens="",          # held out of training (the fine-tuning study)
-      takes="",                     # comma-separated takes ("" = all): one demonstration
-      worker_count=4,               # grain worker processes
-  )
+    # Prepared data: what `prepare` keeps and how `build` splits it.
+    c.data = dict(
+        dir=arg.data,  # TFDS dir from `python -m data_pipeline build`
+        egoexo_root="",  # only for messages: where raw takes come from
+        image_size=224,
+        velocity_threshold=0.1,  # m/s; still frames only
+        seen_fraction=0.8,  # tasks per take: 80% seen, 20% unseen
+        heldout_fraction=0.1,  # consecutive block of each take's images
+        split_seed=0,
+        rephrase=True,  # sample rephrasings as the task text when training
+        kitchens="",  # comma-separated kitchens to train on ("" = all)
+        exclude_kitchens="",  # held out of training (the fine-tuning study)
+        takes="",  # comma-separated takes ("" = all): one demonstration
+        worker_count=4,  # grain worker processes
+    )
 
-  c.clip = dict(
-      init=arg.clip,                # checkpoint path for both towers
-      preset="vit_b32",             # architecture used when init is empty (tests only)
-  )
+    c.clip = dict(
+        init=arg.clip,  # checkpoint path for both towers
+        preset="vit_b32",  # architecture used when init is empty (tests only)
+    )
 
-  c.model = dict(
-      head_width=512,               # 1024 -> 512 -> 512 -> 512 -> 4: ~1.05M parameters
-      head_depth=4,
-      sigma_min=0.01,               # m; softplus(sigma) + sigma_min keeps sigma > 0
-      train_vision=True,            # False: the paper's E_V-frozen ablation
-      dtype="float32",              # compute dtype of the towers ("bfloat16" on accelerators)
-  )
-  # Parameter path patterns (regex over "a/b/c" paths) -> "train" | "frozen".
-  # First match wins; every parameter must match some rule.
-  c.freeze_rules = (
-      ("clip/text_model/.*", "frozen"),
-      ("clip/text_projection/.*", "frozen"),
-      ("clip/logit_scale.*", "frozen"),
-      ("clip/vision_model/.*", "train"),
-      ("clip/visual_projection/.*", "train"),
-      ("head/.*", "train"),
-  )
+    c.model = dict(
+        head_width=512,  # 1024 -> 512 -> 512 -> 512 -> 4: ~1.05M parameters
+        head_depth=4,
+        sigma_min=0.01,  # m; softplus(sigma) + sigma_min keeps sigma > 0
+        train_vision=True,  # False: the paper's E_V-frozen ablation
+        dtype="float32",  # compute dtype of the towers ("bfloat16" on accelerators)
+    )
+    # Parameter path patterns (regex over "a/b/c" paths) -> "train" | "frozen".
+    # First match wins; every parameter must match some rule.
+    c.freeze_rules = (
+        ("clip/text_model/.*", "frozen"),
+        ("clip/text_projection/.*", "frozen"),
+        ("clip/logit_scale.*", "frozen"),
+        ("clip/vision_model/.*", "train"),
+        ("clip/visual_projection/.*", "train"),
+        ("head/.*", "train"),
+    )
 
-  c.init_from = ""                  # a previous SLAP workdir (fine-tuning)
+    c.init_from = ""  # a previous SLAP workdir (fine-tuning)
 
-  c.optim = dict(
-      name="adamw",
-      lr=1e-4,                      # head learning rate
-      vision_lr_mult=0.1,           # E_V learns 10x slower than the fresh head
-      weight_decay=0.05,
-      b1=0.9,
-      b2=0.98,
-      grad_clip=1.0,
-      warmup_fraction=0.05,
-      schedule="cosine",            # "cosine" | "constant"
-  )
+    c.optim = dict(
+        name="adamw",
+        lr=1e-4,  # head learning rate
+        vision_lr_mult=0.1,  # E_V learns 10x slower than the fresh head
+        weight_decay=0.05,
+        b1=0.9,
+        b2=0.98,
+        grad_clip=1.0,
+        warmup_fraction=0.05,
+        schedule="cosine",  # "cosine" | "constant"
+    )
 
-  c.train = dict(
-      epochs=150,
-      batch_size=64,                # images per step; every task of each image is a pair
-      log_every=50,
-      checkpoint_every=1000,
-      keep_checkpoints=3,
-      eval_every=2000,
-      eval_batches=0,               # 0: whole held-out set
-  )
+    c.train = dict(
+        epochs=150,
+        batch_size=64,  # images per step; every task of each image is a pair
+        log_every=50,
+        checkpoint_every=1000,
+        keep_checkpoints=3,
+        eval_every=2000,
+        eval_batches=0,  # 0: whole held-out set
+    )
 
-  if arg.runlocal:
-    c.train.epochs = 1
-    c.train.batch_size = 4
-    c.train.log_every = 1
-    c.data.worker_count = 0
-  return c
+    if arg.runlocal:
+        c.train.epochs = 1
+        c.train.batch_size = 4
+        c.train.log_every = 1
+        c.data.worker_count = 0
+    return c

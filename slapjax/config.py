@@ -10,6 +10,7 @@ that, any field can be overridden from the command line with dotted paths,
 Every mistake (unknown experiment, unknown field, badly typed value) raises
 `ConfigError` with a message that names the problem and lists valid choices.
 """
+
 from __future__ import annotations
 
 import ast
@@ -27,126 +28,138 @@ _FALSE = {"0", "false", "no", "off"}
 
 
 class ConfigError(ValueError):
-  """A bad experiment name, field or value."""
+    """A bad experiment name, field or value."""
 
 
 def _parse_value(text: str, default: Any, what: str):
-  """Parses `text` as the type of `default`; `what` names the field for errors."""
-  if isinstance(default, bool):
-    low = text.lower()
-    if low in _TRUE:
-      return True
-    if low in _FALSE:
-      return False
-    raise ConfigError(f"{what}: expected a bool (true/false), got {text!r}")
-  if isinstance(default, int):
-    try:
-      return int(text)
-    except ValueError:
-      raise ConfigError(f"{what}: expected an int, got {text!r}") from None
-  if isinstance(default, float):
-    try:
-      return float(text)
-    except ValueError:
-      raise ConfigError(f"{what}: expected a float, got {text!r}") from None
-  if isinstance(default, str):
-    return text
-  if default is None or isinstance(default, (tuple, list, dict)):
-    # Structured or unset fields take Python literals; bare words stay strings.
-    try:
-      value = ast.literal_eval(text)
-    except (ValueError, SyntaxError):
-      if default is not None:
-        raise ConfigError(f"{what}: expected a Python literal like {default!r}, got {text!r}") \
-            from None
-      return text
-    if default is not None and not isinstance(value, type(default)):
-      if isinstance(default, tuple) and isinstance(value, list):
-        return tuple(value)
-      raise ConfigError(f"{what}: expected a {type(default).__name__}, got {text!r}")
-    return value
-  raise ConfigError(f"{what}: fields of type {type(default).__name__} cannot be overridden")
+    """Parses `text` as the type of `default`; `what` names the field for errors."""
+    if isinstance(default, bool):
+        low = text.lower()
+        if low in _TRUE:
+            return True
+        if low in _FALSE:
+            return False
+        raise ConfigError(f"{what}: expected a bool (true/false), got {text!r}")
+    if isinstance(default, int):
+        try:
+            return int(text)
+        except ValueError:
+            raise ConfigError(f"{what}: expected an int, got {text!r}") from None
+    if isinstance(default, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise ConfigError(f"{what}: expected a float, got {text!r}") from None
+    if isinstance(default, str):
+        return text
+    if default is None or isinstance(default, (tuple, list, dict)):
+        # Structured or unset fields take Python literals; bare words stay strings.
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            if default is not None:
+                raise ConfigError(
+                    f"{what}: expected a Python literal like {default!r}, got {text!r}"
+                ) from None
+            return text
+        if default is not None and not isinstance(value, type(default)):
+            if isinstance(default, tuple) and isinstance(value, list):
+                return tuple(value)
+            raise ConfigError(f"{what}: expected a {type(default).__name__}, got {text!r}")
+        return value
+    raise ConfigError(f"{what}: fields of type {type(default).__name__} cannot be overridden")
 
 
 def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
-  """Parses `"flag,key=value,..."` against `defaults` (their types are kept).
+    """Parses `"flag,key=value,..."` against `defaults` (their types are kept).
 
-  A bare `flag` sets a bool default to True. Unknown keys fail and list the
-  valid ones.
-  """
-  out = dict(defaults)
-  for item in filter(None, (s.strip() for s in (arg or "").split(","))):
-    key, sep, text = item.partition("=")
-    key = key.strip()
-    if key not in defaults:
-      raise ConfigError(f"unknown experiment argument {key!r}; valid: {', '.join(sorted(defaults))}")
-    if not sep:
-      if not isinstance(defaults[key], bool):
-        raise ConfigError(f"experiment argument {key!r} needs a value ({key}=...)")
-      out[key] = True
-    else:
-      out[key] = _parse_value(text.strip(), defaults[key], f"experiment argument {key!r}")
-  return ml_collections.ConfigDict(out)
+    A bare `flag` sets a bool default to True. Unknown keys fail and list the
+    valid ones.
+    """
+    out = dict(defaults)
+    for item in filter(None, (s.strip() for s in (arg or "").split(","))):
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if key not in defaults:
+            raise ConfigError(
+                f"unknown experiment argument {key!r}; valid: {', '.join(sorted(defaults))}"
+            )
+        if not sep:
+            if not isinstance(defaults[key], bool):
+                raise ConfigError(f"experiment argument {key!r} needs a value ({key}=...)")
+            out[key] = True
+        else:
+            out[key] = _parse_value(text.strip(), defaults[key], f"experiment argument {key!r}")
+    return ml_collections.ConfigDict(out)
 
 
 def experiment_names() -> list[str]:
-  """Names of the experiment files under `experiments/` (not sweeps or helpers)."""
-  return sorted(m.name for m in pkgutil.iter_modules(experiments.__path__)
-                if not m.ispkg and not m.name.startswith("_"))
+    """Names of the experiment files under `experiments/` (not sweeps or helpers)."""
+    return sorted(
+        m.name
+        for m in pkgutil.iter_modules(experiments.__path__)
+        if not m.ispkg and not m.name.startswith("_")
+    )
 
 
-def load_experiment(name: str, arg: str | None = None,
-                    overrides: Iterable[str] = ()) -> ml_collections.ConfigDict:
-  """`experiments/<name>.py:get_config(arg)`, then dotted `overrides`, locked."""
-  names = experiment_names()
-  if name not in names:
-    raise ConfigError(f"unknown experiment {name!r}; valid: {', '.join(names)}")
-  module = importlib.import_module(f"experiments.{name}")
-  config = module.get_config(arg)
-  if not isinstance(config, ml_collections.ConfigDict):
-    raise ConfigError(f"experiments/{name}.py: get_config must return a ConfigDict")
-  apply_overrides(config, overrides)
-  config.lock()
-  return config
+def load_experiment(
+    name: str, arg: str | None = None, overrides: Iterable[str] = ()
+) -> ml_collections.ConfigDict:
+    """`experiments/<name>.py:get_config(arg)`, then dotted `overrides`, locked."""
+    names = experiment_names()
+    if name not in names:
+        raise ConfigError(f"unknown experiment {name!r}; valid: {', '.join(names)}")
+    module = importlib.import_module(f"experiments.{name}")
+    config = module.get_config(arg)
+    if not isinstance(config, ml_collections.ConfigDict):
+        raise ConfigError(f"experiments/{name}.py: get_config must return a ConfigDict")
+    apply_overrides(config, overrides)
+    config.lock()
+    return config
 
 
 def _fields(node, prefix="") -> list[str]:
-  out = []
-  for key, value in node.items():
-    path = f"{prefix}{key}"
-    out.extend(_fields(value, path + ".") if isinstance(value, ml_collections.ConfigDict)
-               else [path])
-  return out
+    out = []
+    for key, value in node.items():
+        path = f"{prefix}{key}"
+        out.extend(
+            _fields(value, path + ".") if isinstance(value, ml_collections.ConfigDict) else [path]
+        )
+    return out
 
 
 def apply_overrides(config: ml_collections.ConfigDict, overrides: Iterable[str]) -> None:
-  """Applies `["train.lr=1e-3", ...]` in place, typed by the current values."""
-  for item in overrides:
-    path, sep, text = item.partition("=")
-    if not sep:
-      raise ConfigError(f"override {item!r} must look like field.path=value")
-    keys = path.strip().split(".")
-    node = config
-    for i, key in enumerate(keys):
-      if not isinstance(node, ml_collections.ConfigDict) or key not in node:
-        where = ".".join(keys[:i]) or "the config"
-        valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
-        raise ConfigError(f"unknown config field {path!r}: {where} has no {key!r}; "
-                          f"valid: {', '.join(valid)}")
-      if i < len(keys) - 1:
-        node = node[key]
-    current = node[keys[-1]]
-    if isinstance(current, ml_collections.ConfigDict):
-      raise ConfigError(f"config field {path!r} is a group; set one of: "
-                        f"{', '.join(_fields(current, path + '.'))}")
-    value = _parse_value(text.strip(), current, f"config field {path!r}")
-    with node.unlocked():
-      # ConfigDict refuses type changes for None -> value; rebuild the field.
-      if current is None:
-        del node[keys[-1]]
-      node[keys[-1]] = value
+    """Applies `["train.lr=1e-3", ...]` in place, typed by the current values."""
+    for item in overrides:
+        path, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"override {item!r} must look like field.path=value")
+        keys = path.strip().split(".")
+        node = config
+        for i, key in enumerate(keys):
+            if not isinstance(node, ml_collections.ConfigDict) or key not in node:
+                where = ".".join(keys[:i]) or "the config"
+                valid = sorted(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+                raise ConfigError(
+                    f"unknown config field {path!r}: {where} has no {key!r}; "
+                    f"valid: {', '.join(valid)}"
+                )
+            if i < len(keys) - 1:
+                node = node[key]
+        current = node[keys[-1]]
+        if isinstance(current, ml_collections.ConfigDict):
+            raise ConfigError(
+                f"config field {path!r} is a group; set one of: "
+                f"{', '.join(_fields(current, path + '.'))}"
+            )
+        value = _parse_value(text.strip(), current, f"config field {path!r}")
+        with node.unlocked():
+            # ConfigDict refuses type changes for None -> value; rebuild the field.
+            if current is None:
+                del node[keys[-1]]
+            node[keys[-1]] = value
 
 
 def to_dict(config: ml_collections.ConfigDict) -> dict:
-  """Plain, JSON-friendly nested dict of a config."""
-  return config.to_dict()
+    """Plain, JSON-friendly nested dict of a config."""
+    return config.to_dict()

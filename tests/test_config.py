@@ -1,53 +1,81 @@
 """The experiment config system and its error messages."""
+
 import pytest
 
 from slapjax import config as cfg
 
 
 def test_base_holds_the_paper_recipe():
-  c = cfg.load_experiment("base")
-  assert c.clip.preset == "vit_b32"
-  assert c.model.train_vision is True
-  assert c.model.head_depth == 4
-  assert c.train.epochs == 150
-  assert c.data.seen_fraction == 0.8 and c.data.heldout_fraction == 0.1
-  assert c.data.velocity_threshold == 0.1
-  rules = dict(c.freeze_rules)
-  assert rules["clip/text_model/.*"] == "frozen" and rules["clip/vision_model/.*"] == "train"
+    c = cfg.load_experiment("base")
+    assert c.clip.preset == "vit_b32"
+    assert c.model.train_vision is True
+    assert c.model.head_depth == 4
+    assert c.train.epochs == 150
+    assert c.data.seen_fraction == 0.8 and c.data.heldout_fraction == 0.1
+    assert c.data.velocity_threshold == 0.1
+    rules = dict(c.freeze_rules)
+    assert rules["clip/text_model/.*"] == "frozen" and rules["clip/vision_model/.*"] == "train"
 
 
 def test_arg_string_types_come_from_defaults():
-  c = cfg.load_experiment("base", "runlocal,data=/tmp/x")
-  assert c.train.epochs == 1 and c.data.dir == "/tmp/x"
-  a = cfg.parse_arg("lr=3e-4,steps=7,flag,name=foo", lr=1e-3, steps=1, flag=False, name="")
-  assert a.lr == 3e-4 and isinstance(a.lr, float) and a.steps == 7 and a.flag is True
-  assert a.name == "foo"
+    c = cfg.load_experiment("base", "runlocal,data=/tmp/x")
+    assert c.train.epochs == 1 and c.data.dir == "/tmp/x"
+    a = cfg.parse_arg("lr=3e-4,steps=7,flag,name=foo", lr=1e-3, steps=1, flag=False, name="")
+    assert a.lr == 3e-4 and isinstance(a.lr, float) and a.steps == 7 and a.flag is True
+    assert a.name == "foo"
 
 
 def test_overrides_are_typed():
-  c = cfg.load_experiment("base", None, ["train.batch_size=8", "optim.lr=0.5",
-                                         "model.train_vision=false", "data.dir=/d"])
-  assert c.train.batch_size == 8 and c.optim.lr == 0.5 and c.model.train_vision is False
-  assert c.data.dir == "/d"
+    c = cfg.load_experiment(
+        "base",
+        None,
+        ["train.batch_size=8", "optim.lr=0.5", "model.train_vision=false", "data.dir=/d"],
+    )
+    assert c.train.batch_size == 8 and c.optim.lr == 0.5 and c.model.train_vision is False
+    assert c.data.dir == "/d"
 
 
-@pytest.mark.parametrize("call, message", [
-    (lambda: cfg.load_experiment("nope"), r"unknown experiment 'nope'; valid: .*base"),
-    (lambda: cfg.load_experiment("base", "runlokal"), r"unknown experiment argument 'runlokal'; valid: clip, data, runlocal"),
-    (lambda: cfg.load_experiment("base", "data"), r"needs a value"),
-    (lambda: cfg.load_experiment("base", None, ["train.bach_size=3"]), r"unknown config field 'train.bach_size': train has no 'bach_size'; valid: .*batch_size"),
-    (lambda: cfg.load_experiment("base", None, ["trian.epochs=3"]), r"the config has no 'trian'; valid: .*train"),
-    (lambda: cfg.load_experiment("base", None, ["train.batch_size=big"]), r"config field 'train.batch_size': expected an int, got 'big'"),
-    (lambda: cfg.load_experiment("base", None, ["model.train_vision=maybe"]), r"expected a bool"),
-    (lambda: cfg.load_experiment("base", None, ["optim.lr"]), r"must look like field.path=value"),
-    (lambda: cfg.load_experiment("base", None, ["train=3"]), r"is a group; set one of: .*train.epochs"),
-])
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda: cfg.load_experiment("nope"), r"unknown experiment 'nope'; valid: .*base"),
+        (
+            lambda: cfg.load_experiment("base", "runlokal"),
+            r"unknown experiment argument 'runlokal'; valid: clip, data, runlocal",
+        ),
+        (lambda: cfg.load_experiment("base", "data"), r"needs a value"),
+        (
+            lambda: cfg.load_experiment("base", None, ["train.bach_size=3"]),
+            r"unknown config field 'train.bach_size': train has no 'bach_size'; valid: .*batch_size",
+        ),
+        (
+            lambda: cfg.load_experiment("base", None, ["trian.epochs=3"]),
+            r"the config has no 'trian'; valid: .*train",
+        ),
+        (
+            lambda: cfg.load_experiment("base", None, ["train.batch_size=big"]),
+            r"config field 'train.batch_size': expected an int, got 'big'",
+        ),
+        (
+            lambda: cfg.load_experiment("base", None, ["model.train_vision=maybe"]),
+            r"expected a bool",
+        ),
+        (
+            lambda: cfg.load_experiment("base", None, ["optim.lr"]),
+            r"must look like field.path=value",
+        ),
+        (
+            lambda: cfg.load_experiment("base", None, ["train=3"]),
+            r"is a group; set one of: .*train.epochs",
+        ),
+    ],
+)
 def test_failures_name_the_problem(call, message):
-  with pytest.raises(cfg.ConfigError, match=message):
-    call()
+    with pytest.raises(cfg.ConfigError, match=message):
+        call()
 
 
 def test_loaded_config_is_locked():
-  c = cfg.load_experiment("base")
-  with pytest.raises(AttributeError):
-    c.train.new_field = 1
+    c = cfg.load_experiment("base")
+    with pytest.raises(AttributeError):
+        c.train.new_field = 1
