@@ -1,0 +1,115 @@
+"""The SLAP model: E_V and E_L (CLIP towers) and the affordance head A_theta.
+
+    e_v = E_V(image)          CLIP image embedding (trained, or frozen)
+    e_l = E_L(task text)      CLIP text embedding (always frozen, cached)
+    (mu, sigma) = A_theta([e_v, e_l])
+
+mu is the 3D mean of the task region in the image's egocentric frame (x
+forward, y left, z up, metres) and sigma > 0 its ground-plane spread (metres).
+
+Both embeddings are L2-normalised before the head: CLIP is trained on cosine
+similarities, so the norms carry no meaning and vary between checkpoints.
+
+The head is a 4-layer MLP with LayerNorm. Its first layer is linear in the
+concatenation [e_v, e_l], so it splits into an image part and a text part:
+W [e_v; e_l] = W_v e_v + W_l e_l. The image part runs once per image and the
+text part once per task string, and the pair grid [B, T] is formed by a
+broadcast add. This is exactly the concatenated MLP, at a fraction of the
+first layer's cost when each image is paired with every task of its take.
+
+Parameters are one pytree: {"clip": <CLIP params, HF names>, "head": ...}.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from slapjax import clip as clip_lib
+
+# CLIP's pixel statistics (the image processor's defaults).
+CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
+CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+
+
+class AffordanceHead(nn.Module):
+    """A_theta: [e_v, e_l] -> (mu [.., 3], sigma [..]).
+
+    `depth` Dense layers; every hidden layer is Dense -> LayerNorm -> GELU.
+    """
+
+    width: int = 512
+    depth: int = 4
+    sigma_min: float = 0.01
+
+    @nn.compact
+    def __call__(self, e_v, e_l):
+        """e_v: [B, Dv] image embeddings; e_l: [B, T, Dl] text embeddings per pair.
+
+        Returns mu [B, T, 3] and sigma [B, T].
+        """
+        if self.depth < 2:
+            raise ValueError(f"head depth must be >= 2, got {self.depth}")
+        # First layer split over the concatenation (see the module docstring);
+        # only one of the two parts carries the bias.
+        h_v = nn.Dense(self.width, name="in_image")(e_v)
+        h_l = nn.Dense(self.width, use_bias=False, name="in_text")(e_l)
+        h = h_v[:, None, :] + h_l
+        h = nn.gelu(nn.LayerNorm(name="norm_0")(h))
+        for i in range(1, self.depth - 1):
+            h = nn.Dense(self.width, name=f"dense_{i}")(h)
+            h = nn.gelu(nn.LayerNorm(name=f"norm_{i}")(h))
+        out = nn.Dense(4, name="out")(h)
+        mu = out[..., :3]
+        sigma = nn.softplus(out[..., 3]) + self.sigma_min
+        return mu, sigma
+
+
+def head_from_config(config) -> AffordanceHead:
+    return AffordanceHead(
+        width=config.model.head_width,
+        depth=config.model.head_depth,
+        sigma_min=config.model.sigma_min,
+    )
+
+
+def normalize(x, eps=1e-6):
+    return x / (jnp.linalg.norm(x, axis=-1, keepdims=True) + eps)
+
+
+def preprocess_pixels(images_uint8, image_size: int, dtype=jnp.float32):
+    """uint8 [B, H, W, 3] -> CLIP-normalised float [B, S, S, 3] on device.
+
+    Prepared frames are already square crops; a size mismatch is resized with
+    bicubic filtering (as CLIP's processor does).
+    """
+    x = images_uint8.astype(jnp.float32) / 255.0
+    if x.shape[1] != image_size or x.shape[2] != image_size:
+        x = jax.image.resize(x, (x.shape[0], image_size, image_size, 3), "bicubic")
+    x = (x - jnp.asarray(CLIP_MEAN)) / jnp.asarray(CLIP_STD)
+    return x.astype(dtype)
+
+
+def image_embeddings(clip_params, clip_config, images_uint8):
+    """Normalised E_V(image) [B, D] from uint8 images."""
+    pixels = preprocess_pixels(images_uint8, clip_config.vision.image_size)
+    return normalize(clip_lib.encode_image(clip_params, clip_config, pixels).astype(jnp.float32))
+
+
+def text_embeddings(clip_params, clip_config, token_ids):
+    """Normalised E_L(text) [N, D] from token ids [N, 77]."""
+    return normalize(clip_lib.encode_text(clip_params, clip_config, token_ids).astype(jnp.float32))
+
+
+def predict(params, clip_config, head: AffordanceHead, images_uint8, e_l):
+    """Regions for every (image, text) pair: mu [B, T, 3], sigma [B, T].
+
+    e_l: [B, T, D] normalised text embeddings (from the cache) per image.
+    """
+    e_v = image_embeddings(params["clip"], clip_config, images_uint8)
+    return head.apply({"params": params["head"]}, e_v, e_l)
+
+
+def count_params(tree) -> int:
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))

@@ -1,0 +1,768 @@
+"""Training SLAP: `train_and_evaluate(config, workdir)`.
+
+    python -m slapjax train --exp smoke            # or: make train EXP=smoke
+    python -m slapjax train --exp base --arg data=DIR,clip=CKPT --set train.batch_size=32
+
+One readable module in sections: setup, data, model and optimizer, sharding,
+update step, checkpoint restore, loop, evaluation.
+
+The update is a pure `update(state, batch, rng) -> (state, metrics)` under
+`jax.jit`, data parallel over a 1-D `Mesh(('data',))` of every device: the batch
+is sharded on 'data' and the state replicated (what `pmap` used to do). On
+several hosts `jax.distributed.initialize()` runs first and each process reads
+its own shard of the data.
+
+Which parameters train is decided by `config.freeze_rules` (regexes over
+"clip/vision_model/..." paths, first match wins, every parameter must match).
+Frozen parameters are not part of the optimizer: they live in `state.frozen`,
+are saved once in `workdir/frozen/` and never change. When all CLIP parameters
+are frozen, the image embeddings are computed once and the step is head-only.
+The text tower never runs in the step: its embeddings are cached
+(`slapjax.text_cache`) and gathered by task index.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import re
+import sys
+import time
+from typing import Any
+
+import flax
+import flax.struct
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from flax import traverse_util
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from tqdm import tqdm
+
+from slapjax import clip as clip_lib
+from slapjax import config as config_lib
+from slapjax import input_pipeline, model, regions, text_cache
+
+# =============================================================================
+# Setup
+# =============================================================================
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, bad inputs, missing files)."""
+
+
+def maybe_initialize_distributed() -> None:
+    """Joins a multi-process job when the environment describes one.
+
+    JAX's own variables (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+    JAX_PROCESS_ID) are read explicitly; SLURM and Cloud TPU jobs are detected
+    by `jax.distributed.initialize()` itself.
+    """
+    if jax.distributed.is_initialized():
+        return
+    env = os.environ
+    if env.get("JAX_COORDINATOR_ADDRESS") and int(env.get("JAX_NUM_PROCESSES", "1")) > 1:
+        jax.distributed.initialize(
+            coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+            num_processes=int(env["JAX_NUM_PROCESSES"]),
+            process_id=int(env["JAX_PROCESS_ID"]),
+        )
+    elif int(env.get("SLURM_NTASKS", "1")) > 1 or env.get("TPU_WORKER_HOSTNAMES", "").count(","):
+        jax.distributed.initialize()
+
+
+def flatten(tree) -> dict[str, Any]:
+    return traverse_util.flatten_dict(tree, sep="/")
+
+
+def unflatten(flat: dict[str, Any]):
+    return traverse_util.unflatten_dict(flat, sep="/")
+
+
+def trainable_mask(params, rules) -> dict[str, bool]:
+    """{path: trains?} for every leaf; raises if a leaf matches no rule."""
+    compiled = [(re.compile(pattern), action) for pattern, action in rules]
+    for pattern, action in rules:
+        if action not in ("train", "frozen"):
+            raise TrainingError(
+                f"freeze rule {pattern!r}: action must be 'train' or 'frozen', got {action!r}"
+            )
+    mask, uncovered = {}, []
+    for path in flatten(params):
+        for regex, action in compiled:
+            if regex.fullmatch(path):
+                mask[path] = action == "train"
+                break
+        else:
+            uncovered.append(path)
+    if uncovered:
+        raise TrainingError(
+            f"{len(uncovered)} parameters match no freeze rule, e.g. "
+            f"{', '.join(uncovered[:5])}; add a rule to config.freeze_rules"
+        )
+    return mask
+
+
+def effective_rules(config) -> tuple:
+    """The config's rules, with E_V forced frozen when `model.train_vision` is off."""
+    rules = tuple(tuple(r) for r in config.freeze_rules)
+    if not config.model.train_vision:
+        rules = (("clip/.*", "frozen"),) + rules
+    return rules
+
+
+# =============================================================================
+# Data
+# =============================================================================
+
+
+def _csv(text: str) -> list[str] | None:
+    items = [s.strip() for s in (text or "").split(",") if s.strip()]
+    return items or None
+
+
+def example_filter(config, *, heldout: bool | None):
+    """Predicate over examples: kitchen/take selection and the held-out image block."""
+    kitchens, exclude, takes = (
+        _csv(config.data.kitchens),
+        _csv(config.data.exclude_kitchens),
+        _csv(config.data.takes),
+    )
+
+    def keep(ex) -> bool:
+        kitchen = _text(ex["kitchen"])
+        if kitchens and kitchen not in kitchens:
+            return False
+        if exclude and kitchen in exclude:
+            return False
+        if takes and _text(ex["take_name"]) not in takes:
+            return False
+        return heldout is None or bool(ex["heldout"]) == heldout
+
+    return keep
+
+
+def _text(x) -> str:
+    return x.decode() if isinstance(x, bytes) else str(x)
+
+
+def check_data_dir(config) -> str:
+    data_dir = config.data.dir
+    if not data_dir:
+        raise TrainingError(
+            "config.data.dir is empty: give the TFDS directory written by "
+            "`python -m data_pipeline build` (e.g. --arg data=/path or --set data.dir=/path). "
+            "To make one from Ego-Exo4D: download the cooking takes (`egoexo -o ROOT --parts "
+            "metadata annotations take_trajectory downscaled_takes/448`), then "
+            "`python -m data_pipeline prepare --root ROOT --out DATA` and "
+            "`python -m data_pipeline build --data DATA`."
+        )
+    if not os.path.exists(data_dir):
+        raise TrainingError(f"config.data.dir {data_dir!r} does not exist")
+    return data_dir
+
+
+PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
+
+
+def device_batch(batch: dict, *, eval_pairs: str | None = None) -> dict:
+    """The arrays the step needs, with the pair mask computed on the host.
+
+    Training pairs: real targets of seen tasks on images outside the held-out
+    block. `eval_pairs` = "unseen" | "seen" | "all" selects evaluation pairs.
+    """
+    mask = np.asarray(batch["task_mask"], bool)
+    seen = np.asarray(batch["task_seen"], bool)
+    if eval_pairs is None:
+        mask = mask & seen & ~np.asarray(batch["heldout"], bool)[:, None]
+    elif eval_pairs == "unseen":
+        mask = mask & ~seen
+    elif eval_pairs == "seen":
+        mask = mask & seen
+    out = {k: np.asarray(batch[k]) for k in PAIR_FIELDS}
+    out["pair_mask"] = mask
+    for key in ("image", "image_emb"):
+        if key in batch:
+            out[key] = np.asarray(batch[key])
+    return out
+
+
+# =============================================================================
+# Model and optimizer
+# =============================================================================
+
+
+@flax.struct.dataclass
+class TextTables:
+    """The cached text side, replicated on every device."""
+
+    embeddings: jax.Array  # [S, D]
+    task_strings: jax.Array  # [num_tasks, R]
+    task_num: jax.Array  # [num_tasks]
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any  # trainable leaves (nested dict)
+    frozen: Any  # frozen leaves (nested dict); never updated
+    opt_state: Any
+    text: TextTables
+
+
+def init_clip(config, rng) -> tuple[clip_lib.ClipConfig, dict]:
+    """CLIP config and params from `config.clip.init`, or random (`config.clip.preset`)."""
+    if config.clip.init:
+        clip_config, params = clip_lib.load(config.clip.init)
+    else:
+        clip_config = clip_lib.preset(config.clip.preset)
+        params = clip_lib.init_params(clip_config, rng)
+    clip_config = clip_config.replace(dtype=config.model.dtype)
+    return clip_config, jax.tree.map(np.asarray, params)
+
+
+def make_optimizer(
+    config, total_steps: int, mask: dict[str, bool], params
+) -> optax.GradientTransformation:
+    """AdamW over the trainable parameters; CLIP learns at `vision_lr_mult` x the head's rate."""
+    o = config.optim
+    warmup = int(o.warmup_fraction * total_steps)
+
+    def schedule(mult):
+        peak = o.lr * mult
+        if o.schedule == "constant":
+            return optax.linear_schedule(0.0, peak, max(warmup, 1)) if warmup else peak
+        if o.schedule == "cosine":
+            return optax.warmup_cosine_decay_schedule(
+                0.0, peak, warmup, max(total_steps, warmup + 1)
+            )
+        raise TrainingError(f"optim.schedule: unknown schedule {o.schedule!r} (cosine, constant)")
+
+    if o.name != "adamw":
+        raise TrainingError(f"optim.name: unknown optimizer {o.name!r} (adamw)")
+    trainable = {k: v for k, v in flatten(params).items() if mask[k]}
+    labels = unflatten({k: ("clip" if k.startswith("clip/") else "head") for k in trainable})
+    # Decay matrices only, not biases, LayerNorm scales or embeddings of rank < 2.
+    decay = unflatten({k: np.ndim(v) >= 2 for k, v in trainable.items()})
+
+    def adamw(mult):
+        return optax.adamw(
+            schedule(mult), b1=o.b1, b2=o.b2, weight_decay=o.weight_decay, mask=decay
+        )
+
+    return optax.chain(
+        optax.clip_by_global_norm(o.grad_clip) if o.grad_clip > 0 else optax.identity(),
+        optax.multi_transform({"clip": adamw(o.vision_lr_mult), "head": adamw(1.0)}, labels),
+    )
+
+
+def split_params(params, mask):
+    flat = flatten(params)
+    train = unflatten({k: v for k, v in flat.items() if mask[k]}) if any(mask.values()) else {}
+    frozen = (
+        unflatten({k: v for k, v in flat.items() if not mask[k]}) if not all(mask.values()) else {}
+    )
+    return train, frozen
+
+
+def merge_params(train, frozen):
+    return unflatten({**flatten(frozen), **flatten(train)})
+
+
+# =============================================================================
+# Update step
+# =============================================================================
+
+
+def lookup_text(text: TextTables, task_index, rng, rephrase: bool):
+    """Text embeddings [B, T, D] per pair: a random rephrasing, or the description."""
+    if rephrase:
+        n = text.task_num[task_index]
+        choice = jax.random.randint(rng, task_index.shape, 0, jnp.iinfo(jnp.int32).max) % n
+    else:
+        choice = jnp.zeros_like(task_index)
+    string = text.task_strings[task_index, choice]
+    return text.embeddings[string]
+
+
+def pair_loss(mu, sigma, batch):
+    """Mean Fréchet distance over the valid pairs, and the number of pairs."""
+    d = regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+    m = batch["pair_mask"].astype(jnp.float32)
+    count = jnp.sum(m)
+    return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
+
+
+def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: bool):
+    def loss_fn(train_params, state: TrainState, batch, rng):
+        params = merge_params(train_params, state.frozen)
+        if cached_images:
+            e_v = batch["image_emb"]
+        else:
+            e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
+        e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
+        mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
+        return pair_loss(mu, sigma, batch)
+
+    def update(state: TrainState, batch, rng):
+        rng = jax.random.fold_in(rng, state.step)
+        (loss, pairs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state, batch, rng
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {
+            "loss": loss,
+            "pairs": pairs,
+            "grad_norm": optax.global_norm(grads),
+            "param_norm": optax.global_norm(params),
+        }
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return update
+
+
+# =============================================================================
+# Evaluation
+# =============================================================================
+
+
+def make_predict(clip_config, head, *, cached_images: bool):
+    """Jitted (params, text tables, batch) -> (mu, sigma), with the description text."""
+
+    def predict(params, text: TextTables, batch):
+        if cached_images:
+            e_v = batch["image_emb"]
+        else:
+            e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
+        e_l = lookup_text(text, batch["task_index"], None, rephrase=False)
+        return head.apply({"params": params["head"]}, e_v, e_l)
+
+    return jax.jit(predict)
+
+
+def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen")) -> dict:
+    """Mean d_F (metres) and pair counts over `batches`, for each kind of pairs."""
+    total = dict.fromkeys(pair_kinds, 0.0)
+    count = dict.fromkeys(pair_kinds, 0)
+    for batch in batches:
+        b = device_batch(batch, eval_pairs="all")
+        mu, sigma = predict(params, text, b)
+        d = np.asarray(regions.frechet_distance(mu, sigma, b["target_mean"], b["target_sigma"]))
+        for kind in pair_kinds:
+            m = device_batch(batch, eval_pairs=kind)["pair_mask"]
+            total[kind] += float((d * m).sum())
+            count[kind] += int(m.sum())
+    out = {}
+    for kind in pair_kinds:
+        out[f"eval/{kind}_dF"] = total[kind] / max(count[kind], 1)
+        out[f"eval/{kind}_pairs"] = count[kind]
+    return out
+
+
+# =============================================================================
+# Cached image embeddings (E_V frozen)
+# =============================================================================
+
+
+class CachedImages:
+    """Every training example with its image embedding, in memory.
+
+    With E_V frozen the image tower is a constant function, so it runs once per
+    image here and the step sees embeddings. Batches are drawn from a
+    permutation seeded by (seed, epoch), so the iterator state is the position.
+    """
+
+    def __init__(self, examples: dict[str, np.ndarray], batch_size: int, seed: int):
+        self.examples, self.batch_size, self.seed = examples, batch_size, seed
+        self.n = len(examples["image_emb"])
+        if self.n < batch_size:
+            raise TrainingError(
+                f"{self.n} training images, fewer than train.batch_size={batch_size}"
+            )
+        self.steps_per_epoch = self.n // batch_size
+        self.position = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        epoch, i = divmod(self.position, self.steps_per_epoch)
+        order = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        idx = order[i * self.batch_size : (i + 1) * self.batch_size]
+        self.position += 1
+        return {k: v[idx] for k, v in self.examples.items()}
+
+    def get_state(self) -> dict:
+        return {"position": self.position}
+
+    def set_state(self, state: dict) -> None:
+        self.position = int(state["position"])
+
+
+def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]:
+    fn = jax.jit(lambda p, im: model.image_embeddings(p, clip_config, im))
+    keep = ("target_mean", "target_sigma", "task_index", "task_mask", "task_seen", "heldout")
+    out = {k: [] for k in (*keep, "image_emb")}
+    for batch in tqdm(batches, desc="image embeddings (E_V frozen)"):
+        for k in keep:
+            out[k].append(np.asarray(batch[k]))
+        out["image_emb"].append(np.asarray(fn(clip_params, batch["image"])))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+# =============================================================================
+# Checkpoints
+# =============================================================================
+
+
+def checkpoint_manager(workdir: str, config) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
+    return ocp.CheckpointManager(
+        os.path.join(os.path.abspath(workdir), "checkpoints"), options=options
+    )
+
+
+def save_frozen(workdir: str, frozen) -> None:
+    path = os.path.join(os.path.abspath(workdir), "frozen")
+    if frozen and not os.path.exists(path):
+        with ocp.StandardCheckpointer() as ckptr:
+            ckptr.save(path, frozen)
+
+
+def load_frozen(workdir: str, like=None):
+    path = os.path.join(os.path.abspath(workdir), "frozen")
+    if not os.path.exists(path):
+        return {}
+    with ocp.StandardCheckpointer() as ckptr:
+        return ckptr.restore(path, like) if like is not None else ckptr.restore(path)
+
+
+def load_params(workdir: str, step: int | None = None):
+    """(config, clip_config, params) of a trained run, for evaluation and export."""
+    workdir = os.path.abspath(workdir)
+    config_path = os.path.join(workdir, "config.json")
+    if not os.path.exists(config_path):
+        raise TrainingError(f"{workdir} is not a training run (no config.json)")
+    with open(config_path) as f:
+        config = ml_collections.ConfigDict(json.load(f))
+    mngr = ocp.CheckpointManager(os.path.join(workdir, "checkpoints"))
+    step = mngr.latest_step() if step is None else step
+    if step is None:
+        raise TrainingError(f"{workdir}/checkpoints holds no checkpoint")
+    restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+    params = merge_params(restored["params"], load_frozen(workdir))
+    with open(os.path.join(workdir, "clip_config.json")) as f:
+        clip_config = clip_lib.ClipConfig.from_hf(json.load(f)).replace(dtype=config.model.dtype)
+    return config, clip_config, jax.tree.map(np.asarray, params)
+
+
+# =============================================================================
+# The loop
+# =============================================================================
+
+
+def _write_json(path: str, obj) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+class MetricWriter:
+    """metrics.jsonl plus TensorBoard events; only process 0 writes."""
+
+    def __init__(self, workdir: str):
+        self.enabled = jax.process_index() == 0
+        if self.enabled:
+            from tensorboardX import SummaryWriter
+
+            self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+            self.tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+    def write(self, step: int, metrics: dict) -> None:
+        if not self.enabled:
+            return
+        row = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
+        self.jsonl.write(json.dumps(row) + "\n")
+        self.jsonl.flush()
+        for k, v in metrics.items():
+            self.tb.add_scalar(k, float(v), int(step))
+
+    def close(self) -> None:
+        if self.enabled:
+            self.jsonl.close()
+            self.tb.close()
+
+
+def train_and_evaluate(
+    config: ml_collections.ConfigDict,
+    workdir: str,
+    *,
+    stop_after: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Trains `config` in `workdir`, resuming from its latest checkpoint.
+
+    `stop_after` ends the loop early after that many steps of this call (tests
+    use it to simulate a killed run). Returns the final metrics.
+    """
+    maybe_initialize_distributed()
+    workdir = os.path.abspath(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    data_dir = check_data_dir(config)
+    rng = jax.random.key(config.seed)
+
+    # --- model, text cache, parameters -------------------------------------
+    clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
+    head = model.head_from_config(config)
+    tasks = input_pipeline.load_task_table(data_dir)["tasks"]
+    text = text_cache.build(clip_params, clip_config, tasks, progress=progress)
+    dummy = np.zeros((1, clip_config.projection_dim), np.float32)
+    head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
+    params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
+    if config.init_from:
+        _, _, previous = load_params(config.init_from)
+        params = previous
+    mask = trainable_mask(params, effective_rules(config))
+    cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
+    train_params, frozen_params = split_params(params, mask)
+
+    # --- data ----------------------------------------------------------------
+    n_devices, n_proc = jax.device_count(), jax.process_count()
+    batch_size = config.train.batch_size
+    if batch_size % n_devices:
+        raise TrainingError(
+            f"train.batch_size={batch_size} is not divisible by the {n_devices} devices"
+        )
+    local_batch = batch_size // n_proc
+    if cached_images:
+        examples = embed_all_images(
+            params["clip"],
+            clip_config,
+            input_pipeline.make_eval_iterator(
+                data_dir, batch_size=64, example_filter=example_filter(config, heldout=False)
+            ),
+        )
+        train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
+        steps_per_epoch = train_iter.n * n_proc // batch_size
+    else:
+        train_iter = input_pipeline.make_train_loader(
+            data_dir,
+            batch_size=local_batch,
+            seed=config.seed,
+            shuffle=True,
+            worker_count=config.data.worker_count,
+            example_filter=example_filter(config, heldout=False),
+        )
+        steps_per_epoch = (
+            input_pipeline.num_examples(data_dir, example_filter(config, heldout=False))
+            // batch_size
+        )
+        train_iter = iter(train_iter)
+    if steps_per_epoch < 1:
+        raise TrainingError(f"fewer training images than one batch of {batch_size}")
+    total_steps = config.train.epochs * steps_per_epoch
+
+    # --- optimizer and state --------------------------------------------------
+    optimizer = make_optimizer(config, total_steps, mask, params)
+    text_tables = TextTables(
+        jnp.asarray(text.embeddings),
+        jnp.asarray(text.task_strings),
+        jnp.asarray(text.task_num_strings),
+    )
+    state = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=train_params,
+        frozen=frozen_params,
+        opt_state=optimizer.init(train_params),
+        text=text_tables,
+    )
+
+    # --- sharding ------------------------------------------------------------
+    mesh = Mesh(np.asarray(jax.devices()), ("data",))
+    replicated = NamedSharding(mesh, P())
+    data_sharding = NamedSharding(mesh, P("data"))
+    state = jax.device_put(state, replicated)
+    update = jax.jit(
+        make_update(
+            clip_config, head, optimizer, rephrase=config.data.rephrase, cached_images=cached_images
+        ),
+        in_shardings=(replicated, data_sharding, replicated),
+        out_shardings=(replicated, replicated),
+        donate_argnums=(0,),
+    )
+
+    def shard(batch):
+        return jax.tree.map(
+            lambda x: jax.make_array_from_process_local_data(data_sharding, x), batch
+        )
+
+    # --- checkpoint restore ---------------------------------------------------
+    mngr = checkpoint_manager(workdir, config)
+    if jax.process_index() == 0:
+        _write_json(os.path.join(workdir, "config.json"), config.to_dict())
+        _write_json(os.path.join(workdir, "clip_config.json"), clip_config.to_hf())
+    save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
+    start = mngr.latest_step()
+    if start is not None:
+        restored = mngr.restore(
+            start,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
+                opt_state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.opt_state)),
+                data=ocp.args.JsonRestore(),
+            ),
+        )
+        state = jax.device_put(
+            state.replace(
+                step=jnp.asarray(start, jnp.int32),
+                params=restored["params"],
+                opt_state=restored["opt_state"],
+            ),
+            replicated,
+        )
+        train_iter.set_state(_decode_iter_state(restored["data"]))
+    start = int(start or 0)
+
+    def save(step: int):
+        mngr.save(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardSave(state.params),
+                opt_state=ocp.args.StandardSave(state.opt_state),
+                data=ocp.args.JsonSave(_encode_iter_state(train_iter.get_state())),
+            ),
+        )
+
+    # --- evaluation -------------------------------------------------------------
+    predict = make_predict(clip_config, head, cached_images=False)
+
+    def run_eval(step: int) -> dict:
+        """d_F on the held-out images, for unseen and for seen tasks."""
+        batches = input_pipeline.make_eval_iterator(
+            data_dir,
+            batch_size=max(1, min(64, batch_size)),
+            example_filter=example_filter(config, heldout=True),
+        )
+        if config.train.eval_batches:
+            batches = itertools.islice(batches, config.train.eval_batches)
+        full = merge_params(jax.device_get(state.params), state.frozen)
+        return evaluate_batches(predict, full, jax.device_get(state.text), batches)
+
+    # --- loop -----------------------------------------------------------------
+    writer = MetricWriter(workdir)
+    end = total_steps if stop_after is None else min(total_steps, start + stop_after)
+    pending: list[tuple[int, Any]] = []  # (step, metrics on device) since the last log
+    last = {}
+    bar = tqdm(
+        total=total_steps,
+        initial=start,
+        desc="train",
+        disable=not progress or jax.process_index() != 0,
+        dynamic_ncols=True,
+    )
+    t0, s0 = time.perf_counter(), start
+    try:
+        for step in range(start, end):
+            batch = device_batch(next(train_iter))
+            state, metrics = update(state, shard(batch), rng)
+            pending.append((step + 1, metrics))
+            done = step + 1
+            if done % config.train.log_every == 0 or done == end:
+                # One host sync per log interval; the exact failing step is still known.
+                for s, m in pending:
+                    loss = float(m["loss"])
+                    if not np.isfinite(loss):
+                        raise TrainingError(f"non-finite loss {loss} at step {s}")
+                last = jax.device_get(pending[-1][1])
+                rate = (done - s0) / max(time.perf_counter() - t0, 1e-9)
+                t0, s0 = time.perf_counter(), done
+                writer.write(done, {**last, "steps_per_s": rate, "epoch": done / steps_per_epoch})
+                bar.set_postfix(loss=f"{float(last['loss']):.3f}", steps_s=f"{rate:.2f}")
+                pending = []
+            bar.update(1)
+            if done % config.train.checkpoint_every == 0 and done != end:
+                save(done)
+            if config.train.eval_every and done % config.train.eval_every == 0 and done != end:
+                writer.write(done, run_eval(done))
+        if end > start or start == 0:
+            save(end)
+        mngr.wait_until_finished()
+        final = {k: float(v) for k, v in last.items()}
+        if end == total_steps:
+            evals = run_eval(end)
+            writer.write(end, evals)
+            final.update(evals)
+    finally:
+        bar.close()
+        writer.close()
+        mngr.close()
+    final["step"] = end
+    return final
+
+
+def _encode_iter_state(state) -> dict:
+    if isinstance(state, bytes):
+        return {"bytes": state.decode()}
+    return {"json": state}
+
+
+def _decode_iter_state(blob: dict):
+    return blob["bytes"].encode() if "bytes" in blob else blob["json"]
+
+
+# =============================================================================
+# Command line
+# =============================================================================
+
+
+def add_experiment_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--exp",
+        default="smoke",
+        help=f"experiment name, one of: {', '.join(config_lib.experiment_names())}",
+    )
+    parser.add_argument(
+        "--arg", default=None, help="the experiment's switches, e.g. 'runlocal,data=DIR'"
+    )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field (repeatable), e.g. --set train.batch_size=8",
+    )
+    parser.add_argument("--workdir", default=None, help="run folder (default: runs/<exp>)")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m slapjax train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_experiment_flags(parser)
+    args = parser.parse_args(argv)
+    try:
+        config = config_lib.load_experiment(args.exp, args.arg, args.set)
+        workdir = args.workdir or os.path.join("runs", args.exp)
+        prepare = getattr(
+            __import__(f"experiments.{args.exp}", fromlist=["prepare"]), "prepare", None
+        )
+        if prepare is not None:
+            prepare(config)  # e.g. generate the synthetic data the experiment needs
+        metrics = train_and_evaluate(config, workdir)
+    except (config_lib.ConfigError, TrainingError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(metrics, indent=2))
+    print(f"run folder: {workdir}")
+    return 0
