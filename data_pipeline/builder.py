@@ -61,7 +61,9 @@ import json
 import math
 import os
 import pathlib
+import shutil
 import sys
+import tempfile
 import zlib
 from collections.abc import Sequence
 
@@ -504,41 +506,45 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
 # ----------------------------------------------------------------------------
 
 
+def _prepare(b: SlapScenes) -> None:
+  # Nothing is downloaded, but TFDS would leave an empty downloads/ folder.
+  with tempfile.TemporaryDirectory(prefix="slap-tfds-downloads-") as downloads:
+    b.download_and_prepare(download_dir=downloads)
+
+
 def build(scenes_dir, out_dir=None, *, seed: int = 0, seen_fraction: float = 0.8,
           heldout_fraction: float = 0.1, overwrite: bool = False) -> pathlib.Path:
   """Builds the dataset; returns its folder (`out_dir/slap_scenes/<config>/<version>`).
 
   `out_dir` defaults to `scenes_dir/tfds`. An existing dataset with the same
-  config is kept unless `overwrite`, since TFDS would silently reuse it.
+  config is an error unless `overwrite`; then the new one is built beside it
+  and swapped in, so a failed rebuild leaves the old one intact (TFDS itself
+  would delete it first).
   """
   out_dir = pathlib.Path(out_dir) if out_dir is not None else pathlib.Path(scenes_dir) / "tfds"
-  builder = SlapScenes(scenes_dir=scenes_dir, data_dir=out_dir, seed=seed,
-                       seen_fraction=seen_fraction, heldout_fraction=heldout_fraction)
-  path = pathlib.Path(os.fspath(builder.data_path))
-  if (path / "dataset_info.json").exists() and not overwrite:
+  kwargs = dict(scenes_dir=scenes_dir, seed=seed, seen_fraction=seen_fraction,
+                heldout_fraction=heldout_fraction)
+  first = SlapScenes(data_dir=out_dir, **kwargs)
+  path = pathlib.Path(os.fspath(first.data_path))
+  if not (path / "dataset_info.json").exists():
+    _prepare(first)
+    return path
+  if not overwrite:
     raise FileExistsError(f"{path}: a dataset is already there; pass overwrite=True "
                           "(--overwrite) to rebuild it")
-  mode = (tfds.download.GenerateMode.REUSE_CACHE_IF_EXISTS if overwrite
-          else tfds.download.GenerateMode.REUSE_DATASET_IF_EXISTS)
-  builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(download_mode=mode))
+  # A hidden staging root: readers looking for datasets under out_dir skip it.
+  staging = pathlib.Path(tempfile.mkdtemp(prefix=".rebuild-", dir=out_dir))
+  try:
+    fresh = SlapScenes(data_dir=staging, **kwargs)
+    _prepare(fresh)
+    old = path.with_name(path.name + ".replaced")
+    shutil.rmtree(old, ignore_errors=True)
+    path.rename(old)
+    pathlib.Path(os.fspath(fresh.data_path)).rename(path)
+    shutil.rmtree(old)
+  finally:
+    shutil.rmtree(staging, ignore_errors=True)
   return path
-
-
-def find_dataset_dir(path) -> pathlib.Path:
-  """Resolves a TFDS_DIR (or any folder above exactly one build) to the dataset folder."""
-  path = pathlib.Path(path)
-  if (path / "dataset_info.json").is_file():
-    return path
-  found = sorted(p.parent for p in path.glob("**/dataset_info.json")
-                 if "incomplete" not in str(p))
-  if not found:
-    raise FileNotFoundError(f"{path}: no TFDS dataset found (no dataset_info.json below it); "
-                            "build one with `python -m data_pipeline build`")
-  if len(found) > 1:
-    listing = ", ".join(str(p) for p in found)
-    raise ValueError(f"{path}: holds several datasets ({listing}); pass one of them")
-  return found[0]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

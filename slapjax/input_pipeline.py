@@ -97,9 +97,11 @@ def dataset_dir(data_dir) -> pathlib.Path:
   if not path.is_dir():
     raise FileNotFoundError(f"{path}: no such folder (expected a TFDS dataset from "
                             "`python -m data_pipeline build`)")
-  # TFDS builds into "incomplete.*" folders before renaming; never read those.
+  # Builds in progress live in "incomplete.*" (TFDS) and ".rebuild-*" (an
+  # overwrite) folders until renamed into place; never read those.
   found = sorted(p.parent for p in path.glob(f"**/{_INFO}")
-                 if not any(part.startswith("incomplete") for part in p.relative_to(path).parts))
+                 if not any(part.startswith(("incomplete", ".")) or part.endswith(".replaced")
+                            for part in p.relative_to(path).parts))
   if not found:
     raise FileNotFoundError(f"{path}: no TFDS dataset below it (no {_INFO}); build one with "
                             "`python -m data_pipeline build`")

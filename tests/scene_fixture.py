@@ -76,8 +76,13 @@ def make_scene(take_name, kitchen, num_frames, num_tasks, *, rng, image_size, fp
   }
 
 
-def write_scenes(data_dir, takes=DEFAULT_TAKES, *, image_size: int = 32, seed: int = 0):
-  """Writes scenes under `data_dir/scenes/`; returns {take_name: scene dict}."""
+def write_scenes(data_dir, takes=DEFAULT_TAKES, *, image_size: int = 32, seed: int = 0,
+                 noise: float = 0.0):
+  """Writes scenes under `data_dir/scenes/`; returns {take_name: scene dict}.
+
+  `noise` > 0 adds that much uniform pixel noise (benchmarks: flat images
+  compress and decode unrealistically fast).
+  """
   rng = np.random.default_rng(seed)
   out = {}
   for take_name, kitchen, num_frames, num_tasks in takes:
@@ -87,6 +92,9 @@ def write_scenes(data_dir, takes=DEFAULT_TAKES, *, image_size: int = 32, seed: i
     for f in scene["frames"]:
       colour = np.array(frame_colour(take_name, f["index"]), np.uint8)
       pixels = np.broadcast_to(colour, (image_size, image_size, 3))
+      if noise:
+        jitter = rng.uniform(-noise, noise, pixels.shape)
+        pixels = np.clip(pixels + jitter, 0, 255).astype(np.uint8)
       Image.fromarray(np.ascontiguousarray(pixels)).save(folder / f["file"], quality=95)
     (folder / "scene.json").write_text(json.dumps(scene, indent=1))
     out[take_name] = scene

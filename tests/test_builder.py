@@ -81,7 +81,7 @@ def test_splits_and_side_table(built):
     # Seen tasks: 80% of the take's tasks.
     rows = [table["tasks"][i] for i in take["tasks"]]
     assert sum(r["seen"] for r in rows) == round(0.8 * len(scene["tasks"]))
-    for r, t in zip(rows, scene["tasks"]):
+    for r, t in zip(rows, scene["tasks"], strict=True):
       assert r["description"] == t["description"] and r["rephrasings"] == t["rephrasings"]
       assert r["mean"] == t["mean"] and r["sigma"] == t["sigma"]
   info = tfds.builder_from_directory(str(path)).info
@@ -96,7 +96,7 @@ def test_splits_deterministic_and_independent_between_takes(tmp_path):
   def plan(s, seed):
     p = builder.make_plan(s, seed=seed, seen_fraction=0.8, heldout_fraction=0.1)
     return {sc["take_name"]: (list(seen), block) for sc, seen, block in
-            zip(p.scenes, p.seen, p.blocks)}
+            zip(p.scenes, p.seen, p.blocks, strict=True)}
 
   a = plan(scenes, 0)
   assert plan(scenes, 0) == a
@@ -160,4 +160,15 @@ def test_main_builds_once_then_needs_overwrite(tmp_path, capsys):
   assert builder.main(["--data", str(data), "--out", str(out), "--seed", "1"]) == 1
   assert "--overwrite" in capsys.readouterr().err
   assert builder.main(["--data", str(data), "--out", str(out), "--seed", "1", "--overwrite"]) == 0
-  assert (out / "slap_scenes" / "seed1" / "1.0.0" / builder.TASK_TABLE).is_file()
+  path = out / "slap_scenes" / "seed1" / "1.0.0"
+  assert (path / builder.TASK_TABLE).is_file()
+  assert sorted(p.name for p in out.iterdir()) == ["slap_scenes"]   # no staging left
+  # A rebuild that fails part-way keeps the old dataset.
+  from PIL import Image
+  frame = next((data / "scenes" / scene_fixture.DEFAULT_TAKES[1][0] / "frames").iterdir())
+  Image.new("RGB", (8, 8)).save(frame, format="JPEG")
+  before = sorted(p.name for p in path.iterdir())
+  assert builder.main(["--data", str(data), "--out", str(out), "--seed", "1", "--overwrite"]) == 1
+  assert sorted(p.name for p in path.iterdir()) == before
+  assert sorted(p.name for p in out.iterdir()) == ["slap_scenes"]
+  assert len(tfds.builder_from_directory(str(path)).as_data_source(split="train")) == 12
