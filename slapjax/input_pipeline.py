@@ -40,6 +40,7 @@ picklable callable given each example's metadata dict (every feature but
 `image`; strings as str). Selection reads the metadata once per dataset and
 process (images are not decoded for it).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -86,96 +87,112 @@ _DTYPES = {
 
 
 def dataset_dir(data_dir) -> pathlib.Path:
-  """The dataset folder for `data_dir`: that folder, or the one build below it.
+    """The dataset folder for `data_dir`: that folder, or the one build below it.
 
-  Accepts the folder holding dataset_info.json, or any folder above exactly one
-  (e.g. the TFDS_DIR given to `build --out`).
-  """
-  path = pathlib.Path(data_dir)
-  if (path / _INFO).is_file():
-    return path
-  if not path.is_dir():
-    raise FileNotFoundError(f"{path}: no such folder (expected a TFDS dataset from "
-                            "`python -m data_pipeline build`)")
-  # Builds in progress live in "incomplete.*" (TFDS) and ".rebuild-*" (an
-  # overwrite) folders until renamed into place; never read those.
-  found = sorted(p.parent for p in path.glob(f"**/{_INFO}")
-                 if not any(part.startswith(("incomplete", ".")) or part.endswith(".replaced")
-                            for part in p.relative_to(path).parts))
-  if not found:
-    raise FileNotFoundError(f"{path}: no TFDS dataset below it (no {_INFO}); build one with "
-                            "`python -m data_pipeline build`")
-  if len(found) > 1:
-    raise ValueError(f"{path}: holds {len(found)} datasets ({', '.join(map(str, found))}); "
-                     "pass the one to use")
-  return found[0]
+    Accepts the folder holding dataset_info.json, or any folder above exactly one
+    (e.g. the TFDS_DIR given to `build --out`).
+    """
+    path = pathlib.Path(data_dir)
+    if (path / _INFO).is_file():
+        return path
+    if not path.is_dir():
+        raise FileNotFoundError(
+            f"{path}: no such folder (expected a TFDS dataset from `python -m data_pipeline build`)"
+        )
+    # Builds in progress live in "incomplete.*" (TFDS) and ".rebuild-*" (an
+    # overwrite) folders until renamed into place; never read those.
+    found = sorted(
+        p.parent
+        for p in path.glob(f"**/{_INFO}")
+        if not any(
+            part.startswith(("incomplete", ".")) or part.endswith(".replaced")
+            for part in p.relative_to(path).parts
+        )
+    )
+    if not found:
+        raise FileNotFoundError(
+            f"{path}: no TFDS dataset below it (no {_INFO}); build one with "
+            "`python -m data_pipeline build`"
+        )
+    if len(found) > 1:
+        raise ValueError(
+            f"{path}: holds {len(found)} datasets ({', '.join(map(str, found))}); "
+            "pass the one to use"
+        )
+    return found[0]
 
 
 def load_task_table(data_dir) -> dict:
-  """tasks.json of the dataset: {"kitchens", "takes", "tasks", "num_targets", split params}."""
-  path = dataset_dir(data_dir) / TASK_TABLE
-  try:
-    return json.loads(path.read_text())
-  except (OSError, json.JSONDecodeError) as e:
-    raise FileNotFoundError(f"{path}: unreadable task table: {e}") from e
+    """tasks.json of the dataset: {"kitchens", "takes", "tasks", "num_targets", split params}."""
+    path = dataset_dir(data_dir) / TASK_TABLE
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise FileNotFoundError(f"{path}: unreadable task table: {e}") from e
 
 
 def data_source(data_dir, *, decode_images: bool = True):
-  """The TFDS random-access source of the `train` split (all examples)."""
-  builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
-  decoders = None if decode_images else {"image": tfds.decode.SkipDecoding()}
-  return builder.as_data_source(split="train", decoders=decoders)
+    """The TFDS random-access source of the `train` split (all examples)."""
+    builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
+    decoders = None if decode_images else {"image": tfds.decode.SkipDecoding()}
+    return builder.as_data_source(split="train", decoders=decoders)
 
 
 @functools.lru_cache(maxsize=8)
 def _metadata_columns(path: str, stamp: float) -> dict[str, np.ndarray]:
-  del stamp  # part of the cache key only: a rebuilt dataset is read again
-  source = data_source(path, decode_images=False)
-  rows = []
-  chunk = 1024
-  for start in range(0, len(source), chunk):
-    rows.extend(source.__getitems__(range(start, min(start + chunk, len(source)))))
-  if not rows:
-    raise ValueError(f"{path}: the dataset has no examples")
-  columns = {}
-  for key in rows[0]:
-    if key == "image":
-      continue
-    values = [r[key] for r in rows]
-    if key in _STRING_FEATURES:
-      columns[key] = np.array([v.decode() if isinstance(v, bytes) else v for v in values])
-    else:
-      columns[key] = np.asarray(values, _DTYPES[key])
-  return columns
+    del stamp  # part of the cache key only: a rebuilt dataset is read again
+    source = data_source(path, decode_images=False)
+    rows = []
+    chunk = 1024
+    for start in range(0, len(source), chunk):
+        rows.extend(source.__getitems__(range(start, min(start + chunk, len(source)))))
+    if not rows:
+        raise ValueError(f"{path}: the dataset has no examples")
+    columns = {}
+    for key in rows[0]:
+        if key == "image":
+            continue
+        values = [r[key] for r in rows]
+        if key in _STRING_FEATURES:
+            columns[key] = np.array([v.decode() if isinstance(v, bytes) else v for v in values])
+        else:
+            columns[key] = np.asarray(values, _DTYPES[key])
+    return columns
 
 
 def example_metadata(data_dir) -> dict[str, np.ndarray]:
-  """Every feature but `image`, as columns over the dataset's records (cached)."""
-  path = dataset_dir(data_dir)
-  return _metadata_columns(os.fspath(path.resolve()), (path / _INFO).stat().st_mtime)
+    """Every feature but `image`, as columns over the dataset's records (cached)."""
+    path = dataset_dir(data_dir)
+    return _metadata_columns(os.fspath(path.resolve()), (path / _INFO).stat().st_mtime)
 
 
-def select_examples(data_dir, *, heldout: bool | None = None,
-                    kitchens: Sequence[str] | None = None,
-                    example_filter: Callable[[dict[str, Any]], bool] | None = None) -> np.ndarray:
-  """Record indices (ascending, int64) of the examples that pass every criterion."""
-  meta = example_metadata(data_dir)
-  keep = np.ones(len(meta["kitchen"]), bool)
-  if heldout is not None:
-    keep &= meta["heldout"] == bool(heldout)
-  if kitchens is not None:
-    if isinstance(kitchens, str):
-      raise TypeError(f"kitchens must be a list of kitchen names, got the string {kitchens!r}")
-    known = set(load_task_table(data_dir)["kitchens"])
-    unknown = sorted(set(kitchens) - known)
-    if unknown:
-      raise ValueError(f"unknown kitchens {unknown}; the dataset has {sorted(known)}")
-    keep &= np.isin(meta["kitchen"], list(kitchens))
-  if example_filter is not None:
-    for i in np.flatnonzero(keep):
-      row = {k: (v[i].item() if v[i].ndim == 0 else v[i]) for k, v in meta.items()}
-      keep[i] = bool(example_filter(row))
-  return np.flatnonzero(keep)
+def select_examples(
+    data_dir,
+    *,
+    heldout: bool | None = None,
+    kitchens: Sequence[str] | None = None,
+    example_filter: Callable[[dict[str, Any]], bool] | None = None,
+) -> np.ndarray:
+    """Record indices (ascending, int64) of the examples that pass every criterion."""
+    meta = example_metadata(data_dir)
+    keep = np.ones(len(meta["kitchen"]), bool)
+    if heldout is not None:
+        keep &= meta["heldout"] == bool(heldout)
+    if kitchens is not None:
+        if isinstance(kitchens, str):
+            raise TypeError(
+                f"kitchens must be a list of kitchen names, got the string {kitchens!r}"
+            )
+        known = set(load_task_table(data_dir)["kitchens"])
+        unknown = sorted(set(kitchens) - known)
+        if unknown:
+            raise ValueError(f"unknown kitchens {unknown}; the dataset has {sorted(known)}")
+        keep &= np.isin(meta["kitchen"], list(kitchens))
+    if example_filter is not None:
+        for i in np.flatnonzero(keep):
+            row = {k: (v[i].item() if v[i].ndim == 0 else v[i]) for k, v in meta.items()}
+            keep[i] = bool(example_filter(row))
+    return np.flatnonzero(keep)
 
 
 # ----------------------------------------------------------------------------
@@ -184,69 +201,75 @@ def select_examples(data_dir, *, heldout: bool | None = None,
 
 
 class _Selection(grain.RandomAccessDataSource):
-  """The records `indices` of a TFDS source, renumbered 0..len-1.
+    """The records `indices` of a TFDS source, renumbered 0..len-1.
 
-  Padding positions (at and past len(indices), up to `length`) return None.
-  """
+    Padding positions (at and past len(indices), up to `length`) return None.
+    """
 
-  def __init__(self, source, indices: np.ndarray, length: int | None = None):
-    self._source = source
-    self._indices = np.asarray(indices, np.int64)
-    self._length = len(self._indices) if length is None else length
+    def __init__(self, source, indices: np.ndarray, length: int | None = None):
+        self._source = source
+        self._indices = np.asarray(indices, np.int64)
+        self._length = len(self._indices) if length is None else length
 
-  def __len__(self) -> int:
-    return self._length
+    def __len__(self) -> int:
+        return self._length
 
-  def __getitem__(self, i):
-    i = int(i)
-    if i >= len(self._indices):
-      return None
-    j = int(self._indices[i])
-    return dict(self._source[j], example_index=j)
+    def __getitem__(self, i):
+        i = int(i)
+        if i >= len(self._indices):
+            return None
+        j = int(self._indices[i])
+        return dict(self._source[j], example_index=j)
 
-  def __repr__(self) -> str:
-    return f"_Selection({len(self._indices)} of {len(self._source)} records, length={self._length})"
+    def __repr__(self) -> str:
+        return f"_Selection({len(self._indices)} of {len(self._source)} records, length={self._length})"
 
 
 @dataclasses.dataclass(frozen=True)
 class _ToArrays(grain.MapTransform):
-  """Example dict from TFDS -> dict of typed numpy arrays; None -> a padding row."""
-  pad: dict | None = None
+    """Example dict from TFDS -> dict of typed numpy arrays; None -> a padding row."""
 
-  def map(self, example):
-    if example is None:
-      return dict(self.pad)
-    return {key: np.asarray(example[key], dtype) if key != "valid" else np.True_
-            for key, dtype in _DTYPES.items()}
+    pad: dict | None = None
+
+    def map(self, example):
+        if example is None:
+            return dict(self.pad)
+        return {
+            key: np.asarray(example[key], dtype) if key != "valid" else np.True_
+            for key, dtype in _DTYPES.items()
+        }
 
 
 def _padding_row(source, index: int) -> dict:
-  """A row shaped like record `index`, all zeros, with nothing valid in it."""
-  row = _ToArrays().map(dict(source[index], example_index=index))
-  row = {k: np.zeros_like(v) for k, v in row.items()}
-  row["example_index"] = np.int32(-1)
-  row["active_target"] = np.int32(-1)
-  row["task_index"] = np.full_like(row["task_index"], -1)
-  # sigma 1 rather than 0 keeps any unmasked arithmetic on padding finite.
-  row["target_sigma"] = np.ones_like(row["target_sigma"])
-  return row
+    """A row shaped like record `index`, all zeros, with nothing valid in it."""
+    row = _ToArrays().map(dict(source[index], example_index=index))
+    row = {k: np.zeros_like(v) for k, v in row.items()}
+    row["example_index"] = np.int32(-1)
+    row["active_target"] = np.int32(-1)
+    row["task_index"] = np.full_like(row["task_index"], -1)
+    # sigma 1 rather than 0 keeps any unmasked arithmetic on padding finite.
+    row["target_sigma"] = np.ones_like(row["target_sigma"])
+    return row
 
 
 def _process(process_index, process_count) -> tuple[int, int]:
-  if process_index is None or process_count is None:
-    import jax  # only here: tests and tools pass the shard explicitly
-    process_index = jax.process_index() if process_index is None else process_index
-    process_count = jax.process_count() if process_count is None else process_count
-  if not 0 <= process_index < process_count:
-    raise ValueError(f"process_index {process_index} not in [0, {process_count})")
-  return process_index, process_count
+    if process_index is None or process_count is None:
+        import jax  # only here: tests and tools pass the shard explicitly
+
+        process_index = jax.process_index() if process_index is None else process_index
+        process_count = jax.process_count() if process_count is None else process_count
+    if not 0 <= process_index < process_count:
+        raise ValueError(f"process_index {process_index} not in [0, {process_count})")
+    return process_index, process_count
 
 
 def _local_batch(batch_size: int, process_count: int) -> int:
-  if batch_size <= 0 or batch_size % process_count:
-    raise ValueError(f"batch_size {batch_size} must be a positive multiple of the "
-                     f"{process_count} JAX processes")
-  return batch_size // process_count
+    if batch_size <= 0 or batch_size % process_count:
+        raise ValueError(
+            f"batch_size {batch_size} must be a positive multiple of the "
+            f"{process_count} JAX processes"
+        )
+    return batch_size // process_count
 
 
 # ----------------------------------------------------------------------------
@@ -254,71 +277,106 @@ def _local_batch(batch_size: int, process_count: int) -> int:
 # ----------------------------------------------------------------------------
 
 
-def make_train_loader(data_dir, *, batch_size: int, seed: int, shuffle: bool = True,
-                      num_epochs: int | None = None, heldout: bool | None = False,
-                      kitchens: Sequence[str] | None = None,
-                      example_filter: Callable[[dict[str, Any]], bool] | None = None,
-                      worker_count: int = 0, worker_buffer_size: int = 2,
-                      read_threads: int = 8, process_index: int | None = None,
-                      process_count: int | None = None) -> grain.DataLoader:
-  """Shuffled, repeated (num_epochs=None: forever) batches of the selected examples.
+def make_train_loader(
+    data_dir,
+    *,
+    batch_size: int,
+    seed: int,
+    shuffle: bool = True,
+    num_epochs: int | None = None,
+    heldout: bool | None = False,
+    kitchens: Sequence[str] | None = None,
+    example_filter: Callable[[dict[str, Any]], bool] | None = None,
+    worker_count: int = 0,
+    worker_buffer_size: int = 2,
+    read_threads: int = 8,
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> grain.DataLoader:
+    """Shuffled, repeated (num_epochs=None: forever) batches of the selected examples.
 
-  By default only images outside the held-out blocks are used (`heldout=False`);
-  pass `heldout=None` for all. Each process reads its own 1/process_count of
-  the selection (the remainder dropped so shards are equal) and yields
-  batch_size // process_count examples per batch, dropping the last partial
-  batch of a finite run. `worker_count` > 0 decodes in that many child
-  processes (they stop when the iterator is garbage collected); 0 decodes in
-  this one. process_index/count default to jax.process_index()/count().
-  """
-  process_index, process_count = _process(process_index, process_count)
-  local = _local_batch(batch_size, process_count)
-  indices = select_examples(data_dir, heldout=heldout, kitchens=kitchens,
-                            example_filter=example_filter)
-  if len(indices) < process_count * local:
-    raise ValueError(f"{dataset_dir(data_dir)}: {len(indices)} selected examples are fewer "
-                     f"than one global batch of {batch_size}")
-  source = _Selection(data_source(data_dir), indices)
-  shard = grain.ShardOptions(shard_index=process_index, shard_count=process_count,
-                             drop_remainder=True)
-  sampler = grain.IndexSampler(num_records=len(source), shard_options=shard,
-                               shuffle=shuffle, num_epochs=num_epochs, seed=seed)
-  return grain.DataLoader(
-      data_source=source, sampler=sampler,
-      operations=[_ToArrays(), grain.Batch(batch_size=local, drop_remainder=True)],
-      worker_count=worker_count, worker_buffer_size=worker_buffer_size,
-      read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local))
+    By default only images outside the held-out blocks are used (`heldout=False`);
+    pass `heldout=None` for all. Each process reads its own 1/process_count of
+    the selection (the remainder dropped so shards are equal) and yields
+    batch_size // process_count examples per batch, dropping the last partial
+    batch of a finite run. `worker_count` > 0 decodes in that many child
+    processes (they stop when the iterator is garbage collected); 0 decodes in
+    this one. process_index/count default to jax.process_index()/count().
+    """
+    process_index, process_count = _process(process_index, process_count)
+    local = _local_batch(batch_size, process_count)
+    indices = select_examples(
+        data_dir, heldout=heldout, kitchens=kitchens, example_filter=example_filter
+    )
+    if len(indices) < process_count * local:
+        raise ValueError(
+            f"{dataset_dir(data_dir)}: {len(indices)} selected examples are fewer "
+            f"than one global batch of {batch_size}"
+        )
+    source = _Selection(data_source(data_dir), indices)
+    shard = grain.ShardOptions(
+        shard_index=process_index, shard_count=process_count, drop_remainder=True
+    )
+    sampler = grain.IndexSampler(
+        num_records=len(source),
+        shard_options=shard,
+        shuffle=shuffle,
+        num_epochs=num_epochs,
+        seed=seed,
+    )
+    return grain.DataLoader(
+        data_source=source,
+        sampler=sampler,
+        operations=[_ToArrays(), grain.Batch(batch_size=local, drop_remainder=True)],
+        worker_count=worker_count,
+        worker_buffer_size=worker_buffer_size,
+        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local),
+    )
 
 
-def make_eval_loader(data_dir, *, batch_size: int, heldout: bool | None = None,
-                     kitchens: Sequence[str] | None = None,
-                     example_filter: Callable[[dict[str, Any]], bool] | None = None,
-                     worker_count: int = 0, worker_buffer_size: int = 2,
-                     read_threads: int = 8, process_index: int | None = None,
-                     process_count: int | None = None) -> grain.DataLoader:
-  """One ordered pass over the selected examples (all of them by default).
+def make_eval_loader(
+    data_dir,
+    *,
+    batch_size: int,
+    heldout: bool | None = None,
+    kitchens: Sequence[str] | None = None,
+    example_filter: Callable[[dict[str, Any]], bool] | None = None,
+    worker_count: int = 0,
+    worker_buffer_size: int = 2,
+    read_threads: int = 8,
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> grain.DataLoader:
+    """One ordered pass over the selected examples (all of them by default).
 
-  Process p gets the selected examples p, p + P, p + 2P, ... in dataset order;
-  the padding rows (`valid` False) fill its last batch and, where the shards
-  differ in size, give every process the same number of batches.
-  """
-  process_index, process_count = _process(process_index, process_count)
-  local = _local_batch(batch_size, process_count)
-  indices = select_examples(data_dir, heldout=heldout, kitchens=kitchens,
-                            example_filter=example_filter)
-  if not len(indices):
-    raise ValueError(f"{dataset_dir(data_dir)}: no examples match heldout={heldout}, "
-                     f"kitchens={kitchens}, example_filter={example_filter}")
-  num_batches = math.ceil(math.ceil(len(indices) / process_count) / local)
-  tfds_source = data_source(data_dir)
-  source = _Selection(tfds_source, indices[process_index::process_count],
-                      length=num_batches * local)
-  pad = _padding_row(tfds_source, int(indices[0]))
-  sampler = grain.IndexSampler(num_records=len(source), shard_options=grain.NoSharding(),
-                               shuffle=False, num_epochs=1)
-  return grain.DataLoader(
-      data_source=source, sampler=sampler,
-      operations=[_ToArrays(pad), grain.Batch(batch_size=local, drop_remainder=False)],
-      worker_count=worker_count, worker_buffer_size=worker_buffer_size,
-      read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local))
-
+    Process p gets the selected examples p, p + P, p + 2P, ... in dataset order;
+    the padding rows (`valid` False) fill its last batch and, where the shards
+    differ in size, give every process the same number of batches.
+    """
+    process_index, process_count = _process(process_index, process_count)
+    local = _local_batch(batch_size, process_count)
+    indices = select_examples(
+        data_dir, heldout=heldout, kitchens=kitchens, example_filter=example_filter
+    )
+    if not len(indices):
+        raise ValueError(
+            f"{dataset_dir(data_dir)}: no examples match heldout={heldout}, "
+            f"kitchens={kitchens}, example_filter={example_filter}"
+        )
+    num_batches = math.ceil(math.ceil(len(indices) / process_count) / local)
+    tfds_source = data_source(data_dir)
+    source = _Selection(
+        tfds_source, indices[process_index::process_count], length=num_batches * local
+    )
+    pad = _padding_row(tfds_source, int(indices[0]))
+    sampler = grain.IndexSampler(
+        num_records=len(source), shard_options=grain.NoSharding(), shuffle=False, num_epochs=1
+    )
+    return grain.DataLoader(
+        data_source=source,
+        sampler=sampler,
+        operations=[_ToArrays(pad), grain.Batch(batch_size=local, drop_remainder=False)],
+        worker_count=worker_count,
+        worker_buffer_size=worker_buffer_size,
+        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local),
+    )
