@@ -206,7 +206,8 @@ def load_scenes(data_dir) -> list[dict]:
             ]
         )
     scenes, problems = [], []
-    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+    # Dot-folders are prepare's temporaries (".<take>.*.tmp", ".<take>.old-*").
+    for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
         path = folder / SCENE_FILE
         if not path.is_file():
             # A folder left without scene.json is prepare's temporary; skip it quietly.

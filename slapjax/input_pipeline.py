@@ -29,16 +29,21 @@ Training iterators (`make_train_loader`) shuffle, repeat and drop the
 remainder; their state is a few bytes (`get_state`/`set_state`), and orbax
 saves it alongside a checkpoint with `grain.python.PyGrainCheckpointSave(it)`
 / `PyGrainCheckpointRestore(it)` under a `grain.python.PyGrainCheckpointHandler`
-item. Evaluation (`make_eval_loader`) is one ordered pass over every selected
-example: the last batch is padded to full size with `valid=False` rows (zero
+item. A state only restores into a loader with the same selection, seed and
+worker_count (each worker batches its own records, so the order depends on
+it). Evaluation (`make_eval_loader`) is one ordered pass over every selected
+example, in record order (TFDS's fixed order, not frame order; use
+`example_index`/`take_index`/`frame_index` to join results): the last batch is padded to full size with `valid=False` rows (zero
 features, `task_mask` False), and every process yields the same number of
 batches, so a multi-host evaluation step never waits on a process that ran out.
 
 Examples are selected before sampling by `heldout` (True/False/None = any),
 `kitchens` (names as in tasks.json) and an optional `example_filter`, a
-picklable callable given each example's metadata dict (every feature but
-`image`; strings as str). Selection reads the metadata once per dataset and
-process (images are not decoded for it).
+callable given each example's metadata dict (every feature but `image`;
+strings as str; it runs here, never in a worker). Selection reads the
+metadata once per dataset and process, without decoding images; the samplers
+then draw from the selected records only. With worker_count > 0 the batch
+arrays are grain `SharedMemoryArray`s (numpy subclasses).
 """
 
 from __future__ import annotations

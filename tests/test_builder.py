@@ -98,7 +98,12 @@ def test_splits_and_side_table(built):
 
 
 def test_splits_deterministic_and_independent_between_takes(tmp_path):
-    scenes = builder.load_scenes(_write(tmp_path))
+    data = _write(tmp_path)
+    # prepare's temporaries (dot-folders) are not scenes.
+    (data / "scenes" / ".half.123.tmp").mkdir()
+    (data / "scenes" / ".half.123.tmp" / "scene.json").write_text("{")
+    scenes = builder.load_scenes(data)
+    assert len(scenes) == len(scene_fixture.DEFAULT_TAKES)
 
     def plan(s, seed):
         p = builder.make_plan(s, seed=seed, seen_fraction=0.8, heldout_fraction=0.1)
