@@ -34,6 +34,7 @@ import ast
 import csv
 import dataclasses
 import json
+import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -332,7 +333,9 @@ def read_closed_loop_trajectory(path) -> Trajectory:
         if missing:
             raise EgoExoError(path, f"missing columns {missing}")
         cols = [header.index(c) for c in _POSE_COLUMNS]
-        data = np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, ndmin=2)
+        with warnings.catch_warnings():  # an empty file is reported below, not warned
+            warnings.simplefilter("ignore", UserWarning)
+            data = np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, ndmin=2)
     except FileNotFoundError as e:
         raise EgoExoError(path, "file not found") from e
     except (OSError, UnicodeDecodeError, ValueError) as e:
