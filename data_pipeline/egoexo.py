@@ -89,13 +89,10 @@ class Take:
     def kitchen(self) -> str:
         return f"{self.university_name}/{self.physical_setting_uid}"
 
-    def video_path(self, prefer_downscaled: bool = False) -> Path:
-        """The full-resolution RGB video, or its 448 px copy when asked and present."""
+    def video_path(self, which: str = "full") -> Path:
+        """The RGB video: "full" resolution or its "448" px copy (`downscaled/448/`)."""
         full = self.take_dir / self.video_relpath
-        small = full.parent / "downscaled" / "448" / full.name
-        if small.exists() and (prefer_downscaled or not full.exists()):
-            return small
-        return full
+        return full if which == "full" else full.parent / "downscaled" / "448" / full.name
 
 
 def read_takes_json(root) -> list[dict]:

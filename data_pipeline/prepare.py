@@ -199,12 +199,11 @@ def prepare_take(
     try:
         # Decode once: save the still, sub-sampled frames, count the frames.
         (tmp / "frames").mkdir()
-        video_path = take.video_path(
-            prefer_downscaled=options.video == "448"
-            or (options.video == "auto" and options.image_size <= 448)
-        )
-        if options.video == "full":
-            video_path = take.take_dir / take.video_relpath
+        which = options.video
+        if which == "auto":  # the 448 px copy loses nothing at 448 px and decodes ~10x faster
+            small = options.image_size <= 448 and take.video_path("448").exists()
+            which = "448" if small else "full"
+        video_path = take.video_path(which)
         with egoexo.RgbVideo(video_path) as video:
             fps = video.fps
             stride = options.stride(fps)

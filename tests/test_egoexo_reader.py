@@ -245,6 +245,21 @@ def test_rerun_replaces_a_scene(dataset, tmp_path):
     assert sorted(p.name for p in (tmp_path / "scenes").iterdir()) == ["fixt_k1_1"]
 
 
+def test_the_448_copy_is_decoded_when_present(dataset, tmp_path):
+    root, _, _ = dataset
+    copy = tmp_path / "root"
+    shutil.copytree(root, copy)
+    videos = copy / "takes/fixt_k1_1/frame_aligned_videos"
+    (videos / "downscaled/448").mkdir(parents=True)
+    shutil.copy(videos / "aria02_214-1.mp4", videos / "downscaled/448")
+    args = ("--takes", "fixt_k1_1")
+    assert _prepare(copy, tmp_path / "auto", *args) == 0
+    assert _prepare(copy, tmp_path / "full", *args, "--video", "full") == 0
+    auto, full = (_scene(tmp_path / d, "fixt_k1_1")["source"]["video"] for d in ("auto", "full"))
+    assert auto.endswith("downscaled/448/aria02_214-1.mp4")
+    assert full == "takes/fixt_k1_1/frame_aligned_videos/aria02_214-1.mp4"
+
+
 def test_clip_resize_crops_the_centre():
     image = Image.new("RGB", (64, 32), (0, 0, 0))
     image.paste((255, 255, 255), (16, 0, 48, 32))  # the centre square is white
