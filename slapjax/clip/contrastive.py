@@ -14,10 +14,10 @@ Interface, for a trainer that has batches of preprocessed images and token ids::
   symmetric cross-entropy of CLIP over the batch's image-text similarity matrix. The
   temperature is `exp(params['logit_scale'])` (learned) unless `logit_scale` (a log-scale
   scalar) is given; the scale is capped at 100, as CLIP does.
-* Captions may repeat in a batch (several frames of the same task). Rows whose token ids are
-  identical are all treated as positives of each other, each with equal target weight; with
-  distinct captions this is exactly CLIP's loss. Without this, two equal captions are asked to
-  be told apart, which no model can do.
+* Captions may repeat in a batch (several frames of the same task). Nothing special is needed:
+  equal token ids give equal text embeddings, so CLIP's one-hot targets give the same loss and
+  gradients as spreading the target over all equal captions; the loss just cannot reach 0.
+  The accuracy metrics count a prediction of an equal caption as correct.
 * `make_train_step(config, optimizer)` returns `train_step(state, batch) -> (state, metrics)`,
   jitted, donating `state`. Metrics: loss, image->text and text->image top-1 accuracy, the
   temperature. It holds no randomness (CLIP has no dropout), so it takes no rng.
@@ -53,7 +53,9 @@ def init_train_state(
 ) -> TrainState:
     """A fresh state (or one around given `params`, e.g. a loaded checkpoint)."""
     params = init_params(config, rng) if params is None else params
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params))
+    # Jitted: run eagerly, every optimizer-state leaf would compile its own zeros kernel.
+    opt_state = jax.jit(optimizer.init)(params)
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state)
 
 
 def _normalize(x: jax.Array) -> jax.Array:
@@ -77,12 +79,10 @@ def _positives(token_ids: jax.Array) -> jax.Array:
 
 def _loss_and_metrics(params, config, pixels, token_ids, logit_scale=None):
     logits = clip_logits(params, config, pixels, token_ids, logit_scale)
+    labels = jnp.arange(logits.shape[0])
+    ce = optax.softmax_cross_entropy_with_integer_labels
+    loss = (ce(logits, labels).mean() + ce(logits.T, labels).mean()) / 2
     positives = _positives(jnp.asarray(token_ids))
-    targets = positives / jnp.sum(positives, axis=-1, keepdims=True)
-    # The positive relation is symmetric, so the same targets serve both directions.
-    image_to_text = optax.softmax_cross_entropy(logits, targets).mean()
-    text_to_image = optax.softmax_cross_entropy(logits.T, targets).mean()
-    loss = (image_to_text + text_to_image) / 2
     hit = lambda lg: jnp.take_along_axis(positives, jnp.argmax(lg, -1)[:, None], -1).mean()
     metrics = {
         "loss": loss,
