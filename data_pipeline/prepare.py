@@ -90,7 +90,6 @@ import argparse
 import dataclasses
 import json
 import os
-import re
 import shutil
 import sys
 import tempfile
@@ -176,6 +175,8 @@ def prepare_take(
     offset_ns = calib.time_offset_ns if calib else 0
     nearest, gap = traj.nearest((device_ns - offset_ns) / 1e3)
     has_pose = gap <= traj.max_gap_s()
+    if not np.isfinite(device_ns).any():
+        raise egoexo.EgoExoError(timesync_path, f"no {take.aria_id} RGB times in the take's rows")
     if not has_pose.any():
         span = np.nanmin(device_ns) * 1e-9, np.nanmax(device_ns) * 1e-9
         raise egoexo.EgoExoError(
@@ -433,7 +434,7 @@ def _parser() -> argparse.ArgumentParser:
         help="which RGB video to decode; auto: the 448 px copy when present "
         "and --image-size <= 448",
     )
-    return p  # fmt: skip
+    return p
 
 
 def _read_rephrasings(path: Path) -> dict[str, list[str]]:
@@ -452,7 +453,7 @@ def _scenario_matches(take: egoexo.Take, record, pattern: str | None) -> bool:
     if not pattern:
         return True
     names = [take.parent_task_name, take.task_name, record.scenario if record else ""]
-    return any(re.search(re.escape(pattern), n, re.IGNORECASE) for n in names if n)
+    return any(pattern.lower() in n.lower() for n in names if n)
 
 
 def main(argv=None) -> int:
@@ -461,8 +462,11 @@ def main(argv=None) -> int:
         print("error: --image-size and --frame-stride must be positive", file=sys.stderr)
         return 2
     if args.sample_fps <= 0 or args.min_still_frames < 0 or args.velocity_threshold <= 0:
-        print("error: --sample-fps, --velocity-threshold must be positive, "
-              "--min-still-frames non-negative", file=sys.stderr)  # fmt: skip
+        print(
+            "error: --sample-fps, --velocity-threshold must be positive, "
+            "--min-still-frames non-negative",
+            file=sys.stderr,
+        )
         return 2
     options = Options(
         image_size=args.image_size,
@@ -510,8 +514,10 @@ def main(argv=None) -> int:
                 if rec.take_name in by_name:
                     uid = str(by_name[rec.take_name]["take_uid"])
                 else:
-                    error(f"{rec.take_name or '?'} (take_uid {uid}): {path}: "
-                          "the annotation names a take that is not in takes.json")  # fmt: skip
+                    error(
+                        f"{rec.take_name or '?'} (take_uid {uid}): {path}: "
+                        "the annotation names a take that is not in takes.json"
+                    )
                     continue
             if uid in keysteps:
                 keysteps[uid].segments.extend(rec.segments)
@@ -559,8 +565,15 @@ def main(argv=None) -> int:
     prepared = []
     for take, record in tqdm(selected, desc="prepare", unit="take", file=sys.stderr):
         try:
-            prepare_take(root, take, record, args.out, options, table,
-                         warn=lambda line, t=take.take_name: warn(f"{t}: {line}"))  # fmt: skip
+            prepare_take(
+                root,
+                take,
+                record,
+                args.out,
+                options,
+                table,
+                warn=lambda line, t=take.take_name: warn(f"{t}: {line}"),
+            )
             prepared.append(take.take_name)
         except egoexo.EgoExoError as e:
             error(f"{take.take_name}: {e}")

@@ -117,6 +117,20 @@ def test_missing_timesync_fails_both_takes_of_the_capture(root, tmp_path, capsys
     assert _scenes(tmp_path / "out") == [] and "prepared 0 of 2" in out
 
 
+def test_timesync_without_rgb_times(root, tmp_path, capsys):
+    path = root / "captures/fixt_k1" / layout.TIMESYNC_CSV
+    lines = path.read_text().splitlines()
+    k = lines[0].split(",").index("aria02_214-1_capture_timestamp_ns")
+    rows = [line.split(",") for line in lines]
+    for row in rows[1:]:
+        row[k] = ""
+    path.write_text("\n".join(",".join(row) for row in rows) + "\n")
+    rc, out, err = _run(root, tmp_path / "out", capsys)
+    errors = _error_lines(err)
+    assert rc == 1 and len(errors) == 2 and all("no aria02 RGB times" in e for e in errors)
+    assert _scenes(tmp_path / "out") == []
+
+
 def test_annotation_naming_an_unknown_take(root, tmp_path, capsys):
     path = root / layout.KEYSTEP_FILES["train"]
     doc = json.loads(path.read_text())
