@@ -21,7 +21,9 @@ camera of the MP4 as projectaria_tools' `rotate_camera_calib_cw90deg` does:
 `T_device_rgb = T_device_rgb_raw @ rotZ(-90 deg)` (`egoexo_layout.R_RAW_UPRIGHT`).
 The upright camera frame is x right, y down, z forward, so a frame's
 egocentric yaw is `geometry.ego_frame(T_world_device @ T_device_rgb,
-image_up=(0, -1, 0))`. Without a calibration the device pose is used; the
+image_up=(0, -1, 0))`. (The rotation is about the optical axis, so it moves
+neither the camera centre nor the viewing direction; it matters only for the
+image-up fallback of a camera looking straight down.) Without a calibration the device pose is used; the
 Aria device frame (the left SLAM camera) is oriented like the raw RGB image,
 x ~ wearer-down, so its image-up axis is (-1, 0, 0) (`DEVICE_IMAGE_UP`).
 

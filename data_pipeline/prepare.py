@@ -226,7 +226,7 @@ def prepare_take(
         still = still[:n]
         kept = np.flatnonzero(still & (np.arange(n) % stride == 0))
 
-        tasks, dropped = _tasks(segments, still, n / fps, fps, position, options, rephrasings)
+        tasks, dropped = _tasks(segments, still, kept, fps, position, options, rephrasings)
         frame_task = _frame_tasks(tasks, kept, fps)
         frames = [
             {
@@ -240,8 +240,6 @@ def prepare_take(
             }
             for i in kept
         ]
-        for t in tasks:
-            t["frames"] = [int(i) for i in kept if _covered(t["segments"], i / fps)]
         scene = {
             "take_name": take.take_name,
             "take_uid": take.take_uid,
@@ -260,7 +258,7 @@ def prepare_take(
                 "timesync": _rel(timesync_path, root),
             },
             "frames": frames,
-            "tasks": [{k: t[k] for k in _TASK_KEYS} for t in tasks],
+            "tasks": tasks,
             "dropped_tasks": dropped,
             "stats": {
                 "video_frames": num_video,
@@ -274,10 +272,6 @@ def prepare_take(
                 "min_still_frames": options.min_still_frames,
             },
         }
-        # Frames saved past the end of the shorter of video and timesync go.
-        for f in (tmp / "frames").iterdir():
-            if int(f.stem) >= n:
-                f.unlink()
         (tmp / SCENE_FILE).write_text(json.dumps(scene, indent=1))
         _move_into_place(tmp, scenes_dir / take.take_name)
     except BaseException:
@@ -286,17 +280,9 @@ def prepare_take(
     return scene
 
 
-_TASK_KEYS = (
-    "id", "description", "rephrasings", "mean", "sigma", "frames", "num_still_frames", "segments",
-)  # fmt: skip
-
-
-def _covered(segments, t: float) -> bool:
-    return any(s <= t <= e for s, e in segments)
-
-
-def _tasks(segments, still, duration, fps, position, options, rephrasings):
+def _tasks(segments, still, kept, fps, position, options, rephrasings):
     """(kept task dicts, dropped task dicts), one per step_unique_id, by first start."""
+    duration = len(still) / fps
     by_id: dict[int, list[egoexo.KeystepSegment]] = {}
     for seg in sorted(segments, key=lambda s: (s.start_time, s.end_time)):
         by_id.setdefault(seg.step_unique_id, []).append(seg)
@@ -333,6 +319,7 @@ def _tasks(segments, still, duration, fps, position, options, rephrasings):
                 "rephrasings": _rephrasings(description, segs, rephrasings),
                 "mean": [float(v) for v in region.mean],
                 "sigma": float(region.sigma),
+                "frames": [int(i) for i in kept if inside[i]],
                 "num_still_frames": count,
                 "segments": clipped,
             }
