@@ -23,9 +23,10 @@ The upright camera frame is x right, y down, z forward, so a frame's
 egocentric yaw is `geometry.ego_frame(T_world_device @ T_device_rgb,
 image_up=(0, -1, 0))`. (The rotation is about the optical axis, so it moves
 neither the camera centre nor the viewing direction; it matters only for the
-image-up fallback of a camera looking straight down.) Without a calibration the device pose is used; the
-Aria device frame (the left SLAM camera) is oriented like the raw RGB image,
-x ~ wearer-down, so its image-up axis is (-1, 0, 0) (`DEVICE_IMAGE_UP`).
+image-up fallback of a camera looking straight down.) Without a calibration
+the device pose is used; the Aria device frame (the left SLAM camera) is
+oriented like the raw RGB image, x ~ wearer-down, so its image-up axis is
+(-1, 0, 0) (`DEVICE_IMAGE_UP`).
 
 Every problem with an input raises `EgoExoError`, whose message names the file.
 """
