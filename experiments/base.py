@@ -44,6 +44,7 @@ def get_config(arg=None):
     c.clip = dict(
         init=arg.clip,  # checkpoint path for both towers
         preset="vit_b32",  # architecture used when init is empty (tests only)
+        require_init=True,  # refuse to train from random CLIP weights
     )
 
     c.model = dict(

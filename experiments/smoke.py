@@ -24,6 +24,7 @@ def get_config(arg=None):
     c.data.worker_count = 0
     c.clip.preset = "tiny"
     c.clip.init = ""
+    c.clip.require_init = False
     c.model.head_width = 64
     c.optim.lr = 3e-3
     c.optim.vision_lr_mult = 0.3
@@ -40,6 +41,10 @@ def prepare(config):
     """Makes the tiny synthetic dataset when it is missing."""
     from slapjax import synthetic
 
-    synthetic.ensure_data(config.smoke.root, kitchens=config.smoke.kitchens,
-                          takes_per_kitchen=config.smoke.takes_per_kitchen,
-                          image_size=config.data.image_size, seed=config.seed)
+    synthetic.ensure_data(
+        config.smoke.root,
+        kitchens=config.smoke.kitchens,
+        takes_per_kitchen=config.smoke.takes_per_kitchen,
+        image_size=config.data.image_size,
+        seed=config.seed,
+    )

@@ -28,9 +28,7 @@ import jax.numpy as jnp
 
 from slapjax import clip as clip_lib
 
-# CLIP's pixel statistics (the image processor's defaults).
-CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
-CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
+CLIP_MEAN, CLIP_STD = clip_lib.CLIP_MEAN, clip_lib.CLIP_STD
 
 
 class AffordanceHead(nn.Module):

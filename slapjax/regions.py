@@ -70,7 +70,8 @@ def frechet_distance(mu1, sigma1, mu2, sigma2):
     """
     mu1, mu2 = jnp.asarray(mu1), jnp.asarray(mu2)
     d2 = jnp.sum((mu1 - mu2) ** 2, axis=-1) + 2.0 * (jnp.asarray(sigma1) - jnp.asarray(sigma2)) ** 2
-    positive = d2 > _D2_EPS
+    # Written as "not <=" so that NaN inputs stay NaN instead of reading as 0.
+    positive = ~(d2 <= _D2_EPS)
     # The inner where keeps sqrt away from 0 so its gradient is finite on the
     # branch that the outer where discards.
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)

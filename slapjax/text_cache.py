@@ -37,14 +37,13 @@ def embed_strings(
     clip_params, clip_config, strings, batch_size: int = 256, progress: bool = True
 ) -> np.ndarray:
     """Normalised text embeddings [len(strings), D] of a list of strings."""
-    tokenizer = clip_lib.get_tokenizer()
     fn = jax.jit(lambda p, ids: model_lib.text_embeddings(p, clip_config, ids))
     out = []
     # Pad every chunk to the same size so the tower compiles once.
     chunks = range(0, len(strings), batch_size)
     for start in tqdm(chunks, desc="text embeddings", disable=not progress or len(chunks) < 2):
         chunk = list(strings[start : start + batch_size])
-        ids = np.asarray(tokenizer(chunk + [""] * (batch_size - len(chunk))), np.int32)
+        ids = np.asarray(clip_lib.tokenize(chunk + [""] * (batch_size - len(chunk))), np.int32)
         out.append(np.asarray(fn(clip_params, jnp.asarray(ids)))[: len(chunk)])
     if not out:
         return np.zeros((0, clip_config.projection_dim), np.float32)

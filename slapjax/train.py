@@ -24,6 +24,7 @@ The text tower never runs in the step: its embeddings are cached
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import os
@@ -128,29 +129,28 @@ def _csv(text: str) -> list[str] | None:
     return items or None
 
 
-def example_filter(config, *, heldout: bool | None):
-    """Predicate over examples: kitchen/take selection and the held-out image block."""
-    kitchens, exclude, takes = (
-        _csv(config.data.kitchens),
-        _csv(config.data.exclude_kitchens),
-        _csv(config.data.takes),
-    )
+@dataclasses.dataclass(frozen=True)
+class TakeFilter:
+    """Picklable example predicate (grain workers get a copy): kitchen and take exclusions."""
 
-    def keep(ex) -> bool:
-        kitchen = _text(ex["kitchen"])
-        if kitchens and kitchen not in kitchens:
+    exclude_kitchens: tuple[str, ...] = ()
+    takes: tuple[str, ...] = ()
+
+    def __call__(self, meta: dict) -> bool:
+        if meta["kitchen"] in self.exclude_kitchens:
             return False
-        if exclude and kitchen in exclude:
-            return False
-        if takes and _text(ex["take_name"]) not in takes:
-            return False
-        return heldout is None or bool(ex["heldout"]) == heldout
-
-    return keep
+        return not self.takes or meta["take_name"] in self.takes
 
 
-def _text(x) -> str:
-    return x.decode() if isinstance(x, bytes) else str(x)
+def selection(config) -> dict:
+    """The `kitchens` and `example_filter` arguments of the loaders for `config.data`."""
+    exclude, takes = _csv(config.data.exclude_kitchens), _csv(config.data.takes)
+    return {
+        "kitchens": _csv(config.data.kitchens),
+        "example_filter": TakeFilter(tuple(exclude or ()), tuple(takes or ()))
+        if exclude or takes
+        else None,
+    }
 
 
 def check_data_dir(config) -> str:
@@ -166,6 +166,14 @@ def check_data_dir(config) -> str:
         )
     if not os.path.exists(data_dir):
         raise TrainingError(f"config.data.dir {data_dir!r} does not exist")
+    if config.clip.require_init and not config.clip.init:
+        raise TrainingError(
+            "config.clip.init is empty: give a CLIP checkpoint for E_V and E_L (--arg clip=PATH), "
+            "a Hugging Face folder with config.json and model.safetensors (e.g. "
+            "openai/clip-vit-base-patch32, fetched on a machine with internet by "
+            "`huggingface-cli download openai/clip-vit-base-patch32 --local-dir DIR`) or "
+            "OpenAI's ViT-B-32.pt."
+        )
     return data_dir
 
 
@@ -544,29 +552,25 @@ def train_and_evaluate(
         )
     local_batch = batch_size // n_proc
     if cached_images:
-        examples = embed_all_images(
-            params["clip"],
-            clip_config,
-            input_pipeline.make_eval_iterator(
-                data_dir, batch_size=64, example_filter=example_filter(config, heldout=False)
-            ),
+        batches = input_pipeline.make_eval_loader(
+            data_dir, batch_size=64 * n_proc, heldout=False, **selection(config)
         )
+        examples = embed_all_images(params["clip"], clip_config, batches)
         train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
         steps_per_epoch = train_iter.n * n_proc // batch_size
     else:
-        train_iter = input_pipeline.make_train_loader(
+        loader = input_pipeline.make_train_loader(
             data_dir,
-            batch_size=local_batch,
+            batch_size=batch_size,
             seed=config.seed,
             shuffle=True,
+            heldout=False,
             worker_count=config.data.worker_count,
-            example_filter=example_filter(config, heldout=False),
+            **selection(config),
         )
-        steps_per_epoch = (
-            input_pipeline.num_examples(data_dir, example_filter(config, heldout=False))
-            // batch_size
-        )
-        train_iter = iter(train_iter)
+        n_train = len(input_pipeline.select_examples(data_dir, heldout=False, **selection(config)))
+        steps_per_epoch = n_train // batch_size
+        train_iter = iter(loader)
     if steps_per_epoch < 1:
         raise TrainingError(f"fewer training images than one batch of {batch_size}")
     total_steps = config.train.epochs * steps_per_epoch
@@ -647,10 +651,8 @@ def train_and_evaluate(
 
     def run_eval(step: int) -> dict:
         """d_F on the held-out images, for unseen and for seen tasks."""
-        batches = input_pipeline.make_eval_iterator(
-            data_dir,
-            batch_size=max(1, min(64, batch_size)),
-            example_filter=example_filter(config, heldout=True),
+        batches = input_pipeline.make_eval_loader(
+            data_dir, batch_size=64 * n_proc, heldout=True, **selection(config)
         )
         if config.train.eval_batches:
             batches = itertools.islice(batches, config.train.eval_batches)

@@ -83,3 +83,9 @@ def test_region_sigma_unchanged_and_distance_invariant_under_frame_change():
     r = regions.Region(mean[0], float(sigma[0])).to_ego(origin, yaw)
     assert r.sigma == sigma[0]
     np.testing.assert_allclose(r.mean, geometry.world_to_ego(mean[0], origin, yaw))
+
+
+def test_nan_inputs_are_not_hidden():
+    assert np.isnan(
+        float(regions.frechet_distance(np.array([np.nan, 0, 0]), 0.1, np.zeros(3), 0.1))
+    )

@@ -1,0 +1,208 @@
+"""The trainer: loss goes down, resume is exact, data parallelism is exact, freezing holds."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from data_pipeline import builder
+from slapjax import clip as clip_lib
+from slapjax import config as cfg
+from slapjax import model, train
+
+sys.path.insert(0, os.path.dirname(__file__))
+import scene_fixture  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def tfds_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_data")
+    scene_fixture.write_scenes(root / "prepared")
+    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
+    return str(root / "tfds")
+
+
+def smoke_config(tfds_dir, *overrides):
+    return cfg.load_experiment(
+        "smoke",
+        None,
+        [f"data.dir={tfds_dir}", "train.batch_size=8", "train.log_every=1", *overrides],
+    )
+
+
+def losses(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        rows = [json.loads(line) for line in f]
+    return [r["loss"] for r in rows if "loss" in r]
+
+
+def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
+    config = smoke_config(tfds_dir, "train.epochs=20", "train.checkpoint_every=30")
+    final = train.train_and_evaluate(config, str(tmp_path), progress=False)
+    curve = losses(tmp_path)
+    assert len(curve) == final["step"] == 20 * 5  # 44 training images // 8
+    # The fixture's frames are flat colours with random poses, so little is
+    # learnable beyond the targets' spread; tests/test_smoke.py checks learning
+    # on the synthetic kitchens.
+    assert np.mean(curve[-10:]) < 0.9 * np.mean(curve[:5])
+    assert os.path.exists(tmp_path / "tensorboard")
+    steps = sorted(int(s) for s in os.listdir(tmp_path / "checkpoints") if s.isdigit())
+    assert steps[-1] == 100 and len(steps) <= config.train.keep_checkpoints
+    assert np.isfinite(final["eval/unseen_dF"]) and final["eval/unseen_pairs"] > 0
+
+
+def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
+    config = smoke_config(tfds_dir, "train.epochs=2", "train.checkpoint_every=5")
+    train.train_and_evaluate(config, str(tmp_path / "whole"), progress=False)
+    # "Killed" after 7 steps: the last checkpoint is step 5, so 2 steps are redone.
+    train.train_and_evaluate(config, str(tmp_path / "split"), stop_after=7, progress=False)
+    for s in os.listdir(tmp_path / "split" / "checkpoints"):
+        if s.isdigit() and int(s) > 5:
+            os.system(f"rm -rf {tmp_path / 'split' / 'checkpoints' / s}")
+    train.train_and_evaluate(config, str(tmp_path / "split"), progress=False)
+    _, _, whole = train.load_params(str(tmp_path / "whole"))
+    _, _, split = train.load_params(str(tmp_path / "split"))
+    for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(split), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
+    config = smoke_config(tfds_dir, "train.epochs=1")
+    clip_config, init = train.init_clip(config, jax.random.fold_in(jax.random.key(config.seed), 1))
+    train.train_and_evaluate(config, str(tmp_path / "ev"), progress=False)
+    _, _, params = train.load_params(str(tmp_path / "ev"))
+    for key in ("text_model", "text_projection", "logit_scale"):
+        for a, b in zip(
+            jax.tree.leaves(init[key]), jax.tree.leaves(params["clip"][key]), strict=True
+        ):
+            np.testing.assert_array_equal(a, b)
+    # E_V trained: it moved.
+    moved = [
+        np.abs(a - b).max()
+        for a, b in zip(
+            jax.tree.leaves(init["vision_model"]), jax.tree.leaves(params["clip"]["vision_model"])
+        )
+    ]
+    assert max(moved) > 0
+    # E_V frozen (cached image embeddings): the whole CLIP stays put.
+    frozen = smoke_config(tfds_dir, "train.epochs=1", "model.train_vision=false")
+    train.train_and_evaluate(frozen, str(tmp_path / "frozen"), progress=False)
+    _, _, params = train.load_params(str(tmp_path / "frozen"))
+    for a, b in zip(jax.tree.leaves(init), jax.tree.leaves(params["clip"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_every_parameter_needs_a_rule():
+    params = {"clip": {"vision_model": {"w": np.zeros(2)}, "extra": {"w": np.zeros(2)}}}
+    with pytest.raises(
+        train.TrainingError, match="1 parameters match no freeze rule.*clip/extra/w"
+    ):
+        train.trainable_mask(params, (("clip/vision_model/.*", "train"),))
+    mask = train.trainable_mask(params, (("clip/extra/.*", "frozen"), ("clip/.*", "train")))
+    assert mask == {"clip/vision_model/w": True, "clip/extra/w": False}
+
+
+def test_base_head_has_about_a_million_parameters():
+    config = cfg.load_experiment("base")
+    head = model.head_from_config(config)
+    dim = clip_lib.preset(config.clip.preset).projection_dim
+    x = np.zeros((1, dim), np.float32)
+    n = model.count_params(head.init(jax.random.key(0), x, x[:, None])["params"])
+    assert 0.9e6 <= n <= 1.2e6, n
+
+
+def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
+    config = smoke_config(tfds_dir)
+    clip_config, clip_params = train.init_clip(config, jax.random.key(0))
+    calls = []
+    real = clip_lib.encode_text
+    monkeypatch.setattr(clip_lib, "encode_text", lambda *a, **k: calls.append(1) or real(*a, **k))
+    head = model.head_from_config(config)
+    # Positive control: building the cache does run the text tower.
+    from slapjax import text_cache
+
+    cache = text_cache.build(
+        clip_params, clip_config, [{"description": "wash", "rephrasings": []}], progress=False
+    )
+    assert calls
+    calls.clear()
+    x = np.zeros((1, clip_config.projection_dim), np.float32)
+    params = {"clip": clip_params, "head": head.init(jax.random.key(1), x, x[:, None])["params"]}
+    mask = train.trainable_mask(params, train.effective_rules(config))
+    tp, fp = train.split_params(params, mask)
+    opt = train.make_optimizer(config, 10, mask, params)
+    tables = train.TextTables(cache.embeddings, cache.task_strings, cache.task_num_strings)
+    state = train.TrainState(np.zeros((), np.int32), tp, fp, opt.init(tp), tables)
+    size = clip_config.vision.image_size
+    batch = {
+        "image": np.zeros((2, size, size, 3), np.uint8),
+        "target_mean": np.zeros((2, 1, 3), np.float32),
+        "target_sigma": np.ones((2, 1), np.float32),
+        "task_index": np.zeros((2, 1), np.int32),
+        "pair_mask": np.ones((2, 1), bool),
+    }
+    update = jax.jit(train.make_update(clip_config, head, opt, rephrase=True, cached_images=False))
+    hlo = update.lower(state, batch, jax.random.key(0)).as_text()
+    assert not calls
+    # The text tower's weights pass through the step (they sit in the frozen
+    # state) but no operation reads the token embedding table.
+    table = f"tensor<{clip_config.text.vocab_size}x{clip_config.text.hidden_size}xf32>"
+    lines = [line for line in hlo.splitlines() if table in line]
+    assert any("func.func public @main" in line for line in lines)
+    assert not [line for line in lines if "stablehlo." in line]
+
+
+def test_non_finite_loss_names_the_step(tfds_dir, tmp_path, monkeypatch):
+    real = train.device_batch
+    count = {"n": 0}
+
+    def poisoned(batch, **kw):
+        out = real(batch, **kw)
+        count["n"] += 1
+        if count["n"] == 3:
+            out["target_mean"] = np.full_like(out["target_mean"], np.nan)
+        return out
+
+    monkeypatch.setattr(train, "device_batch", poisoned)
+    config = smoke_config(tfds_dir, "train.epochs=1", "train.log_every=5")
+    with pytest.raises(train.TrainingError, match="non-finite loss nan at step 3"):
+        train.train_and_evaluate(config, str(tmp_path), progress=False)
+
+
+DP_SCRIPT = """
+import json, sys
+import jax
+from slapjax import config as cfg, train
+config = cfg.load_experiment("smoke", None, ["data.dir=" + sys.argv[1], "train.batch_size=8",
+                                             "train.log_every=1", "train.epochs=1"])
+train.train_and_evaluate(config, sys.argv[2], progress=False)
+print(jax.device_count())
+"""
+
+
+@pytest.mark.slow
+def test_eight_fake_devices_give_the_same_losses(tfds_dir, tmp_path):
+    out = {}
+    for n in (1, 8):
+        env = dict(
+            os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n}", JAX_PLATFORMS="cpu"
+        )
+        res = subprocess.run(
+            [sys.executable, "-c", DP_SCRIPT, tfds_dir, str(tmp_path / str(n))],
+            env=env,
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=300,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        assert res.stdout.strip().splitlines()[-1] == str(n)
+        out[n] = losses(tmp_path / str(n))
+    assert len(out[1]) == 5
+    np.testing.assert_allclose(out[8], out[1], atol=1e-5)
