@@ -107,7 +107,8 @@ def hf_state_dict(config: ClipConfig, params: Mapping) -> dict[str, np.ndarray]:
         if path not in flat:
             problems.missing.append("/".join(path))
             continue
-        array = np.ascontiguousarray(_to_hf(np.asarray(flat[path], np.float32), kind))
+        # np.array, not ascontiguousarray, which turns 0-d arrays (logit_scale) into 1-d.
+        array = np.array(_to_hf(np.asarray(flat[path], np.float32), kind), order="C")
         if array.shape != shape:
             problems.shape.append(f"{'/'.join(path)}: expected {shape}, got {array.shape}")
         tensors[name] = array
