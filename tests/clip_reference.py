@@ -54,7 +54,9 @@ def hf_image_features(model, pixels_nhwc: np.ndarray) -> np.ndarray:
 
 def hf_text_features(model, token_ids: np.ndarray) -> np.ndarray:
     with torch.no_grad():
-        return _pooled(model.get_text_features(input_ids=torch.from_numpy(token_ids.astype(np.int64))))
+        return _pooled(
+            model.get_text_features(input_ids=torch.from_numpy(token_ids.astype(np.int64)))
+        )
 
 
 def random_pixels(config: ClipConfig, batch: int, seed: int = 0) -> np.ndarray:

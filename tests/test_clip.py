@@ -107,7 +107,9 @@ def test_bfloat16_compute_is_close(tiny_quick):
     full = clip.encode_image(params, config, pixels)
     half = clip.encode_image(params, config.replace(dtype="bfloat16"), pixels)
     assert half.dtype == jnp.bfloat16
-    np.testing.assert_allclose(np.asarray(half, np.float32), full, atol=0.1 * float(jnp.abs(full).max()))
+    np.testing.assert_allclose(
+        np.asarray(half, np.float32), full, atol=0.1 * float(jnp.abs(full).max())
+    )
 
 
 # ---------------------------------------------------------------------------- preprocessing
@@ -126,14 +128,19 @@ def _reference_preprocess(images, size=224):
 
 def test_preprocess_matches_clip_image_processor():
     rng = np.random.default_rng(0)
-    arrays = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for h, w in [(240, 320), (301, 199), (224, 224), (90, 150)]]
+    arrays = [
+        rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        for h, w in [(240, 320), (301, 199), (224, 224), (90, 150)]
+    ]
     ours = np.concatenate([clip.preprocess_images(a) for a in arrays])
     ref = np.concatenate([_reference_preprocess([a]) for a in arrays])
     assert ours.dtype == np.float32 and ours.shape == (4, 224, 224, 3)
     np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-6)
     # A uint8 NHWC batch, a list of different sizes and PIL images (grey, RGBA) all work.
     batch = rng.integers(0, 256, (2, 48, 64, 3), dtype=np.uint8)
-    np.testing.assert_allclose(clip.preprocess_images(batch, 32), _reference_preprocess(list(batch), 32), atol=1e-6)
+    np.testing.assert_allclose(
+        clip.preprocess_images(batch, 32), _reference_preprocess(list(batch), 32), atol=1e-6
+    )
     np.testing.assert_array_equal(clip.preprocess_images(arrays), ours)
     pils = [Image.fromarray(arrays[0]).convert("L"), Image.fromarray(arrays[1]).convert("RGBA")]
     np.testing.assert_allclose(clip.preprocess_images(pils), _reference_preprocess(pils), atol=1e-6)

@@ -105,11 +105,18 @@ def test_save_hf_then_load_is_bit_identical_and_atomic(tmp_path):
 OPENAI_SIZE = clip.ClipConfig(
     # Heads are width / 64 in every OpenAI CLIP, which is what the loader assumes.
     vision=clip.VisionConfig(
-        hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=2,
-        image_size=32, patch_size=8,
+        hidden_size=128,
+        intermediate_size=256,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        image_size=32,
+        patch_size=8,
     ),
     text=clip.TextConfig(
-        hidden_size=128, intermediate_size=256, num_hidden_layers=3, num_attention_heads=2,
+        hidden_size=128,
+        intermediate_size=256,
+        num_hidden_layers=3,
+        num_attention_heads=2,
     ),
     projection_dim=32,
 )
@@ -133,7 +140,10 @@ def to_openai_names(sd: dict[str, np.ndarray], config: clip.ClipConfig) -> dict:
         "text_projection": sd["text_projection.weight"].T,
         "logit_scale": sd["logit_scale"],
     }
-    towers = [("visual.transformer", "vision_model", config.vision), ("transformer", "text_model", config.text)]
+    towers = [
+        ("visual.transformer", "vision_model", config.vision),
+        ("transformer", "text_model", config.text),
+    ]
     for ours, theirs, tower in towers:
         for i in range(tower.num_hidden_layers):
             src, dst = f"{theirs}.encoder.layers.{i}.", f"{ours}.resblocks.{i}."
@@ -158,7 +168,11 @@ def openai_file(tmp_path_factory):
     sd = to_openai_names(state_dict_numpy(model), OPENAI_SIZE)
     tensors = {k: torch.from_numpy(np.array(v, order="C")) for k, v in sd.items()}
     # OpenAI's files also hold these hyperparameters as tensors.
-    tensors.update(input_resolution=torch.tensor(32), context_length=torch.tensor(77), vocab_size=torch.tensor(49408))
+    tensors.update(
+        input_resolution=torch.tensor(32),
+        context_length=torch.tensor(77),
+        vocab_size=torch.tensor(49408),
+    )
     path = tmp_path_factory.mktemp("openai") / "ViT-tiny.pt"
     torch.save(tensors, path)
     return model, sd, path
@@ -188,7 +202,9 @@ def test_load_openai_torchscript_archive(openai_file, tmp_path):
             if not hasattr(node, part):
                 node.add_module(part, Holder())
             node = getattr(node, part)
-        node.register_parameter(leaf, torch.nn.Parameter(torch.from_numpy(value), requires_grad=False))
+        node.register_parameter(
+            leaf, torch.nn.Parameter(torch.from_numpy(value), requires_grad=False)
+        )
     torch.jit.script(root).save(str(tmp_path / "ViT-tiny-jit.pt"))
     assert_identical(clip.load(tmp_path / "ViT-tiny-jit.pt")[1], clip.load(path)[1])
 
@@ -197,7 +213,9 @@ def test_openai_missing_tensor_is_named(openai_file, tmp_path):
     _, sd, _ = openai_file
     broken = {k: v for k, v in sd.items() if k != "transformer.resblocks.1.ln_2.bias"}
     save_file({k: np.array(v, order="C") for k, v in broken.items()}, tmp_path / "x.safetensors")
-    with pytest.raises(CheckpointError, match=r"missing \(1\): transformer\.resblocks\.1\.ln_2\.bias"):
+    with pytest.raises(
+        CheckpointError, match=r"missing \(1\): transformer\.resblocks\.1\.ln_2\.bias"
+    ):
         clip.load(tmp_path / "x.safetensors")
 
 
@@ -215,7 +233,10 @@ def _broken_copy(folder, tmp_path, edit):
 
 def test_missing_tensor_is_named(hf_folder, tmp_path):
     out = _broken_copy(hf_folder[2], tmp_path, lambda t: t.pop("text_model.final_layer_norm.bias"))
-    with pytest.raises(CheckpointError, match=r"model\.safetensors.*\n.*missing \(1\): text_model\.final_layer_norm\.bias"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"model\.safetensors.*\n.*missing \(1\): text_model\.final_layer_norm\.bias",
+    ):
         clip.load(out)
 
 
@@ -229,10 +250,15 @@ def test_wrong_shape_and_unexpected_tensor_are_named_in_one_error(hf_folder, tmp
         clip.load(out)
     message = str(info.value)
     assert "unexpected (1): vision_model.extra.weight" in message
-    assert "vision_model.embeddings.position_embedding.weight: expected (17, 32), got (5, 32)" in message
+    assert (
+        "vision_model.embeddings.position_embedding.weight: expected (17, 32), got (5, 32)"
+        in message
+    )
 
 
-@pytest.mark.parametrize("kind", ["text", "foreign_safetensors", "foreign_pickle", "bert_config", "no_weights"])
+@pytest.mark.parametrize(
+    "kind", ["text", "foreign_safetensors", "foreign_pickle", "bert_config", "no_weights"]
+)
 def test_non_clip_files_name_the_file(kind, hf_folder, tmp_path):
     if kind == "text":
         path = tmp_path / "notes.bin"

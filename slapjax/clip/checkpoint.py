@@ -266,14 +266,17 @@ def _openai_to_hf(
     )
     config.validate()
 
-    renames = {k: v for k, v in _OPENAI_TOP.items()}
+    renames = dict(_OPENAI_TOP)
     for tower, hf_tower, n in (
         ("visual.transformer", "vision_model", config.vision.num_hidden_layers),
         ("transformer", "text_model", config.text.num_hidden_layers),
     ):
         for i in range(n):
             for src, dst in _OPENAI_BLOCK.items():
-                renames[f"{tower}.resblocks.{i}.{src}"] = (f"{hf_tower}.encoder.layers.{i}.{dst}", None)
+                renames[f"{tower}.resblocks.{i}.{src}"] = (
+                    f"{hf_tower}.encoder.layers.{i}.{dst}",
+                    False,
+                )
 
     out, origin, missing = {}, {}, []
     for src, (dst, transpose) in renames.items():
@@ -328,7 +331,9 @@ def _read_torch(file: Path) -> dict[str, np.ndarray]:
         else:
             obj = torch.load(str(file), map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises many types for foreign or corrupt files
-        raise CheckpointError(f"{file}: not a loadable PyTorch state dict ({e})") from None
+        raise CheckpointError(
+            f"{file}: not a loadable PyTorch state dict ({type(e).__name__}: {e})"
+        ) from None
     # Training checkpoints nest the weights (open_clip: {'state_dict': ..., 'epoch': ...}).
     if isinstance(obj, Mapping) and isinstance(obj.get("state_dict"), Mapping):
         obj = obj["state_dict"]
@@ -345,7 +350,9 @@ def _read_torch(file: Path) -> dict[str, np.ndarray]:
                 value = value.float()
             out[name] = value.numpy()
         elif not _IGNORED_OPENAI.match(str(name)):
-            raise CheckpointError(f"{file}: entry {name!r} is a {type(value).__name__}, not a tensor")
+            raise CheckpointError(
+                f"{file}: entry {name!r} is a {type(value).__name__}, not a tensor"
+            )
     return out
 
 
@@ -417,8 +424,10 @@ def load(
             config, origin = _read_config(config_file), None
     else:
         raise CheckpointError(f"{path}: no such file or folder")
+    # Everything but integer/bool tensors is a weight (bfloat16 from ml_dtypes is not
+    # np.floating, hence the negative test).
     tensors = {
-        k: v.astype(dtype) if np.issubdtype(v.dtype, np.floating) else v
+        k: v if np.issubdtype(v.dtype, np.integer) or v.dtype == np.bool_ else v.astype(dtype)
         for k, v in tensors.items()
     }
     return config, params_from_hf_state_dict(config, tensors, str(weights), origin)

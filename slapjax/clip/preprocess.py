@@ -60,7 +60,10 @@ def _center_crop(array: np.ndarray, size: int) -> np.ndarray:
     height, width = array.shape[:2]
     if height < size or width < size:
         padded = np.zeros((max(height, size), max(width, size), array.shape[2]), array.dtype)
-        top, left = math.ceil((padded.shape[0] - height) / 2), math.ceil((padded.shape[1] - width) / 2)
+        top, left = (
+            math.ceil((padded.shape[0] - height) / 2),
+            math.ceil((padded.shape[1] - width) / 2),
+        )
         padded[top : top + height, left : left + width] = array
         array, (height, width) = padded, padded.shape[:2]
     top, left = (height - size) // 2, (width - size) // 2

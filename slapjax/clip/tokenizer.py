@@ -99,7 +99,9 @@ def clean(text: str) -> str:
 class Tokenizer:
     """`Tokenizer()(["turn on the stove"])` -> int32 array (1, 77)."""
 
-    def __init__(self, bpe_path: str | os.PathLike | None = None, context_length: int = CONTEXT_LENGTH):
+    def __init__(
+        self, bpe_path: str | os.PathLike | None = None, context_length: int = CONTEXT_LENGTH
+    ):
         path = Path(bpe_path) if bpe_path is not None else bpe_vocab_path()
         lines = gzip.open(path).read().decode("utf-8").split("\n")
         # Line 0 is a version header.
