@@ -38,6 +38,7 @@ def get_config(arg=None):
         kitchens="",  # comma-separated kitchens to train on ("" = all)
         exclude_kitchens="",  # held out of training (the fine-tuning study)
         takes="",  # comma-separated takes ("" = all): one demonstration
+        train_on_heldout_images=False,  # True: train on every image (per-scene fine-tuning)
         worker_count=4,  # grain worker processes
     )
 

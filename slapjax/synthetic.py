@@ -24,23 +24,74 @@ def _run(module_main, argv: list[str], what: str) -> None:
         raise TrainingError(f"{what} failed (exit status {rc}); command: {' '.join(argv)}")
 
 
-def ensure_data(root: str, *, kitchens: int, takes_per_kitchen: int, image_size: int,
-                seed: int = 0, synth_args: tuple[str, ...] = (),
-                prepare_args: tuple[str, ...] = ()) -> str:
+def ensure_data(
+    root: str,
+    *,
+    kitchens: int,
+    takes_per_kitchen: int,
+    image_size: int,
+    seed: int = 0,
+    synth_args: tuple[str, ...] = (),
+    prepare_args: tuple[str, ...] = (),
+) -> str:
     """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir."""
     from data_pipeline import builder, prepare
     from data_pipeline.synth import cli as synth_cli
 
     raw, prepared, tfds_dir = (os.path.join(root, d) for d in ("egoexo", "prepared", "tfds"))
     if not os.path.exists(os.path.join(raw, "takes.json")):
-        _run(synth_cli.main, ["--out", raw, "--kitchens", str(kitchens), "--takes-per-kitchen",
-                              str(takes_per_kitchen), "--seed", str(seed), "--image-size",
-                              str(image_size), *synth_args], "synthetic kitchens")
+        _run(
+            synth_cli.main,
+            [
+                "--out",
+                raw,
+                "--kitchens",
+                str(kitchens),
+                "--takes-per-kitchen",
+                str(takes_per_kitchen),
+                "--seed",
+                str(seed),
+                "--image-size",
+                str(image_size),
+                *synth_args,
+            ],
+            "synthetic kitchens",
+        )
     if not os.path.exists(os.path.join(prepared, "scenes")):
         rephrasings = os.path.join(raw, "rephrasings.json")
-        _run(prepare.main, ["--root", raw, "--out", prepared, "--image-size", str(image_size),
-                            "--rephrasings", rephrasings, *prepare_args], "prepare scenes")
+        _run(
+            prepare.main,
+            [
+                "--root",
+                raw,
+                "--out",
+                prepared,
+                "--image-size",
+                str(image_size),
+                "--rephrasings",
+                rephrasings,
+                *prepare_args,
+            ],
+            "prepare scenes",
+        )
     if not os.path.exists(os.path.join(tfds_dir, "tasks.json")):
-        _run(builder.main, ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)],
-             "build TFDS dataset")
+        _run(
+            builder.main,
+            ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)],
+            "build TFDS dataset",
+        )
     return tfds_dir
+
+
+def ensure_clip(root: str, clip_run: str) -> str:
+    """Pretrains the synthetic CLIP into `clip_run/clip` when it is missing; returns that folder."""
+    from slapjax import clip_pretrain
+
+    folder = os.path.join(clip_run, "clip")
+    if not os.path.exists(os.path.join(folder, "config.json")):
+        _run(
+            clip_pretrain.main,
+            ["--data", os.path.join(root, "egoexo"), "--out", clip_run],
+            "pretrain the synthetic CLIP",
+        )
+    return folder

@@ -180,7 +180,7 @@ def check_data_dir(config) -> str:
 PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
 
 
-def device_batch(batch: dict, *, eval_pairs: str | None = None) -> dict:
+def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: bool = False) -> dict:
     """The arrays the step needs, with the pair mask computed on the host.
 
     Training pairs: real targets of seen tasks on images outside the held-out
@@ -189,7 +189,9 @@ def device_batch(batch: dict, *, eval_pairs: str | None = None) -> dict:
     mask = np.asarray(batch["task_mask"], bool)
     seen = np.asarray(batch["task_seen"], bool)
     if eval_pairs is None:
-        mask = mask & seen & ~np.asarray(batch["heldout"], bool)[:, None]
+        mask = mask & seen
+        if not use_heldout:
+            mask &= ~np.asarray(batch["heldout"], bool)[:, None]
     elif eval_pairs == "unseen":
         mask = mask & ~seen
     elif eval_pairs == "seen":
@@ -529,16 +531,18 @@ def train_and_evaluate(
     rng = jax.random.key(config.seed)
 
     # --- model, text cache, parameters -------------------------------------
-    clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
     head = model.head_from_config(config)
-    tasks = input_pipeline.load_task_table(data_dir)["tasks"]
-    text = text_cache.build(clip_params, clip_config, tasks, progress=progress)
-    dummy = np.zeros((1, clip_config.projection_dim), np.float32)
-    head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
-    params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
     if config.init_from:
-        _, _, previous = load_params(config.init_from)
-        params = previous
+        # Fine-tuning: every parameter (and the CLIP architecture) from that run.
+        _, clip_config, params = load_params(config.init_from)
+        clip_config = clip_config.replace(dtype=config.model.dtype)
+    else:
+        clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
+        dummy = np.zeros((1, clip_config.projection_dim), np.float32)
+        head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
+        params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
+    tasks = input_pipeline.load_task_table(data_dir)["tasks"]
+    text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
     train_params, frozen_params = split_params(params, mask)
@@ -551,9 +555,11 @@ def train_and_evaluate(
             f"train.batch_size={batch_size} is not divisible by the {n_devices} devices"
         )
     local_batch = batch_size // n_proc
+    # Fine-tuning on one demonstration uses all of its images (None: any block).
+    train_heldout = None if config.data.train_on_heldout_images else False
     if cached_images:
         batches = input_pipeline.make_eval_loader(
-            data_dir, batch_size=64 * n_proc, heldout=False, **selection(config)
+            data_dir, batch_size=64 * n_proc, heldout=train_heldout, **selection(config)
         )
         examples = embed_all_images(params["clip"], clip_config, batches)
         train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
@@ -564,11 +570,13 @@ def train_and_evaluate(
             batch_size=batch_size,
             seed=config.seed,
             shuffle=True,
-            heldout=False,
+            heldout=train_heldout,
             worker_count=config.data.worker_count,
             **selection(config),
         )
-        n_train = len(input_pipeline.select_examples(data_dir, heldout=False, **selection(config)))
+        n_train = len(
+            input_pipeline.select_examples(data_dir, heldout=train_heldout, **selection(config))
+        )
         steps_per_epoch = n_train // batch_size
         train_iter = iter(loader)
     if steps_per_epoch < 1:
@@ -674,7 +682,7 @@ def train_and_evaluate(
     t0, s0 = time.perf_counter(), start
     try:
         for step in range(start, end):
-            batch = device_batch(next(train_iter))
+            batch = device_batch(next(train_iter), use_heldout=train_heldout is None)
             state, metrics = update(state, shard(batch), rng)
             pending.append((step + 1, metrics))
             done = step + 1

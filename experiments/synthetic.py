@@ -1,0 +1,59 @@
+"""The paper's recipe on the synthetic kitchens, sized for about 10 minutes on 2 CPU cores.
+
+    make train EXP=synthetic
+    python -m slapjax train --exp synthetic [--arg epochs=40]
+
+Data: 12 synthetic kitchens (data/synthetic/, generated, prepared and built on
+first use); two kitchens are held out of training for the per-scene
+fine-tuning study (`finetune_head`, `finetune_all`). Towers: the small CLIP
+pretrained contrastively on the kitchens' frames and captions
+(`experiments/clip_synthetic.py`, saved as an ordinary Hugging Face CLIP
+folder and loaded through `slapjax.clip.load`, like a real checkpoint).
+Everything else is `base`: E_V trained, E_L frozen, the 4-layer head, the
+Fréchet loss, 80/20 task split, 10% held-out image block.
+"""
+
+import ml_collections
+
+from experiments import base
+from slapjax.config import parse_arg
+
+ROOT = "data/synthetic"
+CLIP_RUN = "runs/clip_synthetic"
+HELDOUT_KITCHENS = "synth/1011,synth/1012"
+
+
+def get_config(arg=None):
+    arg = parse_arg(arg, root=ROOT, clip_run=CLIP_RUN, epochs=30, kitchens=12, image_size=64)
+    c = base.get_config()
+    c.synthetic = ml_collections.ConfigDict(
+        dict(root=arg.root, clip_run=arg.clip_run, kitchens=arg.kitchens, takes_per_kitchen=3)
+    )
+    c.data.dir = f"{arg.root}/tfds"
+    c.data.image_size = arg.image_size
+    c.data.exclude_kitchens = HELDOUT_KITCHENS
+    c.data.worker_count = 0
+    c.clip.init = f"{arg.clip_run}/clip"
+    c.model.head_width = 256
+    c.optim.lr = 1e-3
+    c.optim.vision_lr_mult = 0.1
+    c.train.epochs = arg.epochs
+    c.train.batch_size = 32
+    c.train.log_every = 10
+    c.train.checkpoint_every = 200
+    c.train.eval_every = 0
+    return c
+
+
+def prepare(config):
+    """Makes the synthetic kitchens and pretrains their CLIP when missing."""
+    from slapjax import synthetic
+
+    synthetic.ensure_data(
+        config.synthetic.root,
+        kitchens=config.synthetic.kitchens,
+        takes_per_kitchen=config.synthetic.takes_per_kitchen,
+        image_size=config.data.image_size,
+        seed=config.seed,
+    )
+    synthetic.ensure_clip(config.synthetic.root, config.synthetic.clip_run)
