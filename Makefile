@@ -6,6 +6,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 EXP ?= smoke
+ARG ?=
+SET ?=
 SWEEP ?=
 STEP ?=
 # open-clip-torch is installed without its dependencies: we only need the BPE
@@ -30,10 +32,10 @@ demo: install
 	$(BIN)/python -m slapjax demo
 
 train: install
-	$(BIN)/python -m slapjax train --exp $(EXP)
+	$(BIN)/python -m slapjax train --exp $(EXP) $(if $(ARG),--arg '$(ARG)') $(foreach s,$(SET),--set $(s))
 
 eval: install
-	$(BIN)/python -m slapjax eval --exp $(EXP)
+	$(BIN)/python -m slapjax eval --exp $(EXP) $(if $(ARG),--arg '$(ARG)')
 
 sweep: install
 	@test -n "$(SWEEP)" || { echo "usage: make sweep SWEEP=<name> (see experiments/sweeps/)"; exit 2; }

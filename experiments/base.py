@@ -15,9 +15,9 @@ Switches in `arg`: `runlocal` shrinks everything to run on a laptop CPU;
 `clip=` a CLIP checkpoint (Hugging Face folder or OpenAI .pt) for the towers.
 """
 
-from slapjax.config import parse_arg
-
 import ml_collections
+
+from slapjax.config import parse_arg
 
 
 def get_config(arg=None):
