@@ -32,6 +32,7 @@ FOV_DEG = 90.0
 # in view, padded to a multiple of _CULL_PAD.
 _BOX_PAD = 64
 _CULL_PAD = 8
+_IN_FLIGHT = 3
 _LIGHT = np.array([0.35, 0.55, 1.0]) / np.linalg.norm([0.35, 0.55, 1.0])
 _PATTERN = {n: i for i, n in enumerate(world.PATTERNS)}
 _TOP = {n: i for i, n in enumerate(world.TOP_DECALS)}
@@ -386,18 +387,27 @@ def render_frames(kitchen: world.Kitchen, T_world_rgb, image_size: int, *, ss: i
         raise ValueError(f"render_frames wants poses [N, 4, 4], got {T.shape}")
     scene = _scene(kitchen)
     tables = {k: v for k, v in scene.items() if k not in ("lo", "hi", "valid", "sid", "n_boxes")}
-    rgbs, sids = [], []
+    rgbs, sids, pending = [], [], []
+
+    def collect():
+        rgb, sid, k = pending.pop(0)
+        rgbs.append(np.asarray(rgb)[:k])
+        sids.append(np.asarray(sid)[:k])
+        if progress is not None:
+            progress.update(k)
+
     for i in range(0, len(T), batch):
         chunk = T[i: i + batch]
-        pad = batch - len(chunk)
-        # A fixed batch shape: one compilation per (kitchen size class, image size).
-        chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, 0)]) if pad else chunk
+        k = len(chunk)
+        # A fixed batch shape: one compilation per (number of boxes in view, image size).
+        chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - k, 0)]) if k < batch else chunk
         boxes = _box_subset(scene, _visible_boxes(scene, chunk.astype(np.float64)))
-        rgb, sid = _render_batch(tables, boxes, jnp.asarray(chunk), int(image_size), int(ss))
-        rgbs.append(np.asarray(rgb)[: batch - pad])
-        sids.append(np.asarray(sid)[: batch - pad])
-        if progress is not None:
-            progress.update(batch - pad)
+        pending.append((*_render_batch(tables, boxes, jnp.asarray(chunk), int(image_size), int(ss)), k))
+        # Dispatch is asynchronous: keep a few batches in flight so the cores stay busy.
+        if len(pending) > _IN_FLIGHT:
+            collect()
+    while pending:
+        collect()
     rgb = np.concatenate(rgbs) if rgbs else np.zeros((0, image_size, image_size, 3), np.float32)
     sid = np.concatenate(sids) if sids else np.zeros((0, image_size, image_size), np.int32)
     return (np.clip(rgb * 255 + 0.5, 0, 255)).astype(np.uint8), sid.astype(np.int16)

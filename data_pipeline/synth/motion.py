@@ -1,0 +1,329 @@
+"""A person doing an activity: head poses over time and the keystep segments.
+
+The person starts in the open floor, then for each keystep walks (shortest
+path on the walkable grid, shortcut and smoothed) to the keystep's station and
+stands on its spot while working: still (a centimetre of sway, well under
+0.1 m/s), head pitched down at what the station needs (a countertop, a fridge
+shelf), slowly looking around with a little roll. Walking is clearly faster
+(0.8-1.1 m/s peak) with a step bob. Consecutive keysteps at one station share
+one stand.
+
+Everything is sampled on a fine internal clock (`RATE` Hz): camera centre,
+yaw, pitch, roll; `camera_poses(t)` interpolates them at any times. Keystep
+segments cover only the standing time (minus a margin at both ends), so a
+task's still frames lie on its station's spot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import heapq
+
+import numpy as np
+from scipy import ndimage
+
+from data_pipeline.synth import language, world
+
+RATE = 200.0  # Hz, the internal clock
+SEGMENT_MARGIN = 0.25  # s trimmed from each end of a stand to make its segments
+
+# Head pitch (radians, down) while working at each kind of station.
+_PITCH = {"stove": 0.85, "sink": 0.85, "counter": 0.9, "fridge": 0.3, "cabinet": 0.25, "table": 0.8,
+          "microwave": 0.5, "coffee_machine": 0.6, "trash": 1.0}
+
+
+def camera_rotation(yaw, pitch, roll) -> np.ndarray:
+    """R_world_cam [..., 3, 3] of an upright camera (x right, y down, z forward).
+
+    yaw: heading from world +x towards +y; pitch: positive looks down; roll:
+    positive turns the image clockwise (the camera's x axis dips).
+    """
+    yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (yaw, pitch, roll)))
+    cp, sp, cy, sy = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    f = np.stack([cp * cy, cp * sy, -sp], -1)
+    r = np.stack([sy, -cy, np.zeros_like(yaw)], -1)
+    d = np.cross(f, r)
+    cr, sr = np.cos(roll)[..., None], np.sin(roll)[..., None]
+    r2 = cr * r + sr * d
+    d2 = -sr * r + cr * d
+    return np.stack([r2, d2, f], -1)
+
+
+@dataclasses.dataclass
+class Step:
+    keystep: language.Keystep
+    station: str
+    step_id: int  # the keystep's id within its activity's taxonomy
+
+
+@dataclasses.dataclass
+class Plan:
+    t: np.ndarray  # [K] seconds from the first video frame
+    pos: np.ndarray  # [K, 3] camera centre
+    yaw: np.ndarray  # [K] unwrapped
+    pitch: np.ndarray  # [K]
+    roll: np.ndarray  # [K]
+    segments: list  # (start_s, end_s, Step)
+    stands: list  # (start_s, end_s, station, spot [2])
+    head_height: float
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def sample(self, times):
+        """(position [N, 3], yaw, pitch, roll [N]) at `times` (clamped to the plan)."""
+        times = np.clip(np.asarray(times, np.float64), self.t[0], self.t[-1])
+        pos = np.stack([np.interp(times, self.t, self.pos[:, i]) for i in range(3)], -1)
+        return pos, np.interp(times, self.t, self.yaw), np.interp(times, self.t, self.pitch), np.interp(
+            times, self.t, self.roll)
+
+    def camera_poses(self, times) -> np.ndarray:
+        """T_world_rgb [N, 4, 4] at `times`."""
+        pos, yaw, pitch, roll = self.sample(times)
+        T = np.zeros((len(pos), 4, 4))
+        T[:, :3, :3] = camera_rotation(yaw, pitch, roll)
+        T[:, :3, 3] = pos
+        T[:, 3, 3] = 1.0
+        return T
+
+
+# ---------------------------------------------------------------------------
+# Paths on the walkable grid.
+# ---------------------------------------------------------------------------
+
+
+def _cell(p, res):
+    return int(p[1] // res), int(p[0] // res)
+
+
+def _nearest_walkable(walk, cell):
+    if walk[cell]:
+        return cell
+    dist, (iy, ix) = ndimage.distance_transform_edt(~walk, return_indices=True)
+    return int(iy[cell]), int(ix[cell])
+
+
+def _astar(walk, a, b):
+    """8-connected A* on a boolean grid; returns the list of cells from a to b."""
+    ny, nx = walk.shape
+    steps = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0), (-1, -1, 1.4142), (-1, 1, 1.4142),
+             (1, -1, 1.4142), (1, 1, 1.4142)]
+    h = lambda c: np.hypot(c[0] - b[0], c[1] - b[1])
+    best = {a: 0.0}
+    parent = {a: None}
+    heap = [(h(a), 0.0, a)]
+    while heap:
+        _, g, c = heapq.heappop(heap)
+        if c == b:
+            break
+        if g > best[c]:
+            continue
+        for dy, dx, w in steps:
+            n = (c[0] + dy, c[1] + dx)
+            if not (0 <= n[0] < ny and 0 <= n[1] < nx) or not walk[n]:
+                continue
+            if dy and dx and not (walk[c[0] + dy, c[1]] and walk[c[0], c[1] + dx]):
+                continue  # no corner cutting
+            ng = g + w
+            if ng < best.get(n, np.inf):
+                best[n] = ng
+                parent[n] = c
+                heapq.heappush(heap, (ng + h(n), ng, n))
+    if b not in parent:
+        raise RuntimeError(f"no walkable path between cells {a} and {b}")
+    out, c = [], b
+    while c is not None:
+        out.append(c)
+        c = parent[c]
+    return out[::-1]
+
+
+def _line_free(walk, p, q, res):
+    n = int(np.ceil(np.hypot(*(q - p)) / (res * 0.5))) + 1
+    for s in np.linspace(0, 1, n):
+        x = p + s * (q - p)
+        j, i = int(x[1] // res), int(x[0] // res)
+        if not (0 <= j < walk.shape[0] and 0 <= i < walk.shape[1]) or not walk[j, i]:
+            return False
+    return True
+
+
+def plan_path(walk, p, q, res=world.GRID_RESOLUTION) -> np.ndarray:
+    """A smooth walkable polyline [K, 2] from p to q (both exact endpoints)."""
+    a = _nearest_walkable(walk, _cell(p, res))
+    b = _nearest_walkable(walk, _cell(q, res))
+    cells = _astar(walk, a, b)
+    pts = [np.asarray(p, np.float64)] + [(np.array([c[1], c[0]]) + 0.5) * res for c in cells] + [
+        np.asarray(q, np.float64)]
+    # String pulling: keep only the points needed for lines of sight.
+    out, i = [pts[0]], 0
+    while i < len(pts) - 1:
+        j = len(pts) - 1
+        while j > i + 1 and not _line_free(walk, pts[i], pts[j], res):
+            j -= 1
+        out.append(pts[j])
+        i = j
+    path = np.array(out)
+    # Chaikin corner cutting rounds the turns; endpoints stay put.
+    for _ in range(3):
+        if len(path) < 3:
+            break
+        a, b = path[:-1], path[1:]
+        mid = np.stack([0.75 * a + 0.25 * b, 0.25 * a + 0.75 * b], 1).reshape(-1, 2)
+        path = np.concatenate([path[:1], mid[1:-1], path[-1:]])
+    return path
+
+
+# ---------------------------------------------------------------------------
+# The plan.
+# ---------------------------------------------------------------------------
+
+
+def _smooth(x, sigma_s):
+    return ndimage.gaussian_filter1d(x, sigma_s * RATE, mode="nearest")
+
+
+def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generator) -> Plan:
+    """Head motion for a person doing `steps` in order in `kitchen`."""
+    dt = 1.0 / RATE
+    walk = kitchen.walkable()
+    head = float(rng.uniform(1.52, 1.72))
+    v_max = float(rng.uniform(0.8, 1.1))
+    accel = 1.2
+    xs, yaws, pitches, zs = [], [], [], []  # per-sample targets
+    segments, stands = [], []
+    t_now = 0.0
+
+    def emit(x, yaw, pitch, z):
+        xs.append(x)
+        yaws.append(yaw)
+        pitches.append(pitch)
+        zs.append(z)
+
+    # Group consecutive steps at one station into one stand.
+    visits = []
+    for s in steps:
+        if visits and visits[-1][0] == s.station:
+            visits[-1][1].append(s)
+        else:
+            visits.append((s.station, [s]))
+
+    pos = np.asarray(kitchen.start, np.float64)
+    yaw = float(np.arctan2(*(kitchen.stations[visits[0][0]].stand - pos)[::-1]))
+    # A short still start, then the visits.
+    n0 = int(1.5 * RATE)
+    for _ in range(n0):
+        emit(pos.copy(), yaw, 0.35, head)
+    t_now = n0 * dt
+
+    for station_name, group in visits:
+        st = kitchen.stations[station_name]
+        facing = st.facing_yaw()
+        n = np.array(world.FRONTS[st.front], np.float64)
+        lateral = np.array([-n[1], n[0]])
+        # Where the person stands this visit: near the spot, never exactly on it.
+        spot = st.stand + lateral * rng.uniform(-0.05, 0.05) + n * rng.uniform(-0.03, 0.03)
+        # --- walk ---
+        path = plan_path(walk, pos, spot)
+        seg = np.diff(path, axis=0)
+        seglen = np.hypot(seg[:, 0], seg[:, 1])
+        L = float(seglen.sum())
+        if L > 0.05:
+            cum = np.concatenate([[0.0], np.cumsum(seglen)])
+            # Trapezoidal speed profile (triangular when the walk is short).
+            ta = min(v_max / accel, np.sqrt(L / accel))
+            vpk = accel * ta
+            tc = max(0.0, (L - vpk * ta) / vpk)
+            T = 2 * ta + tc
+            tt = np.arange(1, int(np.ceil(T * RATE)) + 1) * dt
+            tt = np.minimum(tt, T)
+            s = np.where(tt < ta, 0.5 * accel * tt**2,
+                         np.where(tt < ta + tc, 0.5 * vpk * ta + vpk * (tt - ta),
+                                  L - 0.5 * accel * np.maximum(T - tt, 0) ** 2))
+            speed = np.where(tt < ta, accel * tt, np.where(tt < ta + tc, vpk, accel * np.maximum(T - tt, 0)))
+            px = np.interp(s, cum, path[:, 0])
+            py = np.interp(s, cum, path[:, 1])
+            heading = np.arctan2(np.gradient(py), np.gradient(px))
+            # Before moving, and in the last stretch, the head turns towards the goal's facing.
+            w_end = np.clip((s - (L - 0.6)) / 0.6, 0, 1)
+            heading = np.unwrap(np.concatenate([[yaw], heading]))[1:]
+            target = facing + 2 * np.pi * np.round((heading[-1] - facing) / (2 * np.pi))
+            heading = heading * (1 - w_end) + target * w_end
+            # Step bob and sideways sway, phase-locked to distance walked.
+            phase = 2 * np.pi * s / 0.7
+            right = np.stack([np.sin(heading), -np.cos(heading)], -1)
+            sway = 0.012 * np.sin(phase / 2)[:, None] * right * np.clip(speed / 0.5, 0, 1)[:, None]
+            bob = 0.015 * np.sin(phase) * np.clip(speed / 0.5, 0, 1)
+            for k in range(len(tt)):
+                emit(np.array([px[k], py[k]]) + sway[k], float(heading[k]), 0.3, head + bob[k])
+            t_now += len(tt) * dt
+            pos = np.array([px[-1], py[-1]])
+            yaw = float(heading[-1])
+        # --- stand ---
+        durations = [float(rng.uniform(3.5, 7.0)) for _ in group]
+        total = sum(durations) + 0.4
+        m = int(total * RATE)
+        tt = np.arange(m) * dt
+        ph = rng.uniform(0, 2 * np.pi, 6)
+        wobble = 0.16 * np.sin(2 * np.pi * 0.09 * tt + ph[0]) + 0.07 * np.sin(2 * np.pi * 0.23 * tt + ph[1])
+        pitch = _PITCH[st.kind] + float(rng.uniform(-0.08, 0.08)) + 0.07 * np.sin(2 * np.pi * 0.17 * tt + ph[2])
+        # Sway, plus a slow shuffle along the station's front (about 0.03 m/s at most).
+        sway = 0.01 * np.sin(2 * np.pi * 0.21 * tt + ph[3]) - 0.01 * np.sin(ph[3])
+        drift = 0.07 * (np.sin(2 * np.pi * 0.06 * tt + ph[4]) - np.sin(ph[4]))
+        sx = sway * n[0] + drift * lateral[0]
+        sy = sway * n[1] + drift * lateral[1]
+        sz = 0.006 * np.sin(2 * np.pi * 0.13 * tt + ph[5]) - 0.006 * np.sin(ph[5])
+        base_yaw = yaw + (facing - yaw + np.pi) % (2 * np.pi) - np.pi
+        for k in range(m):
+            emit(pos + np.array([sx[k], sy[k]]), float(base_yaw + wobble[k] - wobble[0]), float(pitch[k]),
+                 head + sz[k])
+        t_start = t_now
+        stands.append((t_start, t_start + m * dt, station_name, st.stand.copy()))
+        t = t_start + 0.2
+        for step, d in zip(group, durations, strict=True):
+            segments.append((round(t + SEGMENT_MARGIN, 3), round(t + d - SEGMENT_MARGIN, 3), step))
+            t += d
+        t_now += m * dt
+        pos = pos + np.array([sx[-1], sy[-1]])
+        yaw = float(base_yaw + wobble[-1] - wobble[0])
+
+    # A last second standing still.
+    for _ in range(int(RATE)):
+        emit(pos.copy(), yaw, pitches[-1], zs[-1])
+
+    K = len(xs)
+    t = np.arange(K) * dt
+    xy = np.array(xs)
+    yaw_s = _smooth(np.unwrap(np.array(yaws)), 0.12)
+    pitch_s = _smooth(np.array(pitches), 0.25)
+    ph = rng.uniform(0, 2 * np.pi, 2)
+    roll = 0.03 * np.sin(2 * np.pi * 0.11 * t + ph[0]) + 0.015 * np.sin(2 * np.pi * 0.29 * t + ph[1])
+    pos3 = np.concatenate([xy, np.array(zs)[:, None]], 1)
+    return Plan(t, pos3, yaw_s, pitch_s, roll, segments, stands, head)
+
+
+def draw_steps(activity: str, rng: np.random.Generator, n_range=(6, 12)) -> list[Step]:
+    """An ordered subset of the activity's recipe, one or two steps repeated later on.
+
+    The number of steps (repeats included) is drawn from `n_range` (inclusive).
+    """
+    if activity not in language.ACTIVITIES:
+        raise ValueError(f"unknown activity {activity!r}; choose from {sorted(language.ACTIVITIES)}")
+    lo, hi = n_range
+    if not 3 <= lo <= hi:
+        raise ValueError(f"keystep range must satisfy 3 <= min <= max, got {n_range}")
+    _, recipe = language.ACTIVITIES[activity]
+    n_total = int(rng.integers(lo, hi + 1))
+    n_rep = 1 if n_total < 8 else int(rng.integers(1, 3))
+    n_unique = min(n_total - n_rep, len(recipe))
+    seq = [int(i) for i in np.sort(rng.choice(len(recipe), size=n_unique, replace=False))]
+    for _ in range(n_rep):
+        # Repeat a step later on (stir again, wash hands again), never right after itself.
+        j = int(rng.integers(0, len(seq) - 1))
+        seq.insert(int(rng.integers(j + 2, len(seq) + 1)), seq[j])
+    out = []
+    for i in seq:
+        ks = language.KEYSTEP_BY_NAME[recipe[i]]
+        out.append(Step(ks, ks.kind, i + 1))
+    return out
