@@ -161,33 +161,25 @@ def _toy_batch(config, n=8):
     return {"pixels": pixels, "token_ids": clip.tokenize([f"a {c} square" for c in names])}
 
 
-def test_contrastive_loss_is_clip_loss(tiny_quick):
-    config, _, params = tiny_quick
-    batch = _toy_batch(config)
-
-    @jax.jit
-    def losses(params, pixels, token_ids):
-        logits = clip.clip_logits(params, config, pixels, token_ids)
-        # Written out from the CLIP paper: mean of both directions' cross-entropy.
-        log_p_text = jax.nn.log_softmax(logits, axis=1)
-        log_p_image = jax.nn.log_softmax(logits, axis=0)
-        textbook = -(jnp.trace(log_p_text) + jnp.trace(log_p_image)) / (2 * logits.shape[0])
-        return textbook, clip.contrastive_loss(params, config, pixels, token_ids)
-
-    textbook, ours = losses(params, batch["pixels"], batch["token_ids"])
-    np.testing.assert_allclose(ours, textbook, rtol=1e-5)
-
-
-def test_contrastive_training_lowers_loss():
+def test_contrastive_training_lowers_loss_from_the_clip_loss():
     config = clip.preset("tiny")
     optimizer = optax.adam(3e-3)
     state = clip.init_train_state(config, optimizer, jax.random.key(0))
     step = clip.make_train_step(config, optimizer)
     batch = _toy_batch(config)
+
+    # The loss of the first step, written out from the CLIP paper: the mean of both
+    # directions' cross-entropy over the scaled cosine similarities.
+    logits = clip.clip_logits(state.params, config, batch["pixels"], batch["token_ids"])
+    log_p_text = jax.nn.log_softmax(logits, axis=1)
+    log_p_image = jax.nn.log_softmax(logits, axis=0)
+    textbook = -(jnp.trace(log_p_text) + jnp.trace(log_p_image)) / (2 * logits.shape[0])
+
     losses = []
     for _ in range(25):
         state, metrics = step(state, batch)
         losses.append(float(metrics["loss"]))
+    np.testing.assert_allclose(losses[0], textbook, rtol=1e-5)
     assert int(state.step) == 25
     assert losses[-1] < 0.5 * losses[0], losses
     assert float(metrics["i2t_accuracy"]) > 0.5
