@@ -83,13 +83,19 @@ class ClipConfig:
         if not isinstance(hf, dict):
             raise TypeError(f"expected a CLIPConfig dict, got {type(hf).__name__}")
         model_type = hf.get("model_type", "clip")
-        if model_type != "clip" or "vision_config" not in hf or "text_config" not in hf:
+        # Configs written by old transformers versions also carry `*_config_dict`, which
+        # transformers lets override `*_config`.
+        subs = {
+            key: {**(hf.get(key) or {}), **(hf.get(f"{key}_dict") or {})}
+            for key in ("vision_config", "text_config")
+        }
+        if model_type != "clip" or not all(key in hf or f"{key}_dict" in hf for key in subs):
             raise ValueError(
                 f"not a CLIP config (model_type={model_type!r}, needs 'vision_config' and "
                 "'text_config')"
             )
-        vision = _pick(VisionConfig, hf["vision_config"] or {})
-        text = _pick(TextConfig, hf["text_config"] or {})
+        vision = _pick(VisionConfig, subs["vision_config"])
+        text = _pick(TextConfig, subs["text_config"])
         config = cls(
             vision=vision,
             text=text,

@@ -226,7 +226,7 @@ class TextTransformer(nn.Module):
         x = TextEmbeddings(c, name="embeddings")(token_ids).astype(self.dtype)
         # Causal only: padding sits after the end-of-text token, so it can never be attended to
         # from the pooled position, as in transformers' get_text_features without a mask.
-        causal = nn.make_causal_mask(token_ids)
+        causal = nn.make_causal_mask(token_ids, dtype=jnp.bool_)
         x = Encoder(c, self.dtype, name="encoder")(x, causal)
         x = nn.LayerNorm(epsilon=c.layer_norm_eps, dtype=self.dtype, name="final_layer_norm")(x)
         if c.eos_token_id == 2:
