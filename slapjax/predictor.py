@@ -13,9 +13,12 @@ function, compiled once per batch shape.
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 
 from slapjax import model as model_lib
 from slapjax import text_cache, train
@@ -24,8 +27,9 @@ from slapjax import text_cache, train
 class SlapModel:
     """Wraps (config, clip_config, params) of a run; see the module docstring."""
 
-    def __init__(self, config, clip_config, params):
+    def __init__(self, config, clip_config, params, step: int | None = None):
         self.config = config
+        self.step = step  # the checkpoint step, when loaded from a run
         self.clip_config = clip_config
         self.params = params
         self.head = model_lib.head_from_config(config)
@@ -43,7 +47,11 @@ class SlapModel:
     @classmethod
     def from_workdir(cls, workdir: str, step: int | None = None) -> SlapModel:
         """Loads a run folder written by `python -m slapjax train` (latest step by default)."""
-        return cls(*train.load_params(workdir, step))
+        if step is None:
+            step = ocp.CheckpointManager(
+                os.path.join(os.path.abspath(workdir), "checkpoints")
+            ).latest_step()
+        return cls(*train.load_params(workdir, step), step=step)
 
     def text_embeddings(self, texts) -> np.ndarray:
         """Normalised E_L embeddings [T, D] of `texts`, embedding only the new strings."""

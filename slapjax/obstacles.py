@@ -1,0 +1,190 @@
+"""Task obstacles (the paper's Algorithm 1): where a person doing a set of tasks may be.
+
+    regions = [A(task, image) for task in task_set]              predicted (mu, sigma)
+    discs   = [disc(mu, sigma_bound * sigma) for each region]     bounded regions
+    points  = [discretize(disc) for each disc]
+    task_obstacle = convex_hull(points)
+
+A region's ground-plane footprint is the disc of radius sigma_bound * sigma
+around its mean (the regions are isotropic in the plane, see DESIGN.md). The
+hull covers the bounded regions and the floor a person walks over between
+them; `TaskObstacle.union` is the bounded regions alone, for callers that
+want to keep the in-between floor.
+
+Discretisation is conservative: each disc becomes a regular polygon whose
+edges are tangent to the circle (vertices at r / cos(pi / n)), so the polygon,
+and hence the hull, contains the whole disc rather than an inscribed polygon
+that would cut a sliver off every region. Hull and union are computed by
+scipy (ConvexHull) and shapely (buffer, unary_union), not by hand.
+
+Everything here takes (mu, sigma) arrays and is pure geometry; `from_image`
+wraps a `predictor.SlapModel` for the whole algorithm from one image. Polygons
+are in the egocentric frame of the image (x forward, y left) unless a camera
+pose (origin, yaw) is given, then also in the world frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import shapely
+from scipy.spatial import ConvexHull
+
+from slapjax import geometry
+
+SIGMA_BOUND = 2.0  # standard deviations; about 86% of an isotropic 2D Gaussian's mass
+NUM_POINTS = 48  # polygon vertices per bounded region
+
+
+def _check_regions(mu, sigma) -> tuple[np.ndarray, np.ndarray]:
+    mu = np.asarray(mu, np.float64)
+    sigma = np.asarray(sigma, np.float64)
+    if mu.ndim != 2 or mu.shape[1] not in (2, 3):
+        raise ValueError(f"mu must be [T, 2] or [T, 3] (one region per task), got {mu.shape}")
+    if sigma.shape != (mu.shape[0],):
+        raise ValueError(f"sigma must be [T] = [{mu.shape[0]}], got {sigma.shape}")
+    if mu.shape[0] == 0:
+        raise ValueError("a task obstacle needs at least one region")
+    if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
+        raise ValueError(f"regions must be finite with sigma > 0, got mu={mu}, sigma={sigma}")
+    return mu[:, :2], sigma
+
+
+def discretize(mu, sigma, sigma_bound: float = SIGMA_BOUND, num_points: int = NUM_POINTS):
+    """Points [T, num_points, 2] of each bounded region's circumscribed polygon.
+
+    Region t is the disc of radius sigma_bound * sigma[t] around mu[t, :2];
+    its polygon's edges touch the circle, so the polygon contains the disc.
+    """
+    if num_points < 3:
+        raise ValueError(f"num_points must be >= 3, got {num_points}")
+    if sigma_bound <= 0:
+        raise ValueError(f"sigma_bound must be > 0, got {sigma_bound}")
+    centres, sigma = _check_regions(mu, sigma)
+    radius = sigma_bound * sigma / np.cos(np.pi / num_points)
+    angle = 2 * np.pi * np.arange(num_points) / num_points
+    ring = np.stack([np.cos(angle), np.sin(angle)], -1)
+    return centres[:, None, :] + radius[:, None, None] * ring[None]
+
+
+def convex_hull(points) -> np.ndarray:
+    """Counter-clockwise hull vertices [V, 2] of points [..., 2] (scipy's Qhull)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    hull = ConvexHull(pts)
+    # For 2D input Qhull lists the vertices counter-clockwise.
+    return pts[hull.vertices]
+
+
+@dataclasses.dataclass
+class TaskObstacle:
+    """A task obstacle in one egocentric frame, and in the world when its pose is known."""
+
+    hull: np.ndarray  # [V, 2] counter-clockwise vertices, ego frame
+    centres: np.ndarray  # [T, 2] region means, ego frame
+    radii: np.ndarray  # [T] sigma_bound * sigma
+    points: np.ndarray  # [T, P, 2] the discretised bounded regions, ego frame
+    sigma_bound: float
+    origin: np.ndarray | None = None  # camera centre [3] in the world (None: ego only)
+    yaw: float | None = None
+
+    # -- shapes --------------------------------------------------------------
+
+    @property
+    def polygon(self) -> shapely.Polygon:
+        """The hull as a shapely polygon (ego frame)."""
+        return shapely.Polygon(self.hull)
+
+    @property
+    def union(self) -> shapely.Geometry:
+        """The bounded regions' union without the hull's in-between area (ego frame).
+
+        Built from the same discretised polygons as the hull, so it is a subset of it.
+        """
+        return shapely.union_all([shapely.Polygon(p) for p in self.points])
+
+    @property
+    def area(self) -> float:
+        return float(self.polygon.area)
+
+    # -- frames --------------------------------------------------------------
+
+    def _require_pose(self):
+        if self.origin is None or self.yaw is None:
+            raise ValueError("this task obstacle has no camera pose; pass origin and yaw")
+
+    def to_world(self, points_ego) -> np.ndarray:
+        """Ego ground-plane points [..., 2] -> world [..., 2] (the camera pose's yaw and origin)."""
+        self._require_pose()
+        p = np.asarray(points_ego, np.float64)
+        p3 = np.concatenate([p, np.zeros(p.shape[:-1] + (1,))], -1)
+        return geometry.ego_to_world(p3, self.origin, self.yaw)[..., :2]
+
+    @property
+    def hull_world(self) -> np.ndarray:
+        """[V, 2] hull vertices in the world frame (a rigid motion keeps them a hull)."""
+        return self.to_world(self.hull)
+
+    @property
+    def polygon_world(self) -> shapely.Polygon:
+        return shapely.Polygon(self.hull_world)
+
+    @property
+    def union_world(self) -> shapely.Geometry:
+        return shapely.union_all([shapely.Polygon(p) for p in self.to_world(self.points)])
+
+    # -- queries -------------------------------------------------------------
+
+    def contains(self, points, world: bool = False, hull: bool = True) -> np.ndarray:
+        """bool [...]: points [..., 2] inside (or on) the hull (hull=True) or the union."""
+        shape = self.polygon_world if world else self.polygon
+        if not hull:
+            shape = self.union_world if world else self.union
+        p = np.asarray(points, np.float64)
+        flat = p.reshape(-1, 2)
+        inside = shapely.covers(shape, shapely.points(flat))
+        return np.asarray(inside, bool).reshape(p.shape[:-1])
+
+
+def task_obstacle(
+    mu,
+    sigma,
+    sigma_bound: float = SIGMA_BOUND,
+    num_points: int = NUM_POINTS,
+    origin=None,
+    yaw=None,
+) -> TaskObstacle:
+    """Algorithm 1 from predicted regions: mu [T, 2|3] (ego), sigma [T] -> TaskObstacle.
+
+    Pass the image's camera pose (origin [3], yaw) to get world-frame shapes too.
+    """
+    centres, sig = _check_regions(mu, sigma)
+    points = discretize(centres, sig, sigma_bound, num_points)
+    return TaskObstacle(
+        hull=convex_hull(points),
+        centres=centres,
+        radii=sigma_bound * sig,
+        points=points,
+        sigma_bound=float(sigma_bound),
+        origin=None if origin is None else np.asarray(origin, np.float64),
+        yaw=None if yaw is None else float(yaw),
+    )
+
+
+def from_image(
+    model,
+    image_uint8,
+    tasks: list[str],
+    sigma_bound: float = SIGMA_BOUND,
+    num_points: int = NUM_POINTS,
+    origin=None,
+    yaw=None,
+) -> TaskObstacle:
+    """Algorithm 1 end to end: one image [H, W, 3] and a task set -> TaskObstacle.
+
+    `model` is a `predictor.SlapModel` (anything with `predict(images, texts)`).
+    """
+    if not tasks:
+        raise ValueError("from_image needs at least one task")
+    mu, sigma = model.predict(np.asarray(image_uint8)[None], list(tasks))
+    return task_obstacle(mu[0], sigma[0], sigma_bound, num_points, origin=origin, yaw=yaw)
