@@ -1,0 +1,81 @@
+"""Captioned views of the kitchens, for pretraining CLIP.
+
+`sample_poses` draws camera poses like a person's: on a station's spot looking
+at it (head height, pitched down, a little off-centre), or anywhere on the
+walkable floor looking anywhere. `describe` writes the caption of a rendered
+view from the renderer's station map: the stations covering at least
+`MIN_FRACTION` of the image, largest first (at most three), each with its
+colour, its place in the image (left / ahead / right) and words of its use,
+then the wall colour and the floor. `captioned_views` does both.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from data_pipeline.synth import language, motion, render, world
+
+MIN_FRACTION = 0.03
+
+
+def sample_poses(kitchen: world.Kitchen, n: int, rng: np.random.Generator, station_fraction: float = 0.6):
+    """T_world_rgb [n, 4, 4]."""
+    walk = kitchen.walkable()
+    free = np.argwhere(walk)
+    names = sorted(kitchen.stations)
+    pos, yaw, pitch = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+    for i in range(n):
+        if rng.random() < station_fraction:
+            st = kitchen.stations[names[int(rng.integers(len(names)))]]
+            nrm = np.array(world.FRONTS[st.front], np.float64)
+            lateral = np.array([-nrm[1], nrm[0]])
+            pos[i, :2] = st.stand + lateral * rng.uniform(-0.15, 0.15) + nrm * rng.uniform(-0.05, 0.15)
+            yaw[i] = st.facing_yaw() + rng.normal(0, 0.35)
+            pitch[i] = rng.uniform(0.2, 1.0)
+        else:
+            j, k = free[int(rng.integers(len(free)))]
+            pos[i, :2] = (np.array([k, j]) + rng.uniform(0, 1, 2)) * world.GRID_RESOLUTION
+            yaw[i] = rng.uniform(-np.pi, np.pi)
+            pitch[i] = rng.uniform(0.1, 0.7)
+        pos[i, 2] = rng.uniform(1.5, 1.75)
+    roll = rng.normal(0, 0.03, n)
+    T = np.zeros((n, 4, 4))
+    T[:, :3, :3] = motion.camera_rotation(yaw, pitch, roll)
+    T[:, :3, 3] = pos
+    T[:, 3, 3] = 1
+    return T
+
+
+def stations_in_view(kitchen: world.Kitchen, station_map: np.ndarray):
+    """[(kind, colour, where)] for the stations filling >= MIN_FRACTION of a view, largest first."""
+    names = render.station_names(kitchen)
+    h, w = station_map.shape
+    out = []
+    for idx in np.unique(station_map):
+        if idx < 0:
+            continue
+        mask = station_map == idx
+        frac = mask.mean()
+        if frac < MIN_FRACTION:
+            continue
+        cx = np.nonzero(mask)[1].mean() / w
+        where = "left" if cx < 1 / 3 else ("right" if cx > 2 / 3 else "centre")
+        st = kitchen.stations[names[int(idx)]]
+        out.append((frac, st.kind, st.colour, where))
+    out.sort(key=lambda x: -x[0])
+    return [(kind, colour, where) for _, kind, colour, where in out]
+
+
+def describe(kitchen: world.Kitchen, station_map: np.ndarray, rng: np.random.Generator | None = None) -> str:
+    """The caption of a view (canonical wording when `rng` is None)."""
+    return language.caption(stations_in_view(kitchen, station_map), kitchen.wall_colour, kitchen.floor_words(), rng)
+
+
+def captioned_views(kitchen: world.Kitchen, n: int, image_size: int, rng: np.random.Generator, *,
+                    variants: int = 0, station_fraction: float = 0.6):
+    """(images uint8 [n, S, S, 3], canonical captions [n], training wordings [n][variants])."""
+    T = sample_poses(kitchen, n, rng, station_fraction)
+    images, maps = render.render_frames(kitchen, T, image_size)
+    canonical = [describe(kitchen, m) for m in maps]
+    wordings = [[describe(kitchen, m, rng) for _ in range(variants)] for m in maps]
+    return images, canonical, wordings
