@@ -1,0 +1,45 @@
+"""Export of a trained run for the PyTorch service, and the torch predictor that reads it.
+
+    python -m slapjax export --exp smoke                 # -> runs/smoke/export/
+    python -m slapjax export --workdir RUN --out FOLDER [--step N]
+    python -m slapjax predict --export FOLDER --image IMG --task "turn on the stove"
+
+    from slapjax.export.torch_predictor import SlapPredictor   # torch only, no JAX
+    predictor = SlapPredictor.from_export("runs/smoke/export")
+    mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+
+The export folder:
+
+    clip/              transformers CLIPModel folder (config.json, model.safetensors) with the
+                       trained vision tower and the frozen text tower, plus the CLIP tokenizer
+                       (tokenizer.json, tokenizer_config.json)
+    head.safetensors   the affordance head A_theta, torch layout (Linear weight [out, in])
+    head.json          its layers, sizes, activation, LayerNorm epsilon and output convention
+    preprocess.json    image size, mean, std, resize mode, text cleaning, embedding normalisation
+    manifest.json      size and sha256 of every file above, checked on load
+    README.md          the same, for people
+
+Modules: `writer` (JAX side: writes the folder), `cli` (`python -m slapjax export`),
+`torch_predictor` (the PyTorch side; one self-contained file the service can vendor),
+`predict_cli` (`python -m slapjax predict`). Importing this package imports neither JAX nor
+torch; the names below load their module on first use.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "SlapPredictor": "slapjax.export.torch_predictor",
+    "ExportError": "slapjax.export.torch_predictor",
+    "export_run": "slapjax.export.writer",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    # Lazy, so that the torch side never pulls in JAX and the JAX side never pulls in torch.
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

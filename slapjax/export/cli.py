@@ -1,0 +1,53 @@
+"""`python -m slapjax export`: a trained run -> an export folder for the PyTorch service.
+
+    python -m slapjax export --exp smoke [--step 40]          # runs/smoke -> runs/smoke/export
+    python -m slapjax export --workdir RUN --out FOLDER [--step N] [--no-verify]
+    make export EXP=smoke [STEP=40]
+
+The new folder is checked against the JAX model with the torch predictor before it replaces
+anything (skip with --no-verify); see `slapjax.export.writer`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m slapjax export",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--exp", default=None, help="experiment name: the run is runs/<exp>")
+    parser.add_argument("--workdir", default=None, help="run folder (overrides --exp)")
+    parser.add_argument("--out", default=None, help="export folder (default: <workdir>/export)")
+    parser.add_argument("--step", type=int, default=None, help="checkpoint step (default: last)")
+    parser.add_argument(
+        "--no-verify",
+        dest="verify",
+        action="store_false",
+        help="skip the torch-vs-JAX check of the new folder",
+    )
+    args = parser.parse_args(argv)
+    if args.workdir is None and args.exp is None:
+        parser.error("give --workdir RUN or --exp NAME")
+    workdir = args.workdir or os.path.join("runs", args.exp)
+    out = args.out or os.path.join(workdir, "export")
+
+    from slapjax.export import writer
+
+    try:
+        summary = writer.export_run(workdir, out, args.step, check=args.verify)
+    except writer.ExportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"exported {workdir} step {summary['step']} to {summary['folder']}")
+    for name, size in summary["files"].items():
+        print(f"  {name:<28} {size / 1e6:10.3f} MB")
+    if summary["max_abs_diff"] is not None:
+        print("torch vs JAX, max |diff|: " + json.dumps(summary["max_abs_diff"]))
+    return 0

@@ -1,0 +1,461 @@
+"""SLAP on PyTorch: load an export folder and predict task regions, with no JAX anywhere.
+
+    predictor = SlapPredictor.from_export("runs/synthetic/export")        # device="cuda" too
+    mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+    # mean [B, T, 3]: egocentric frame of each image (x forward, y left, z up), metres
+    # sigma [B, T]:   ground-plane standard deviation of the region, metres
+
+Needs torch, transformers, safetensors, numpy and PIL only (ftfy, when installed, is used
+to clean task text exactly as the trainer's tokenizer does). This file imports nothing else
+from slapjax, so a service can vendor it alone.
+
+What it reproduces (the export's head.json and preprocess.json spell out the numbers):
+
+* images: RGB, resized with PIL bicubic so the shorter side is the model's size, centre
+  cropped to a square, /255 in float32, normalised with CLIP's mean and std. This is CLIP's
+  own preprocessing and the one `python -m data_pipeline prepare` used to cut the training
+  frames, which were stored already square at the model's size; an image already at that
+  size is not resampled at all, so it gives exactly the trainer's numbers.
+* text: cleaned (ftfy, HTML entities, whitespace, lower case), CLIP BPE, start and end
+  tokens, truncated to the context length, zero padded. Every distinct string is embedded
+  once and cached for the life of the predictor, as the trainer caches its frozen E_L.
+* both embeddings L2-normalised, e / (|e| + 1e-6), then the head: its first layer is one
+  Linear over [e_v, e_l] split in an image part (with the bias) and a text part, so every
+  image is paired with every task by a broadcast add.
+
+`predict(images, tasks)`: `tasks` is one list of strings asked of every image (the result
+is the full [B, T] grid), or one list per image, all of the same length.
+
+Loading checks the folder against its manifest.json (file sizes and sha256) first, so a
+truncated, edited or missing file is reported by name before anything is parsed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import html
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import transformers
+from PIL import Image
+
+FORMAT = "slapjax-export"
+FORMAT_VERSION = 1
+MANIFEST = "manifest.json"
+CLIP_DIR = "clip"
+HEAD_WEIGHTS = "head.safetensors"
+HEAD_JSON = "head.json"
+PREPROCESS_JSON = "preprocess.json"
+README = "README.md"
+# Every file the predictor reads; the manifest must list each with its size and sha256.
+REQUIRED_FILES = (
+    f"{CLIP_DIR}/config.json",
+    f"{CLIP_DIR}/model.safetensors",
+    f"{CLIP_DIR}/tokenizer.json",
+    f"{CLIP_DIR}/tokenizer_config.json",
+    HEAD_WEIGHTS,
+    HEAD_JSON,
+    PREPROCESS_JSON,
+)
+# Shorter side to the model size with PIL bicubic, then a centre crop (CLIP's processor).
+RESIZE_MODE = "shortest_side_bicubic_center_crop"
+ACTIVATIONS = {"gelu_tanh": lambda x: F.gelu(x, approximate="tanh"), "gelu": F.gelu}
+
+try:  # The trainer's tokenizer runs ftfy first; without it, odd quotes may tokenize apart.
+    import ftfy
+except ImportError:  # pragma: no cover - ftfy is installed with the project
+    ftfy = None
+
+
+class ExportError(ValueError):
+    """An export folder is missing, incomplete or corrupted; the message names the file."""
+
+
+# =============================================================================
+# Reading and checking the folder
+# =============================================================================
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def read_json(folder: Path, name: str) -> dict:
+    path = folder / name
+    if not path.is_file():
+        raise ExportError(f"{path}: missing (not a complete slapjax export)")
+    try:
+        value = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ExportError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(value, dict):
+        raise ExportError(f"{path}: expected a JSON object, got {type(value).__name__}")
+    return value
+
+
+def field(spec: dict, key: str, kind, source: Path):
+    """spec[key], checked to be of `kind` (a type or tuple of types)."""
+    if key not in spec:
+        raise ExportError(f"{source}: missing field {key!r}")
+    value = spec[key]
+    # bool is an int to Python, never to a config reader.
+    if (isinstance(value, bool) and kind is not bool) or not isinstance(value, kind):
+        raise ExportError(f"{source}: field {key!r} has a bad value {value!r}")
+    return value
+
+
+def check_export(folder, verify_checksums: bool = True) -> dict:
+    """Checks `folder` against its manifest; returns the manifest. Raises ExportError."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ExportError(f"{folder}: export folder does not exist")
+    manifest = read_json(folder, MANIFEST)
+    source = folder / MANIFEST
+    if manifest.get("format") != FORMAT:
+        raise ExportError(f"{source}: not a slapjax export (format {manifest.get('format')!r})")
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ExportError(
+            f"{source}: format_version {version!r}, this predictor reads {FORMAT_VERSION}"
+        )
+    files = field(manifest, "files", dict, source)
+    for name in REQUIRED_FILES:
+        path = folder / name
+        if name not in files:
+            raise ExportError(f"{source}: does not list {name}")
+        if not path.is_file():
+            raise ExportError(f"{path}: missing (not a complete slapjax export)")
+        entry = files[name]
+        size = path.stat().st_size
+        if size != entry.get("size"):
+            raise ExportError(
+                f"{path}: corrupted or incomplete ({size} bytes, the export wrote "
+                f"{entry.get('size')})"
+            )
+        if verify_checksums and sha256_file(path) != entry.get("sha256"):
+            raise ExportError(f"{path}: corrupted (sha256 differs from {MANIFEST})")
+    return manifest
+
+
+# =============================================================================
+# The head
+# =============================================================================
+
+
+class AffordanceHead(torch.nn.Module):
+    """A_theta in torch, parameter names as in head.safetensors (see head.json)."""
+
+    def __init__(
+        self,
+        embedding_dim: int,
+        width: int,
+        depth: int,
+        sigma_min: float,
+        layer_norm_eps: float,
+        activation: str = "gelu_tanh",
+    ):
+        super().__init__()
+        self.sigma_min = float(sigma_min)
+        self.act = ACTIVATIONS[activation]
+        # One Linear over [e_v, e_l], split: the image part holds the bias.
+        self.in_image = torch.nn.Linear(embedding_dim, width)
+        self.in_text = torch.nn.Linear(embedding_dim, width, bias=False)
+        self.norm_0 = torch.nn.LayerNorm(width, eps=layer_norm_eps)
+        self.hidden = [f"dense_{i}" for i in range(1, depth - 1)]
+        for i in range(1, depth - 1):
+            self.add_module(f"dense_{i}", torch.nn.Linear(width, width))
+            self.add_module(f"norm_{i}", torch.nn.LayerNorm(width, eps=layer_norm_eps))
+        self.out = torch.nn.Linear(width, 4)
+
+    def forward(self, e_v: torch.Tensor, e_l: torch.Tensor):
+        """e_v [B, D], e_l [B, T, D] (normalised) -> mean [B, T, 3], sigma [B, T]."""
+        h = self.in_image(e_v)[:, None, :] + self.in_text(e_l)
+        h = self.act(self.norm_0(h))
+        for i in range(1, len(self.hidden) + 1):
+            h = self.act(getattr(self, f"norm_{i}")(getattr(self, f"dense_{i}")(h)))
+        out = self.out(h)
+        return out[..., :3], F.softplus(out[..., 3]) + self.sigma_min
+
+
+def load_head(folder: Path, spec: dict) -> AffordanceHead:
+    from safetensors.torch import load_file
+
+    source = folder / HEAD_JSON
+    depth = field(spec, "depth", int, source)
+    if depth < 2:
+        raise ExportError(f"{source}: field 'depth' must be >= 2, got {depth}")
+    activation = field(spec, "activation", str, source)
+    if activation not in ACTIVATIONS:
+        raise ExportError(
+            f"{source}: unknown activation {activation!r} (known: {', '.join(ACTIVATIONS)})"
+        )
+    head = AffordanceHead(
+        embedding_dim=field(spec, "embedding_dim", int, source),
+        width=field(spec, "width", int, source),
+        depth=depth,
+        sigma_min=field(spec, "sigma_min", (int, float), source),
+        layer_norm_eps=field(spec, "layer_norm_eps", (int, float), source),
+        activation=activation,
+    )
+    path = folder / HEAD_WEIGHTS
+    try:
+        tensors = load_file(str(path))
+    except Exception as e:  # safetensors raises its own error types for bad headers
+        raise ExportError(f"{path}: cannot be read as safetensors ({e})") from None
+    expected = head.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise ExportError(
+            f"{path}: does not match {HEAD_JSON} (missing {missing}, unexpected {unexpected})"
+        )
+    for name, value in tensors.items():
+        if tuple(value.shape) != tuple(expected[name].shape):
+            raise ExportError(
+                f"{path}: {name} has shape {tuple(value.shape)}, {HEAD_JSON} implies "
+                f"{tuple(expected[name].shape)}"
+            )
+        if not torch.isfinite(value).all():
+            raise ExportError(f"{path}: {name} holds non-finite values")
+    head.load_state_dict({k: v.float() for k, v in tensors.items()})
+    return head.eval()
+
+
+# =============================================================================
+# Preprocessing
+# =============================================================================
+
+
+def clean_text(text: str) -> str:
+    """The trainer tokenizer's cleaning: ftfy, HTML entities twice, whitespace, lower case."""
+    if ftfy is not None:
+        text = ftfy.fix_text(text)
+    text = html.unescape(html.unescape(text)).strip()
+    return " ".join(text.split()).lower()
+
+
+def _as_arrays(images) -> list[np.ndarray]:
+    """Images in any accepted form -> list of uint8 [H, W, 3] arrays."""
+    if isinstance(images, (str, Path)):
+        with Image.open(images) as image:
+            return [np.asarray(image.convert("RGB"))]
+    if isinstance(images, Image.Image):
+        return [np.asarray(images.convert("RGB"))]
+    if isinstance(images, torch.Tensor):
+        images = images.detach().cpu().numpy()
+    if isinstance(images, np.ndarray):
+        if images.dtype != np.uint8 or images.ndim not in (3, 4) or images.shape[-1] != 3:
+            raise ValueError(
+                f"images must be uint8 [H, W, 3] or [B, H, W, 3], got {images.dtype} {images.shape}"
+            )
+        return [images] if images.ndim == 3 else list(images)
+    if isinstance(images, Sequence) and len(images) > 0:
+        return [a for image in images for a in _as_arrays(image)]
+    raise TypeError(
+        "images must be a path, a PIL image, a uint8 array or tensor, or a non-empty list of "
+        f"those; got {type(images).__name__}"
+    )
+
+
+def square_crop(array: np.ndarray, size: int) -> np.ndarray:
+    """CLIP's resize (shorter side to `size`, PIL bicubic) and centre crop, in uint8.
+
+    An image already `size` x `size` comes back untouched.
+    """
+    height, width = array.shape[:2]
+    if (height, width) == (size, size):
+        return array
+    short, long = min(height, width), max(height, width)
+    new_long = int(size * long / short)
+    new_size = (size, new_long) if width <= height else (new_long, size)  # PIL: (w, h)
+    image = Image.fromarray(array)
+    if new_size != image.size:
+        image = image.resize(new_size, resample=Image.Resampling.BICUBIC)
+    array = np.asarray(image)
+    top, left = (array.shape[0] - size) // 2, (array.shape[1] - size) // 2
+    return array[top : top + size, left : left + size]
+
+
+# =============================================================================
+# The predictor
+# =============================================================================
+
+
+class SlapPredictor:
+    """An export loaded in torch: `predict(images, tasks) -> (mean [B, T, 3], sigma [B, T])`."""
+
+    def __init__(self, clip_model, tokenizer, head: AffordanceHead, preprocess: dict, device):
+        self.clip = clip_model
+        self.tokenizer = tokenizer
+        self.head = head
+        self.preprocess = preprocess
+        self.device = torch.device(device)
+        self.image_size = int(preprocess["image_size"])
+        self.context_length = int(preprocess["text"]["context_length"])
+        self.norm_eps = float(preprocess["embeddings"]["eps"])
+        self._mean = torch.tensor(preprocess["mean"], dtype=torch.float32).view(1, 3, 1, 1)
+        self._std = torch.tensor(preprocess["std"], dtype=torch.float32).view(1, 3, 1, 1)
+        self._text: dict[str, torch.Tensor] = {}
+
+    # ------------------------------------------------------------------ loading
+
+    @classmethod
+    def from_export(
+        cls, folder, device: str | torch.device = "cpu", verify_checksums: bool = True
+    ) -> SlapPredictor:
+        """Loads an export folder; ExportError names any missing, bad or corrupted file."""
+        folder = Path(folder)
+        check_export(folder, verify_checksums=verify_checksums)
+        head_spec = read_json(folder, HEAD_JSON)
+        pre = read_json(folder, PREPROCESS_JSON)
+        _check_preprocess(pre, folder / PREPROCESS_JSON)
+        head = load_head(folder, head_spec)
+
+        clip_dir = folder / CLIP_DIR
+        try:
+            clip_model, info = transformers.CLIPModel.from_pretrained(
+                clip_dir, output_loading_info=True
+            )
+        except Exception as e:
+            raise ExportError(f"{clip_dir}: transformers cannot load this CLIP ({e})") from None
+        bad = {k: v for k, v in info.items() if k != "error_msgs" and v}
+        if bad or info.get("error_msgs"):
+            raise ExportError(f"{clip_dir / 'model.safetensors'}: does not fit config.json {bad}")
+        try:
+            tokenizer = transformers.CLIPTokenizer.from_pretrained(clip_dir)
+        except Exception as e:
+            raise ExportError(f"{clip_dir / 'tokenizer.json'}: cannot be loaded ({e})") from None
+
+        config = clip_model.config
+        dim = config.projection_dim
+        if head.in_image.in_features != dim:
+            raise ExportError(
+                f"{folder / HEAD_JSON}: embedding_dim {head.in_image.in_features} differs from "
+                f"the CLIP projection_dim {dim} in {clip_dir / 'config.json'}"
+            )
+        if pre["image_size"] != config.vision_config.image_size:
+            raise ExportError(
+                f"{folder / PREPROCESS_JSON}: image_size {pre['image_size']} differs from "
+                f"{config.vision_config.image_size} in {clip_dir / 'config.json'}"
+            )
+        clip_model.eval().to(device)
+        return cls(clip_model, tokenizer, head.to(device), pre, device)
+
+    # ------------------------------------------------------------------ towers
+
+    def pixels(self, images) -> torch.Tensor:
+        """Images (see `_as_arrays`) -> CLIP-normalised float32 [B, 3, S, S] on the device."""
+        arrays = [square_crop(a, self.image_size) for a in _as_arrays(images)]
+        x = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
+        return ((x - self._mean) / self._std).to(self.device)
+
+    def _normalize(self, x: torch.Tensor) -> torch.Tensor:
+        return x / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + self.norm_eps)
+
+    @staticmethod
+    def _features(out) -> torch.Tensor:
+        # transformers 5 returns a model output whose pooler_output is the projection;
+        # earlier versions return the tensor itself.
+        return out if isinstance(out, torch.Tensor) else out.pooler_output
+
+    @torch.inference_mode()
+    def image_embeddings(self, images, batch_size: int = 64) -> torch.Tensor:
+        """Normalised E_V embeddings [B, D]."""
+        pixels = self.pixels(images)
+        out = [
+            self._features(self.clip.get_image_features(pixel_values=pixels[i : i + batch_size]))
+            for i in range(0, len(pixels), batch_size)
+        ]
+        return self._normalize(torch.cat(out).float())
+
+    def token_ids(self, texts: Sequence[str]) -> torch.Tensor:
+        """Token ids [N, context] as the trainer's tokenizer makes them (zero padded)."""
+        rows = self.tokenizer(
+            [clean_text(t) for t in texts],
+            add_special_tokens=True,
+            truncation=True,
+            max_length=self.context_length,
+        )["input_ids"]
+        ids = torch.zeros((len(rows), self.context_length), dtype=torch.long)
+        for i, row in enumerate(rows):
+            ids[i, : len(row)] = torch.tensor(row, dtype=torch.long)
+        return ids
+
+    @torch.inference_mode()
+    def text_embeddings(self, texts: Sequence[str], batch_size: int = 256) -> torch.Tensor:
+        """Normalised E_L embeddings [N, D]; each distinct string runs the tower once."""
+        texts = [str(t) for t in texts]
+        missing = list(dict.fromkeys(t for t in texts if t not in self._text))
+        for i in range(0, len(missing), batch_size):
+            chunk = missing[i : i + batch_size]
+            ids = self.token_ids(chunk).to(self.device)
+            emb = self._normalize(self._features(self.clip.get_text_features(input_ids=ids)))
+            self._text.update(zip(chunk, emb.float(), strict=True))
+        return torch.stack([self._text[t] for t in texts])
+
+    # ------------------------------------------------------------------ regions
+
+    @torch.inference_mode()
+    def predict(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor]:
+        """mean [B, T, 3] (metres, egocentric: x forward, y left, z up) and sigma [B, T] (metres).
+
+        `tasks`: a string, a list of T strings asked of every image, or a list of B lists of T
+        strings (one per image).
+        """
+        e_v = self.image_embeddings(images)
+        grid = _task_grid(tasks, len(e_v))
+        flat = [t for row in grid for t in row]
+        e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
+        return self.head(e_v, e_l)
+
+
+def _task_grid(tasks, batch: int) -> list[list[str]]:
+    if isinstance(tasks, str):
+        tasks = [tasks]
+    tasks = list(tasks)
+    if not tasks:
+        raise ValueError("predict needs at least one task string")
+    if all(isinstance(t, str) for t in tasks):
+        return [tasks] * batch
+    if len(tasks) != batch or any(isinstance(t, str) or not t for t in tasks):
+        raise ValueError(
+            f"tasks must be a list of strings or {batch} non-empty lists (one per image)"
+        )
+    rows = [[str(t) for t in row] for row in tasks]
+    if len({len(r) for r in rows}) != 1:
+        raise ValueError(
+            f"every image needs the same number of tasks, got {[len(r) for r in rows]}"
+        )
+    return rows
+
+
+def _check_preprocess(pre: dict, source: Path) -> None:
+    size = field(pre, "image_size", int, source)
+    resize = field(pre, "resize", str, source)
+    if resize != RESIZE_MODE:
+        raise ExportError(f"{source}: resize {resize!r}, this predictor does {RESIZE_MODE!r}")
+    if size <= 0:
+        raise ExportError(f"{source}: field 'image_size' must be positive, got {size}")
+    for key in ("mean", "std"):
+        value = field(pre, key, list, source)
+        if len(value) != 3 or not all(
+            isinstance(v, (int, float)) and math.isfinite(v) for v in value
+        ):
+            raise ExportError(f"{source}: field {key!r} must be 3 numbers, got {value!r}")
+    if any(v <= 0 for v in pre["std"]):
+        raise ExportError(f"{source}: field 'std' must be positive, got {pre['std']!r}")
+    field(field(pre, "text", dict, source), "context_length", int, source)
+    embeddings = field(pre, "embeddings", dict, source)
+    if field(embeddings, "l2_normalize", bool, source) is not True:
+        raise ExportError(f"{source}: this predictor needs embeddings.l2_normalize = true")
+    field(embeddings, "eps", (int, float), source)

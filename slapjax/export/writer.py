@@ -1,0 +1,348 @@
+"""Writes a trained run as an export folder for the PyTorch service (the JAX side).
+
+    summary = export_run("runs/smoke", "runs/smoke/export", step=None)
+
+The folder (see `slapjax.export`) is built in a temporary sibling, checked, and renamed into
+place, so `out` is either the old export, the new one, or absent: never half written. By
+default the check loads the new folder with the torch predictor and compares it with the JAX
+model on random images and a few task strings (tolerance 1e-4 on embeddings, means in metres
+and sigma); a failed check leaves no folder.
+
+Conversions (Flax -> torch), one line each in `head_tensors`: a Dense kernel [in, out] becomes
+a Linear weight [out, in]; a LayerNorm scale becomes its weight. The CLIP towers go through
+`slapjax.clip.save_hf`, whose names are transformers' own.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from slapjax import clip as clip_lib
+from slapjax import model as model_lib
+from slapjax import text_cache, train
+from slapjax.export import torch_predictor as tp
+from slapjax.export.torch_predictor import ExportError
+
+# flax.linen.LayerNorm's default epsilon, which AffordanceHead uses (CLIP's own is 1e-5).
+HEAD_LAYER_NORM_EPS = 1e-6
+# model.normalize's epsilon: e / (|e| + eps).
+EMBEDDING_EPS = 1e-6
+VERIFY_TASKS = ("turn on the stove", "wash the dishes in the sink", "Open the fridge.")
+
+
+# =============================================================================
+# The pieces of the folder
+# =============================================================================
+
+
+def head_tensors(head_params, depth: int) -> dict[str, np.ndarray]:
+    """Flax head params -> torch-named float32 tensors (Linear weight [out, in])."""
+    dense = ["in_image", "in_text", *[f"dense_{i}" for i in range(1, depth - 1)], "out"]
+    norms = [f"norm_{i}" for i in range(depth - 1)]
+    unknown = sorted(set(head_params) - set(dense) - set(norms))
+    if unknown:
+        raise ExportError(f"the head has layers the exporter does not know: {unknown}")
+    out = {}
+    for name in dense:
+        out[f"{name}.weight"] = np.asarray(head_params[name]["kernel"], np.float32).T
+        if "bias" in head_params[name]:
+            out[f"{name}.bias"] = np.asarray(head_params[name]["bias"], np.float32)
+    for name in norms:
+        out[f"{name}.weight"] = np.asarray(head_params[name]["scale"], np.float32)
+        out[f"{name}.bias"] = np.asarray(head_params[name]["bias"], np.float32)
+    # Contiguous copies: safetensors writes raw buffers.
+    return {k: np.ascontiguousarray(v) for k, v in out.items()}
+
+
+def head_spec(config, clip_config, source: dict) -> dict:
+    """head.json: what the torch side needs to rebuild A_theta, and its conventions."""
+    dim, width, depth = (
+        clip_config.projection_dim,
+        int(config.model.head_width),
+        int(config.model.head_depth),
+    )
+    layers = [
+        dict(name="in_image", type="linear", input="e_v", in_features=dim, out_features=width,
+             bias=True),
+        dict(name="in_text", type="linear", input="e_l", in_features=dim, out_features=width,
+             bias=False),
+        dict(name="norm_0", type="layer_norm", features=width),
+    ]  # fmt: skip
+    for i in range(1, depth - 1):
+        layers += [
+            dict(name=f"dense_{i}", type="linear", in_features=width, out_features=width,
+                 bias=True),
+            dict(name=f"norm_{i}", type="layer_norm", features=width),
+        ]  # fmt: skip
+    layers.append(dict(name="out", type="linear", in_features=width, out_features=4, bias=True))
+    return {
+        "format": "slapjax-head",
+        "embedding_dim": dim,
+        "width": width,
+        "depth": depth,
+        "sigma_min": float(config.model.sigma_min),
+        "activation": "gelu_tanh",
+        "activation_note": "GELU, tanh approximation: torch.nn.functional.gelu(x, "
+        "approximate='tanh') (flax.linen.gelu's default)",
+        "layer_norm_eps": HEAD_LAYER_NORM_EPS,
+        "layers": layers,
+        "weight_layout": "torch: Linear weight [out_features, in_features], bias [out]; "
+        "LayerNorm weight (scale) and bias [features]",
+        "inputs": "e_v [B, D] image and e_l [B, T, D] text embeddings, each L2-normalised "
+        "(preprocess.json: embeddings)",
+        "forward": [
+            "h = in_image(e_v)[:, None, :] + in_text(e_l)",
+            "h = gelu_tanh(norm_0(h))",
+            *[f"h = gelu_tanh(norm_{i}(dense_{i}(h)))" for i in range(1, depth - 1)],
+            "o = out(h)",
+            "mean = o[..., 0:3]",
+            "sigma = softplus(o[..., 3]) + sigma_min",
+        ],
+        "first_layer": "one Linear over concat([e_v, e_l]) split in two: weight = "
+        "cat([in_image.weight, in_text.weight], dim=1), bias = in_image.bias",
+        "output": {
+            "mean": "[B, T, 3] head position of the person doing the task, metres, in the "
+            "image's egocentric frame: origin at the camera, x forward (viewing direction on "
+            "the ground plane), y left, z up (gravity)",
+            "sigma": "[B, T] standard deviation of the isotropic ground-plane Gaussian of "
+            "where to stand, metres: softplus(raw) + sigma_min",
+        },
+        "source": source,
+    }
+
+
+def preprocess_spec(clip_config) -> dict:
+    return {
+        "format": "slapjax-preprocess",
+        "image_size": int(clip_config.vision.image_size),
+        "channels": "RGB",
+        "resize": tp.RESIZE_MODE,
+        "resize_note": "shorter side to image_size with PIL bicubic, long side "
+        "int(image_size * long / short), then a centre crop at ((h - S) // 2, (w - S) // 2); "
+        "an image already image_size square is used as is. The training frames were cut this "
+        "way by `python -m data_pipeline prepare` and stored square at image_size.",
+        "rescale": 1.0 / 255.0,
+        "mean": [float(v) for v in clip_lib.CLIP_MEAN],
+        "std": [float(v) for v in clip_lib.CLIP_STD],
+        "pixel_values": "float32 [B, 3, S, S] = (uint8 / 255 - mean) / std",
+        "text": {
+            "tokenizer": "clip/tokenizer.json (CLIP BPE, transformers.CLIPTokenizer)",
+            "clean": "ftfy.fix_text, html.unescape twice, collapse whitespace, lower case",
+            "context_length": int(clip_config.text.max_position_embeddings),
+            "ids": "<|startoftext|> text <|endoftext|>, truncated to context_length, "
+            "zero padded; pooled at the first <|endoftext|>",
+        },
+        "embeddings": {
+            "l2_normalize": True,
+            "eps": EMBEDDING_EPS,
+            "formula": "e / (||e||_2 + eps), for get_image_features and get_text_features",
+        },
+    }
+
+
+def write_tokenizer(clip_dir: Path, context_length: int) -> None:
+    """The trainer's BPE tables as a transformers CLIPTokenizer (tokenizer.json)."""
+    import transformers
+
+    bpe = clip_lib.Tokenizer(context_length=context_length)
+    hf = transformers.CLIPTokenizer(
+        vocab=dict(bpe.encoder),
+        merges=[tuple(m) for m in bpe.merges],
+        model_max_length=context_length,
+    )
+    hf.save_pretrained(str(clip_dir))
+
+
+README_TEXT = """\
+# SLAP export ({dim}-d CLIP embeddings, {size} px images)
+
+From `{workdir}` at step {step}. Load it with PyTorch alone:
+
+```python
+from slapjax.export.torch_predictor import SlapPredictor  # or vendor that one file
+predictor = SlapPredictor.from_export("{name}")
+mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+```
+
+- `clip/`: a `transformers.CLIPModel` folder (config.json, model.safetensors) holding the
+  trained vision tower E_V and the frozen text tower E_L, and its `CLIPTokenizer`.
+- `head.safetensors`, `head.json`: the head A_theta ({depth} layers, width {width}, GELU
+  (tanh approximation), LayerNorm eps {eps}); `head.json` lists its layers and forward pass.
+- `preprocess.json`: images RGB, shorter side to {size} (PIL bicubic), centre crop, /255,
+  CLIP mean/std; both embeddings L2-normalised before the head.
+- `manifest.json`: size and sha256 of every file the predictor reads.
+
+Outputs, per (image, task): `mean` [3], the head position of the person doing the task in
+the image's egocentric frame (origin at the camera, x forward, y left, z up; metres), and
+`sigma`, the ground-plane standard deviation of where they stand (metres,
+softplus(raw) + {sigma_min}).
+"""
+
+
+def write_manifest(folder: Path) -> dict:
+    files = {}
+    for name in tp.REQUIRED_FILES:
+        path = folder / name
+        files[name] = {"size": path.stat().st_size, "sha256": tp.sha256_file(path)}
+    manifest = {"format": tp.FORMAT, "format_version": tp.FORMAT_VERSION, "files": files}
+    (folder / tp.MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return manifest
+
+
+# =============================================================================
+# Checking the folder against JAX
+# =============================================================================
+
+
+def jax_predictions(params, clip_config, head, images_uint8, tasks) -> dict[str, np.ndarray]:
+    """The JAX model's embeddings and regions for every image x every task (float32)."""
+    clip_config = clip_config.replace(dtype="float32")
+    e_v = jax.jit(lambda p, x: model_lib.image_embeddings(p, clip_config, x))(
+        params["clip"], jnp.asarray(images_uint8)
+    )
+    e_l = text_cache.embed_strings(
+        params["clip"], clip_config, list(tasks), batch_size=len(tasks), progress=False
+    )
+    grid = jnp.broadcast_to(jnp.asarray(e_l)[None], (len(images_uint8), *e_l.shape))
+    mu, sigma = head.apply({"params": params["head"]}, e_v, grid)
+    return {k: np.asarray(v) for k, v in dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma).items()}
+
+
+def verify(folder: Path, params, clip_config, head, atol: float = 1e-4) -> dict[str, float]:
+    """Max |torch - JAX| on random images and VERIFY_TASKS; ExportError beyond `atol`."""
+    size = clip_config.vision.image_size
+    images = np.random.default_rng(0).integers(0, 256, (3, size, size, 3), dtype=np.uint8)
+    ref = jax_predictions(params, clip_config, head, images, VERIFY_TASKS)
+    predictor = tp.SlapPredictor.from_export(folder)
+    mean, sigma = predictor.predict(images, list(VERIFY_TASKS))
+    got = {
+        "e_v": predictor.image_embeddings(images),
+        "e_l": predictor.text_embeddings(list(VERIFY_TASKS)),
+        "mean": mean,
+        "sigma": sigma,
+    }
+    diffs = {k: float(np.abs(got[k].cpu().numpy() - ref[k]).max()) for k in ref}
+    bad = {k: v for k, v in diffs.items() if not v <= atol}
+    if bad:
+        raise ExportError(
+            f"the torch predictor disagrees with JAX beyond {atol}: "
+            + ", ".join(f"{k} max |diff| {v:.3g}" for k, v in bad.items())
+        )
+    return diffs
+
+
+# =============================================================================
+# The export
+# =============================================================================
+
+
+def checkpoint_steps(workdir: Path) -> list[int]:
+    folder = workdir / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
+
+
+def _check_target(out: Path) -> None:
+    # Only an earlier export (or an empty folder) may be replaced: never a user's folder.
+    if out.exists() and not (
+        out.is_dir() and (not any(out.iterdir()) or (out / tp.MANIFEST).is_file())
+    ):
+        raise ExportError(f"{out}: exists and is not an export folder; refusing to replace it")
+
+
+def export_run(
+    workdir, out, step: int | None = None, *, check: bool = True, atol: float = 1e-4
+) -> dict:
+    """Writes the export of `workdir` (latest step by default) to `out`; returns a summary."""
+    workdir, out = Path(workdir).absolute(), Path(out).absolute()
+    if not (workdir / "config.json").is_file():
+        raise ExportError(f"{workdir}: not a training run (no config.json)")
+    steps = checkpoint_steps(workdir)
+    if not steps:
+        raise ExportError(f"{workdir / 'checkpoints'}: holds no checkpoint")
+    if step is not None and step not in steps:
+        raise ExportError(
+            f"{workdir / 'checkpoints'}: no step {step} (have {', '.join(map(str, steps))})"
+        )
+    _check_target(out)
+    try:
+        config, clip_config, params = train.load_params(str(workdir), step)
+    except train.TrainingError as e:
+        raise ExportError(str(e)) from None
+    step = steps[-1] if step is None else step
+    head = model_lib.head_from_config(config)
+    source = {
+        "workdir": str(workdir),
+        "step": int(step),
+        "clip_preset": str(config.clip.get("preset", "")),
+        "trained_compute_dtype": str(config.model.dtype),
+    }
+
+    from safetensors.numpy import save_file
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        clip_lib.save_hf(clip_config, params["clip"], tmp / tp.CLIP_DIR)
+        pre = preprocess_spec(clip_config)
+        write_tokenizer(tmp / tp.CLIP_DIR, pre["text"]["context_length"])
+        spec = head_spec(config, clip_config, source)
+        save_file(
+            head_tensors(params["head"], spec["depth"]),
+            str(tmp / tp.HEAD_WEIGHTS),
+            metadata={"format": "pt"},
+        )
+        (tmp / tp.HEAD_JSON).write_text(json.dumps(spec, indent=2) + "\n")
+        (tmp / tp.PREPROCESS_JSON).write_text(json.dumps(pre, indent=2) + "\n")
+        (tmp / tp.README).write_text(
+            README_TEXT.format(
+                dim=spec["embedding_dim"],
+                size=pre["image_size"],
+                workdir=workdir,
+                step=step,
+                name=out.name,
+                depth=spec["depth"],
+                width=spec["width"],
+                eps=spec["layer_norm_eps"],
+                sigma_min=spec["sigma_min"],
+            )
+        )
+        write_manifest(tmp)
+        _open_permissions(tmp)
+        diffs = verify(tmp, params, clip_config, head, atol) if check else None
+        _replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    files = {
+        str(p.relative_to(out)): p.stat().st_size for p in sorted(out.rglob("*")) if p.is_file()
+    }
+    return {"folder": str(out), "step": int(step), "files": files, "max_abs_diff": diffs}
+
+
+def _open_permissions(folder: Path) -> None:
+    """rwxr-xr-x / rw-r--r-- under the umask: temporary folders and safetensors start private."""
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in [folder, *folder.rglob("*")]:
+        os.chmod(path, (0o755 if path.is_dir() else 0o644) & ~umask)
+
+
+def _replace(tmp: Path, out: Path) -> None:
+    """Renames `tmp` to `out`; an earlier export is moved aside first and deleted after."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+    os.replace(out, old / out.name)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)

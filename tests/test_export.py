@@ -1,0 +1,347 @@
+"""Export for the PyTorch service: the folder, torch-vs-JAX parity, no JAX on the torch side,
+clear errors for broken folders, atomic writes, and the predict command."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+import transformers
+from PIL import Image
+from safetensors.numpy import load_file, save_file
+
+from data_pipeline import builder
+from slapjax import clip as clip_lib
+from slapjax import config as cfg
+from slapjax import model, text_cache, train
+from slapjax.export import cli as export_cli
+from slapjax.export import torch_predictor as tp
+from slapjax.export import writer
+
+sys.path.insert(0, os.path.dirname(__file__))
+import scene_fixture  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TASKS = [
+    "turn on the stove",
+    "Wash   the DISHES!!",
+    "don’t touch the café’s knife &amp; fork",  # ftfy and HTML cleaning
+    " ".join(["open the fridge"] * 30),  # longer than the context: truncated
+]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    """A one-step smoke run, exported with `python -m slapjax export --exp smoke` (verified)."""
+    root = tmp_path_factory.mktemp("export")
+    scene_fixture.write_scenes(root / "prepared")
+    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
+    config = cfg.load_experiment(
+        "smoke", None, [f"data.dir={root / 'tfds'}", "train.epochs=1", "train.batch_size=8"]
+    )
+    workdir = root / "runs" / "smoke"
+    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
+    cwd = os.getcwd()
+    os.chdir(root)  # --exp NAME means runs/NAME, exported to runs/NAME/export
+    try:
+        assert export_cli.main(["--exp", "smoke"]) == 0
+    finally:
+        os.chdir(cwd)
+    _, clip_config, params = train.load_params(str(workdir))
+    return dict(
+        root=root,
+        workdir=workdir,
+        export=workdir / "export",
+        config=config,
+        clip_config=clip_config,
+        params=params,
+    )
+
+
+@pytest.fixture(scope="module")
+def predictor(run):
+    return tp.SlapPredictor.from_export(run["export"])
+
+
+def random_images(run, n, seed):
+    size = run["clip_config"].vision.image_size
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def jax_regions(run, images, grid):
+    """JAX predictions for per-image task lists `grid` [B][T]."""
+    params, clip_config = run["params"], run["clip_config"]
+    flat = [t for row in grid for t in row]
+    e_l = text_cache.embed_strings(params["clip"], clip_config, flat, progress=False)
+    e_l = e_l.reshape(len(grid), len(grid[0]), -1)
+    e_v = model.image_embeddings(params["clip"], clip_config, jnp.asarray(images))
+    head = model.head_from_config(run["config"])
+    mu, sigma = head.apply({"params": params["head"]}, e_v, jnp.asarray(e_l))
+    return np.asarray(mu), np.asarray(sigma)
+
+
+# =============================================================================
+# The folder
+# =============================================================================
+
+
+def test_folder_holds_the_trained_run(run):
+    export = run["export"]
+    names = sorted(str(p.relative_to(export)) for p in export.rglob("*") if p.is_file())
+    assert names == sorted([*tp.REQUIRED_FILES, "manifest.json", "README.md"])
+    # Nothing left beside it: the temporary build folder was renamed into place.
+    assert sorted(p.name for p in export.parent.iterdir() if p.name.startswith(".")) == []
+    # The exported CLIP is the run's, bit for bit: trained vision tower, frozen text tower.
+    _, exported = clip_lib.load(export / "clip")
+    for a, b in zip(jax.tree.leaves(exported), jax.tree.leaves(run["params"]["clip"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    spec = json.loads((export / "head.json").read_text())
+    assert spec["layer_norm_eps"] == 1e-6 and spec["activation"] == "gelu_tanh"
+    assert (spec["width"], spec["depth"]) == (64, 4)
+    assert [layer["name"] for layer in spec["layers"]] == [
+        "in_image", "in_text", "norm_0", "dense_1", "norm_1", "dense_2", "norm_2", "out"
+    ]  # fmt: skip
+    head = load_file(str(export / "head.safetensors"))
+    np.testing.assert_array_equal(
+        head["in_image.weight"], run["params"]["head"]["in_image"]["kernel"].T
+    )
+    assert "in_text.bias" not in head
+    pre = json.loads((export / "preprocess.json").read_text())
+    assert pre["image_size"] == 32 and pre["embeddings"]["l2_normalize"] is True
+    assert oct(export.stat().st_mode & 0o777) == oct(0o755 & ~current_umask())
+
+
+def current_umask():
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def test_transformers_clip_reproduces_jax_embeddings(run):
+    clip_model, info = transformers.CLIPModel.from_pretrained(
+        run["export"] / "clip", output_loading_info=True
+    )
+    assert not any(info[k] for k in ("missing_keys", "unexpected_keys", "mismatched_keys")), info
+    clip_model.eval()
+    params, clip_config = run["params"]["clip"], run["clip_config"]
+    images = random_images(run, 3, seed=1)
+    pixels = np.asarray(model.preprocess_pixels(jnp.asarray(images), clip_config.vision.image_size))
+    ids = clip_lib.tokenize(TASKS)
+    with torch.no_grad():
+        e_v = clip_model.get_image_features(
+            pixel_values=torch.from_numpy(pixels).permute(0, 3, 1, 2)
+        ).pooler_output
+        e_l = clip_model.get_text_features(input_ids=torch.from_numpy(ids).long()).pooler_output
+    np.testing.assert_allclose(
+        e_v.numpy(), clip_lib.encode_image(params, clip_config, pixels), atol=1e-4
+    )
+    np.testing.assert_allclose(
+        e_l.numpy(), clip_lib.encode_text(params, clip_config, ids), atol=1e-4
+    )
+
+
+# =============================================================================
+# The torch predictor
+# =============================================================================
+
+
+def test_torch_predictor_matches_jax(run, predictor):
+    images = random_images(run, 4, seed=2)
+    mean, sigma = predictor.predict(images, TASKS)
+    assert mean.shape == (4, len(TASKS), 3) and sigma.shape == (4, len(TASKS))
+    assert isinstance(mean, torch.Tensor) and bool((sigma > 0).all())
+    ref_mu, ref_sigma = jax_regions(run, images, [TASKS] * 4)
+    np.testing.assert_allclose(mean.numpy(), ref_mu, atol=1e-4)
+    np.testing.assert_allclose(sigma.numpy(), ref_sigma, atol=1e-4)
+    # One task list per image, and images as a list of PIL images.
+    grid = [["turn on the stove", "cut bread"], ["wash a pan", "turn on the stove"]]
+    pil = [Image.fromarray(a) for a in images[:2]]
+    mean, sigma = predictor.predict(pil, grid)
+    ref_mu, ref_sigma = jax_regions(run, images[:2], grid)
+    np.testing.assert_allclose(mean.numpy(), ref_mu, atol=1e-4)
+    np.testing.assert_allclose(sigma.numpy(), ref_sigma, atol=1e-4)
+
+
+def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypatch):
+    ids = predictor.token_ids(TASKS).numpy()
+    np.testing.assert_array_equal(ids, clip_lib.tokenize(TASKS))
+    calls = []
+    real = predictor.clip.get_text_features
+    monkeypatch.setattr(
+        predictor.clip,
+        "get_text_features",
+        lambda input_ids: calls.append(len(input_ids)) or real(input_ids=input_ids),
+    )
+    predictor.text_embeddings(["a new task", "turn on the stove", "a new task"])
+    predictor.text_embeddings(["a new task", "another new task"])
+    assert calls == [1, 1]  # "turn on the stove" was cached by the parity test
+
+
+def test_other_image_sizes_get_clip_preprocessing(predictor):
+    image = np.random.default_rng(3).integers(0, 256, (45, 70, 3), dtype=np.uint8)
+    np.testing.assert_allclose(
+        predictor.pixels(image).permute(0, 2, 3, 1).numpy(),
+        clip_lib.preprocess_images(image, predictor.image_size),
+        atol=1e-6,
+    )
+
+
+NO_JAX = """
+import sys
+for name in ("jax", "jaxlib", "flax", "optax", "orbax"):
+    sys.modules[name] = None  # `import jax` now raises ImportError
+try:
+    import jax
+    raise SystemExit("jax was importable")
+except ImportError:
+    pass
+import numpy as np
+from slapjax.export.torch_predictor import SlapPredictor
+from slapjax.export import predict_cli
+export, images, out = sys.argv[1:4]
+p = SlapPredictor.from_export(export)
+mean, sigma = p.predict(np.load(images), ["turn on the stove", "wash the dishes"])
+np.savez(out, mean=mean.numpy(), sigma=sigma.numpy())
+code = predict_cli.main(["--export", export, "--image", sys.argv[4], "--out", sys.argv[5],
+                         "--task", "turn on the stove", "--task", "wash the dishes"])
+assert not [m for m in sys.modules if m.split(".")[0] in ("jax", "flax") and sys.modules[m]]
+sys.exit(code)
+"""
+
+
+def test_predictor_and_predict_cli_run_without_jax(run, predictor, tmp_path):
+    images = random_images(run, 2, seed=4)
+    np.save(tmp_path / "images.npy", images)
+    photo = np.random.default_rng(5).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    Image.fromarray(photo).save(tmp_path / "photo.jpg")
+    res = subprocess.run(
+        [
+            sys.executable, "-c", NO_JAX, str(run["export"]), str(tmp_path / "images.npy"),
+            str(tmp_path / "out.npz"), str(tmp_path / "photo.jpg"), str(tmp_path / "plot.png"),
+        ],
+        cwd=REPO, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    got = np.load(tmp_path / "out.npz")
+    mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+    np.testing.assert_allclose(got["mean"], mean.numpy(), atol=1e-6)
+    np.testing.assert_allclose(got["sigma"], sigma.numpy(), atol=1e-6)
+    assert "'turn on the stove': stand" in res.stdout and "sigma" in res.stdout
+    with Image.open(tmp_path / "plot.png") as plot:
+        assert plot.size[0] > 800 and plot.size[1] > 400
+
+
+# =============================================================================
+# Broken folders and failed exports
+# =============================================================================
+
+
+def broken_copy(run, tmp_path, name="broken"):
+    folder = tmp_path / name
+    shutil.copytree(run["export"], folder)
+    return folder
+
+
+def edit_json(folder, name, change):
+    spec = json.loads((folder / name).read_text())
+    change(spec)
+    (folder / name).write_text(json.dumps(spec))
+    writer.write_manifest(folder)  # the manifest agrees, so the deeper check must catch it
+
+
+def expect_error(folder, pattern):
+    with pytest.raises(tp.ExportError, match=pattern):
+        tp.SlapPredictor.from_export(folder)
+
+
+def test_broken_exports_name_the_bad_file(run, tmp_path):
+    expect_error(tmp_path / "nowhere", "nowhere: export folder does not exist")
+
+    folder = broken_copy(run, tmp_path, "no_head")
+    (folder / "head.safetensors").unlink()
+    expect_error(folder, r"head\.safetensors: missing")
+
+    folder = broken_copy(run, tmp_path, "no_manifest")
+    (folder / "manifest.json").unlink()
+    expect_error(folder, r"manifest\.json: missing")
+
+    folder = broken_copy(run, tmp_path, "truncated")
+    path = folder / "clip" / "model.safetensors"
+    path.write_bytes(path.read_bytes()[:1000])
+    expect_error(folder, r"clip/model\.safetensors: corrupted or incomplete \(1000 bytes")
+
+    folder = broken_copy(run, tmp_path, "flipped")
+    path = folder / "head.safetensors"
+    data = bytearray(path.read_bytes())
+    data[-5] ^= 0xFF
+    path.write_bytes(bytes(data))
+    expect_error(folder, r"head\.safetensors: corrupted \(sha256")
+
+    folder = broken_copy(run, tmp_path, "bad_json")
+    (folder / "head.json").write_text("{not json")
+    writer.write_manifest(folder)
+    expect_error(folder, r"head\.json: not valid JSON")
+
+    folder = broken_copy(run, tmp_path, "no_width")
+    edit_json(folder, "head.json", lambda s: s.pop("width"))
+    expect_error(folder, r"head\.json: missing field 'width'")
+
+    folder = broken_copy(run, tmp_path, "wrong_size")
+    edit_json(folder, "preprocess.json", lambda s: s.update(image_size=64))
+    expect_error(folder, r"preprocess\.json: image_size 64 differs from 32")
+
+    folder = broken_copy(run, tmp_path, "short_head")
+    tensors = load_file(str(folder / "head.safetensors"))
+    del tensors["norm_1.bias"]
+    save_file(tensors, str(folder / "head.safetensors"))
+    writer.write_manifest(folder)
+    expect_error(
+        folder, r"head\.safetensors: does not match head\.json \(missing \['norm_1.bias'\]"
+    )
+
+    folder = broken_copy(run, tmp_path, "bad_clip")
+    clip_lib.save_hf(
+        clip_lib.preset("tiny").replace(projection_dim=8),
+        clip_lib.init_params(clip_lib.preset("tiny").replace(projection_dim=8), jax.random.key(0)),
+        folder / "clip",
+    )
+    writer.write_tokenizer(folder / "clip", 77)
+    writer.write_manifest(folder)
+    expect_error(folder, r"head\.json: embedding_dim 16 differs from the CLIP projection_dim 8")
+
+
+def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, monkeypatch):
+    def fail(folder):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(writer, "write_manifest", fail)
+    with pytest.raises(RuntimeError, match="disk full"):
+        writer.export_run(run["workdir"], tmp_path / "new", check=False)
+    assert list(tmp_path.iterdir()) == []
+    old = broken_copy(run, tmp_path, "old")
+    before = (old / "manifest.json").read_bytes()
+    with pytest.raises(RuntimeError, match="disk full"):
+        writer.export_run(run["workdir"], old, check=False)
+    assert [p.name for p in tmp_path.iterdir()] == ["old"]
+    assert (old / "manifest.json").read_bytes() == before
+    tp.SlapPredictor.from_export(old)
+
+
+def test_export_refuses_bad_targets_and_steps(run, tmp_path, capsys):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("not an export")
+    with pytest.raises(writer.ExportError, match="not an export folder; refusing"):
+        writer.export_run(run["workdir"], mine, check=False)
+    assert (mine / "notes.txt").exists()
+    code = export_cli.main(["--workdir", str(run["workdir"]), "--out", str(tmp_path / "x"),
+                            "--step", "7"])  # fmt: skip
+    assert code == 2 and "no step 7 (have 1)" in capsys.readouterr().err
+    assert export_cli.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    assert "not a training run" in capsys.readouterr().err
