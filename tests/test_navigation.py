@@ -1,0 +1,180 @@
+"""Navigation: exact clearance, paths that keep out of inflated obstacles, clear failures, episodes."""
+
+import numpy as np
+import pytest
+import shapely
+
+from slapjax import geometry, navigation, obstacles
+
+RES = 0.1
+
+
+def wall_grid(gap: bool, radius=0.25):
+    """A 4 m x 3 m room split by a wall at x = 2 m, with a 1 m doorway when `gap`."""
+    occ = np.zeros((30, 40), bool)
+    occ[:, 19:21] = True
+    if gap:
+        occ[12:22, 19:21] = False
+    return navigation.grid_from_occupancy(occ, RES, radius)
+
+
+def test_clearance_is_exact_distance_to_boxes_and_walls():
+    grid = navigation.grid_from_boxes(
+        (3.0, 2.0), [[1.0, 0.5, 1.5, 1.0]], resolution=0.25, radius=0.2
+    )
+    c = grid.centres()
+    box = shapely.box(1.0, 0.5, 1.5, 1.0)
+    for j in range(grid.shape[0]):
+        for i in range(grid.shape[1]):
+            x, y = c[j, i]
+            want = min(shapely.Point(x, y).distance(box), x, 3.0 - x, y, 2.0 - y)
+            assert grid.clearance[j, i] == pytest.approx(want, abs=1e-12)
+    assert grid.occupied[grid.cell((1.2, 0.7))]
+
+
+def test_paths_never_cross_an_inflated_obstacle():
+    grid = wall_grid(gap=True)
+    planner = navigation.Planner(grid)
+    rng = np.random.default_rng(0)
+    free = np.argwhere(grid.passable)
+    planned = 0
+    for _ in range(25):
+        a, b = (grid.centre(tuple(free[k])) for k in rng.integers(len(free), size=2))
+        result = planner.plan(a, b)
+        assert result.reachable, result.reason
+        cells = np.floor(result.path / RES).astype(int)
+        assert grid.passable[cells[:, 1], cells[:, 0]].all()
+        # Exact: the whole polyline, not just its vertices, keeps the robot radius clear.
+        assert navigation.path_clearance(result.path, grid) >= grid.radius
+        assert not navigation.collides(result.path, grid)
+        assert result.length == pytest.approx(
+            np.sum(np.linalg.norm(np.diff(result.path, axis=0), axis=1))
+        )
+        planned += 1
+    # Crossing the wall means going through the doorway.
+    result = planner.plan((0.5, 0.5), (3.5, 0.5))
+    crossing = result.path[np.argmin(np.abs(result.path[:, 0] - 2.0))]
+    assert 1.2 + grid.radius <= crossing[1] <= 2.2 - grid.radius
+    assert planned == 25
+
+
+def test_collision_check_catches_a_path_through_a_wall():
+    grid = wall_grid(gap=False)
+    assert navigation.collides(np.array([[0.5, 1.5], [3.5, 1.5]]), grid)
+    assert navigation.path_clearance(np.array([[0.5, 1.5], [3.5, 1.5]]), grid) == 0.0
+
+
+def test_unreachable_goals_give_a_reason_not_a_crash():
+    planner = navigation.Planner(wall_grid(gap=False))
+    result = planner.plan((0.5, 1.5), (3.5, 1.5))
+    assert not result.reachable and result.path is None
+    assert "not connected" in result.reason
+    result = planner.plan((0.5, 1.5), (2.0, 1.5))
+    assert not result.reachable and "from an obstacle" in result.reason
+    result = planner.plan((0.05, 0.05), (0.5, 1.5))
+    assert not result.reachable and result.reason.startswith("start")
+    assert planner.nearest_reachable((0.05, 0.05), (0.5, 1.5)) is None
+    assert planner.shortest_to_disc((0.5, 1.5), (3.5, 1.5), 0.3) == np.inf
+
+
+def test_a_task_obstacle_is_a_region_to_avoid():
+    grid = navigation.grid_from_boxes((6.0, 6.0), [], resolution=RES)
+    obs = obstacles.task_obstacle([[2.0, 1.5], [2.0, 3.5]], [0.25, 0.25], sigma_bound=2.0)
+    direct = navigation.Planner(grid).plan((0.5, 2.5), (5.5, 2.5))
+    assert shapely.LineString(direct.path).intersects(obs.polygon)
+    avoid = navigation.Planner(grid.avoiding(obs.polygon))
+    around = avoid.plan((0.5, 2.5), (5.5, 2.5))
+    assert around.reachable and around.length > direct.length
+    assert shapely.LineString(around.path).distance(obs.polygon) >= grid.radius
+    inside = avoid.plan((2.0, 2.5), (5.5, 2.5))
+    assert not inside.reachable and "region to avoid" in inside.reason
+
+
+def test_nearest_keysteps_for_the_papers_task_set():
+    keysteps = {
+        "1": {"kind": "stove", "description": "Boil water in a pot on the stove"},
+        "2": {"kind": "stove", "description": "Heat oil in the skillet on the stove"},
+        "3": {"kind": "sink", "description": "Rinse the lettuce leaves in the sink"},
+        "4": {"kind": "sink", "description": "Wash the tomatoes in the sink"},
+        "5": {"kind": "counter", "description": "Wash nothing at the counter"},
+    }
+    tasks = [
+        {"index": i, "task_id": k, "kitchen": "k", **v} for i, (k, v) in enumerate(keysteps.items())
+    ]
+    got = navigation.nearest_keystep_tasks(navigation.TASK_SET, tasks, keysteps)
+    assert [t["description"] for t in got] == [
+        "Heat oil in the skillet on the stove",
+        "Wash the tomatoes in the sink",
+    ]
+
+
+class OracleModel:
+    """A fake predictor that returns the true region in the view's frame (camera pose from render)."""
+
+    def __init__(self, region_of):
+        self.region_of = region_of
+        self.T = None
+
+    def render(self, kitchen, T, size):
+        # The renderer compiles per view (its culled box count): too slow for a unit test.
+        self.T = T
+        return np.full((size, size, 3), 128, np.uint8)
+
+    def predict(self, images, texts):
+        assert images.dtype == np.uint8 and images.shape[0] == 1
+        origin, yaw = geometry.ego_frame(self.T)
+        mu = [geometry.world_to_ego(np.asarray(self.region_of[t][0]), origin, yaw) for t in texts]
+        return np.asarray(mu, np.float32)[None], np.asarray(
+            [[self.region_of[t][1] for t in texts]], np.float32
+        )
+
+
+@pytest.fixture(scope="module")
+def kitchen():
+    from data_pipeline.synth import world
+
+    return world.make_kitchen(0, np.random.default_rng(0))
+
+
+def test_episode_loop_with_an_oracle_predictor(kitchen):
+    names = sorted(kitchen.stations)
+    tasks = [
+        {
+            "index": i,
+            "kitchen": kitchen.key,
+            "description": f"use the {name}",
+            "mean": [*kitchen.stations[name].stand, 1.6],
+            "sigma": 0.05,
+        }
+        for i, name in enumerate(names)
+    ]
+    model = OracleModel({t["description"]: (t["mean"], t["sigma"]) for t in tasks})
+    episodes = navigation.run_episodes(
+        model,
+        {kitchen.key: kitchen},
+        {kitchen.key: 1.6},
+        tasks,
+        episodes=6,
+        seed=0,
+        image_size=8,
+        render=model.render,
+        keep_images=1,
+        progress=False,
+    )
+    summary = navigation.summarize(episodes)
+    # Perfect regions: every episode ends at the task, along a path no longer than ~the shortest.
+    assert summary["episodes"] == 6 and summary["collisions"] == 0
+    assert summary["success_rate"] == 1.0, [e.summary() for e in episodes]
+    # SPL stays under 1 even so: the goal is the region's mean, the shortest path stops at its disc.
+    assert summary["spl"] > 0.6
+    for e in episodes:
+        assert e.plan.length <= e.shortest + navigation.success_radius(e.true_sigma) + 0.2
+    assert summary["min_clearance"] >= navigation.ROBOT_RADIUS
+    assert episodes[0].image.shape == (8, 8, 3)
+    for e in episodes:
+        assert np.linalg.norm(e.start - e.true_mean) >= navigation.MIN_START_DISTANCE
+
+
+def test_navigate_names_a_missing_run(tmp_path, capsys):
+    assert navigation.main(["--workdir", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert "not a training run" in capsys.readouterr().err
