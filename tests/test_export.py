@@ -19,7 +19,7 @@ from safetensors.numpy import load_file, save_file
 from data_pipeline import builder
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
-from slapjax import model, text_cache, train
+from slapjax import model, train
 from slapjax.export import cli as export_cli
 from slapjax.export import torch_predictor as tp
 from slapjax.export import writer
@@ -34,6 +34,7 @@ TASKS = [
     "don’t touch the café’s knife &amp; fork",  # ftfy and HTML cleaning
     " ".join(["open the fridge"] * 30),  # longer than the context: truncated
 ]
+STRINGS = [*TASKS, "cut bread", "wash a pan"]
 
 
 @pytest.fixture(scope="module")
@@ -74,16 +75,36 @@ def random_images(run, n, seed):
     return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
-def jax_regions(run, images, grid):
-    """JAX predictions for per-image task lists `grid` [B][T]."""
+@pytest.fixture(scope="module")
+def jax_ref(run):
+    """JAX outputs for 4 random images x STRINGS, in one jitted call (one compile).
+
+    The head sees each (image, string) pair on its own, so any per-image task list is a
+    gather from this grid.
+    """
     params, clip_config = run["params"], run["clip_config"]
-    flat = [t for row in grid for t in row]
-    e_l = text_cache.embed_strings(params["clip"], clip_config, flat, progress=False)
-    e_l = e_l.reshape(len(grid), len(grid[0]), -1)
-    e_v = model.image_embeddings(params["clip"], clip_config, jnp.asarray(images))
     head = model.head_from_config(run["config"])
-    mu, sigma = head.apply({"params": params["head"]}, e_v, jnp.asarray(e_l))
-    return np.asarray(mu), np.asarray(sigma)
+    images = random_images(run, 4, seed=2)
+    ids = clip_lib.tokenize(STRINGS)
+
+    @jax.jit
+    def reference(params, images, ids):
+        pixels = model.preprocess_pixels(images, clip_config.vision.image_size)
+        e_v = model.image_embeddings(params["clip"], clip_config, images)
+        e_l = model.text_embeddings(params["clip"], clip_config, ids)
+        grid = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
+        mu, sigma = head.apply({"params": params["head"]}, e_v, grid)
+        return dict(
+            pixels=pixels,
+            raw_v=clip_lib.encode_image(params["clip"], clip_config, pixels),
+            raw_l=clip_lib.encode_text(params["clip"], clip_config, ids),
+            e_l=e_l,
+            mean=mu,
+            sigma=sigma,
+        )
+
+    out = {k: np.array(v) for k, v in reference(params, images, ids).items()}
+    return dict(images=images, ids=ids, **out)
 
 
 # =============================================================================
@@ -123,27 +144,21 @@ def current_umask():
     return umask
 
 
-def test_transformers_clip_reproduces_jax_embeddings(run):
+def test_transformers_clip_reproduces_jax_embeddings(run, jax_ref):
     clip_model, info = transformers.CLIPModel.from_pretrained(
         run["export"] / "clip", output_loading_info=True
     )
     assert not any(info[k] for k in ("missing_keys", "unexpected_keys", "mismatched_keys")), info
     clip_model.eval()
-    params, clip_config = run["params"]["clip"], run["clip_config"]
-    images = random_images(run, 3, seed=1)
-    pixels = np.asarray(model.preprocess_pixels(jnp.asarray(images), clip_config.vision.image_size))
-    ids = clip_lib.tokenize(TASKS)
     with torch.no_grad():
         e_v = clip_model.get_image_features(
-            pixel_values=torch.from_numpy(pixels).permute(0, 3, 1, 2)
+            pixel_values=torch.from_numpy(jax_ref["pixels"]).permute(0, 3, 1, 2)
         ).pooler_output
-        e_l = clip_model.get_text_features(input_ids=torch.from_numpy(ids).long()).pooler_output
-    np.testing.assert_allclose(
-        e_v.numpy(), clip_lib.encode_image(params, clip_config, pixels), atol=1e-4
-    )
-    np.testing.assert_allclose(
-        e_l.numpy(), clip_lib.encode_text(params, clip_config, ids), atol=1e-4
-    )
+        e_l = clip_model.get_text_features(
+            input_ids=torch.from_numpy(jax_ref["ids"]).long()
+        ).pooler_output
+    np.testing.assert_allclose(e_v.numpy(), jax_ref["raw_v"], atol=1e-4)
+    np.testing.assert_allclose(e_l.numpy(), jax_ref["raw_l"], atol=1e-4)
 
 
 # =============================================================================
@@ -151,21 +166,20 @@ def test_transformers_clip_reproduces_jax_embeddings(run):
 # =============================================================================
 
 
-def test_torch_predictor_matches_jax(run, predictor):
-    images = random_images(run, 4, seed=2)
-    mean, sigma = predictor.predict(images, TASKS)
-    assert mean.shape == (4, len(TASKS), 3) and sigma.shape == (4, len(TASKS))
+def test_torch_predictor_matches_jax(predictor, jax_ref):
+    images = jax_ref["images"]
+    mean, sigma = predictor.predict(images, STRINGS)
+    assert mean.shape == (4, len(STRINGS), 3) and sigma.shape == (4, len(STRINGS))
     assert isinstance(mean, torch.Tensor) and bool((sigma > 0).all())
-    ref_mu, ref_sigma = jax_regions(run, images, [TASKS] * 4)
-    np.testing.assert_allclose(mean.numpy(), ref_mu, atol=1e-4)
-    np.testing.assert_allclose(sigma.numpy(), ref_sigma, atol=1e-4)
+    np.testing.assert_allclose(mean.numpy(), jax_ref["mean"], atol=1e-4)
+    np.testing.assert_allclose(sigma.numpy(), jax_ref["sigma"], atol=1e-4)
     # One task list per image, and images as a list of PIL images.
-    grid = [["turn on the stove", "cut bread"], ["wash a pan", "turn on the stove"]]
+    picks = [[0, 4], [5, 0]]
     pil = [Image.fromarray(a) for a in images[:2]]
-    mean, sigma = predictor.predict(pil, grid)
-    ref_mu, ref_sigma = jax_regions(run, images[:2], grid)
-    np.testing.assert_allclose(mean.numpy(), ref_mu, atol=1e-4)
-    np.testing.assert_allclose(sigma.numpy(), ref_sigma, atol=1e-4)
+    mean, sigma = predictor.predict(pil, [[STRINGS[t] for t in row] for row in picks])
+    for b, row in enumerate(picks):
+        np.testing.assert_allclose(mean[b].numpy(), jax_ref["mean"][b, row], atol=1e-4)
+        np.testing.assert_allclose(sigma[b].numpy(), jax_ref["sigma"][b, row], atol=1e-4)
 
 
 def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypatch):
@@ -306,14 +320,8 @@ def test_broken_exports_name_the_bad_file(run, tmp_path):
     )
 
     folder = broken_copy(run, tmp_path, "bad_clip")
-    clip_lib.save_hf(
-        clip_lib.preset("tiny").replace(projection_dim=8),
-        clip_lib.init_params(clip_lib.preset("tiny").replace(projection_dim=8), jax.random.key(0)),
-        folder / "clip",
-    )
-    writer.write_tokenizer(folder / "clip", 77)
-    writer.write_manifest(folder)
-    expect_error(folder, r"head\.json: embedding_dim 16 differs from the CLIP projection_dim 8")
+    edit_json(folder, "clip/config.json", lambda s: s["vision_config"].update(hidden_size=48))
+    expect_error(folder, r"clip: transformers cannot load this CLIP")
 
 
 def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, monkeypatch):

@@ -38,7 +38,11 @@ def main(argv=None) -> int:
     workdir = args.workdir or os.path.join("runs", args.exp)
     out = args.out or os.path.join(workdir, "export")
 
+    import transformers
+
     from slapjax.export import writer
+
+    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar of the check
 
     try:
         summary = writer.export_run(workdir, out, args.step, check=args.verify)

@@ -108,6 +108,9 @@ def main(argv=None) -> int:
     except (OSError, UnidentifiedImageError) as e:
         print(f"error: {args.image}: cannot read the image ({e})", file=sys.stderr)
         return 2
+    import transformers
+
+    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar, in this CLI
     try:
         predictor = SlapPredictor.from_export(args.export, device=args.device)
     except ExportError as e:
@@ -125,14 +128,7 @@ def main(argv=None) -> int:
     short = min(h, w)
     top, left = (h - short) // 2, (w - short) // 2
     crop = array[top : top + short, left : left + short]
-    plot(
-        out,
-        crop,
-        predictor.image_size,
-        args.task,
-        means,
-        sigmas,
-        f"{args.image} with {args.export}",
-    )
+    title = f"{Path(args.image).name}, export {args.export}"
+    plot(out, crop, predictor.image_size, args.task, means, sigmas, title)
     print(f"plot: {out}")
     return 0

@@ -27,7 +27,8 @@ import numpy as np
 
 from slapjax import clip as clip_lib
 from slapjax import model as model_lib
-from slapjax import text_cache, train
+from slapjax import train
+from slapjax.clip import tokenizer as clip_tokenizer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.torch_predictor import ExportError
 
@@ -152,7 +153,7 @@ def write_tokenizer(clip_dir: Path, context_length: int) -> None:
     """The trainer's BPE tables as a transformers CLIPTokenizer (tokenizer.json)."""
     import transformers
 
-    bpe = clip_lib.Tokenizer(context_length=context_length)
+    bpe = clip_tokenizer.default_tokenizer()  # its tables do not depend on the length
     hf = transformers.CLIPTokenizer(
         vocab=dict(bpe.encoder),
         merges=[tuple(m) for m in bpe.merges],
@@ -203,17 +204,23 @@ def write_manifest(folder: Path) -> dict:
 
 
 def jax_predictions(params, clip_config, head, images_uint8, tasks) -> dict[str, np.ndarray]:
-    """The JAX model's embeddings and regions for every image x every task (float32)."""
+    """The JAX model's embeddings and regions for every image x every task (float32).
+
+    The same functions the trainer uses, in one jitted call: one compile, not one per op.
+    """
     clip_config = clip_config.replace(dtype="float32")
-    e_v = jax.jit(lambda p, x: model_lib.image_embeddings(p, clip_config, x))(
-        params["clip"], jnp.asarray(images_uint8)
-    )
-    e_l = text_cache.embed_strings(
-        params["clip"], clip_config, list(tasks), batch_size=len(tasks), progress=False
-    )
-    grid = jnp.broadcast_to(jnp.asarray(e_l)[None], (len(images_uint8), *e_l.shape))
-    mu, sigma = head.apply({"params": params["head"]}, e_v, grid)
-    return {k: np.asarray(v) for k, v in dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma).items()}
+    ids = clip_lib.tokenize(list(tasks), clip_config.text.max_position_embeddings)
+
+    @jax.jit
+    def run(params, images, ids):
+        e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
+        e_l = model_lib.text_embeddings(params["clip"], clip_config, ids)
+        grid = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
+        mu, sigma = head.apply({"params": params["head"]}, e_v, grid)
+        return dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma)
+
+    out = run(params, jnp.asarray(images_uint8), jnp.asarray(ids))
+    return {k: np.asarray(v) for k, v in out.items()}
 
 
 def verify(folder: Path, params, clip_config, head, atol: float = 1e-4) -> dict[str, float]:
