@@ -34,7 +34,11 @@ TASKS = [
     "don’t touch the café’s knife &amp; fork",  # ftfy and HTML cleaning
     " ".join(["open the fridge"] * 30),  # longer than the context: truncated
 ]
-STRINGS = [*TASKS, "cut bread", "wash a pan"]
+WORDS = "put the a pan pot on off stove sink fridge open close wash cut bread knife 3 eggs".split()
+RANDOM_TASKS = [
+    " ".join(np.random.default_rng(seed).choice(WORDS, size=n)) for seed, n in ((0, 4), (1, 9))
+]
+STRINGS = [*TASKS, "cut bread", "wash a pan", *RANDOM_TASKS]
 
 
 @pytest.fixture(scope="module")
@@ -183,8 +187,8 @@ def test_torch_predictor_matches_jax(predictor, jax_ref):
 
 
 def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypatch):
-    ids = predictor.token_ids(TASKS).numpy()
-    np.testing.assert_array_equal(ids, clip_lib.tokenize(TASKS))
+    ids = predictor.token_ids(STRINGS).numpy()
+    np.testing.assert_array_equal(ids, clip_lib.tokenize(STRINGS))
     calls = []
     real = predictor.clip.get_text_features
     monkeypatch.setattr(
@@ -325,20 +329,23 @@ def test_broken_exports_name_the_bad_file(run, tmp_path):
 
 
 def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, monkeypatch):
-    def fail(folder):
-        raise RuntimeError("disk full")
+    def wrong(params, clip_config, head, images, tasks):
+        n, t, d = len(images), len(tasks), clip_config.projection_dim
+        zeros = dict(e_v=(n, d), e_l=(t, d), mean=(n, t, 3), sigma=(n, t))
+        return {k: np.zeros(shape, np.float32) for k, shape in zeros.items()}
 
-    monkeypatch.setattr(writer, "write_manifest", fail)
-    with pytest.raises(RuntimeError, match="disk full"):
-        writer.export_run(run["workdir"], tmp_path / "new", check=False)
+    # The torch-vs-JAX check runs on the finished temporary folder, just before the rename.
+    monkeypatch.setattr(writer, "jax_predictions", wrong)
+    with pytest.raises(tp.ExportError, match="disagrees with JAX beyond 0.0001: e_v max"):
+        writer.export_run(run["workdir"], tmp_path / "new")
     assert list(tmp_path.iterdir()) == []
     old = broken_copy(run, tmp_path, "old")
     before = (old / "manifest.json").read_bytes()
-    with pytest.raises(RuntimeError, match="disk full"):
-        writer.export_run(run["workdir"], old, check=False)
+    with pytest.raises(tp.ExportError, match="disagrees with JAX"):
+        writer.export_run(run["workdir"], old)
     assert [p.name for p in tmp_path.iterdir()] == ["old"]
     assert (old / "manifest.json").read_bytes() == before
-    tp.SlapPredictor.from_export(old)
+    tp.check_export(old)
 
 
 def test_export_refuses_bad_targets_and_steps(run, tmp_path, capsys):

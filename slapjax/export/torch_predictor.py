@@ -136,6 +136,8 @@ def check_export(folder, verify_checksums: bool = True) -> dict:
         if not path.is_file():
             raise ExportError(f"{path}: missing (not a complete slapjax export)")
         entry = files[name]
+        if not isinstance(entry, dict):
+            raise ExportError(f"{source}: bad entry for {name}: {entry!r}")
         size = path.stat().st_size
         if size != entry.get("size"):
             raise ExportError(
