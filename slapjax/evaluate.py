@@ -570,7 +570,14 @@ def d_f(pred: Prediction, records: Records) -> np.ndarray:
 # The report's sections
 # =============================================================================
 
-METHOD_LABELS = {"clip_nn": "CLIP-NN", "slap_ev_frozen": "SLAP (E_V frozen)", "slap": "SLAP"}
+METHOD_LABELS = {
+    "clip_nn": "CLIP-NN",
+    "slap_ev_frozen": "SLAP (E_V frozen)",
+    "slap": "SLAP",
+    "base": "SLAP (base)",
+    "head": "SLAP (FT A)",
+    "all": "SLAP (FT all)",
+}
 METHOD_COLOURS = {
     "clip_nn": "tab:orange",
     "slap_ev_frozen": "tab:green",
@@ -738,12 +745,12 @@ def plot_grounding(grounding: dict, path: str) -> None:
         bars[-1].set_hatch("//")
         bars[-1].set_alpha(0.6)
     ax.axhline(grounding["chance"] * 100, ls="--", color="k", lw=1, label="chance (1/3)")
-    for b, a in zip(bars, acc, strict=True):
-        ax.text(b.get_x() + b.get_width() / 2, a + 1, f"{a:.0f}%", ha="center", va="bottom")
+    for b, a, h in zip(bars, acc, hi, strict=True):
+        ax.text(b.get_x() + b.get_width() / 2, a + h + 1, f"{a:.0f}%", ha="center", va="bottom")
     ax.set_ylabel("accuracy (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 118)
     ax.set_title(f"Affordance grounding: 1 of 3 tasks, {grounding['images']} held-out images")
-    ax.legend(loc="upper left", frameon=False)
+    ax.legend(loc="upper right", frameon=False, fontsize=8)
     _save(fig, path)
 
 
@@ -768,7 +775,7 @@ def plot_localization(errors: dict, masks: dict, path: str) -> None:
             box.set_facecolor(METHOD_COLOURS[name])
         ax.plot([], [], "s", color=METHOD_COLOURS[name], label=METHOD_LABELS[name])
     ax.set_xticks(np.arange(len(masks)))
-    ax.set_xticklabels([CELL_TITLES[c] for c in masks])
+    ax.set_xticklabels([CELL_TITLES[c].replace(", ", "\n") for c in masks])
     ax.axvline(0.5, ls="--", color="0.5", lw=1)
     ax.set_ylabel("Fréchet distance d_F (m)")
     ax.set_title("Task localization error per image-task pair")
@@ -799,7 +806,7 @@ def plot_finetune(ft: dict, path: str) -> None:
     ax.set_xticklabels([f"{ft[t]['kitchen']}\n(demo {t})" for t in takes])
     ax.set_ylabel("d_F on the demo's unseen tasks (m)")
     ax.set_title("Per-scene fine-tuning on one demonstration")
-    ax.legend(frameon=False, fontsize=8)
+    ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     _save(fig, path)
 
 
@@ -819,10 +826,22 @@ def plot_map(path: str, title: str, kitchen_gt, trajectory, panels: list[dict]) 
     from matplotlib.patches import Circle, Rectangle
 
     plt = _plt()
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.2 * len(panels), 5.6), squeeze=False)
+    fig, axes = plt.subplots(
+        2,
+        len(panels),
+        figsize=(5.2 * len(panels), 7.4),
+        squeeze=False,
+        gridspec_kw={"height_ratios": [1, 3.2]},
+    )
+    for thumb_ax, panel in zip(axes[0], panels, strict=True):
+        # The query image itself, above its map.
+        thumb_ax.axis("off")
+        if panel.get("thumb") is not None:
+            thumb_ax.imshow(panel["thumb"])
+        thumb_ax.set_title(panel.get("title", ""), fontsize=9)
     task_colours = plt.get_cmap("tab10")
-    styles = {"truth": "-", "slap": "--", "clip_nn": ":", "base": "-.", "head": "--", "all": "--"}
-    for ax, panel in zip(axes[0], panels, strict=True):
+    styles = {"truth": "-", "slap": "--", "clip_nn": ":", "base": "-.", "head": ":", "all": "--"}
+    for ax, panel in zip(axes[1], panels, strict=True):
         if kitchen_gt is not None:
             lx, ly = kitchen_gt["room"]["size"][:2]
             ax.add_patch(Rectangle((0, 0), lx, ly, fill=False, lw=1.5, color="k"))
@@ -876,12 +895,6 @@ def plot_map(path: str, title: str, kitchen_gt, trajectory, panels: list[dict]) 
         ax.set_xlabel("x (m, world)")
         ax.set_ylabel("y (m, world)")
         ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), frameon=False)
-        ax.set_title(panel.get("title", ""), fontsize=9)
-        if panel.get("thumb") is not None:
-            inset = ax.inset_axes([0.0, 0.72, 0.28, 0.28])
-            inset.imshow(panel["thumb"])
-            inset.set_xticks([])
-            inset.set_yticks([])
     fig.suptitle(title, fontsize=11)
     _save(fig, path)
 

@@ -225,8 +225,12 @@ def runs(tmp_path_factory):
     return {"root": root, "base": base, "frozen": frozen, "ft": str(ft)}
 
 
-def test_evaluate_writes_every_section_and_plot(runs):
-    report = ev.evaluate(runs["base"], frozen=runs["frozen"], finetune=runs["ft"], progress=False)
+@pytest.fixture(scope="module")
+def report(runs):
+    return ev.evaluate(runs["base"], frozen=runs["frozen"], finetune=runs["ft"], progress=False)
+
+
+def test_evaluate_writes_every_section_and_plot(runs, report):
     base = runs["base"]
     on_disk = json.load(open(os.path.join(base, "report.json")))
     assert on_disk["test_kitchens"] == ["uniA/11"] == report["test_kitchens"]
@@ -283,3 +287,14 @@ def test_slap_predictions_equal_the_run_applied_by_hand(runs):
 def test_cli_names_a_missing_run(tmp_path, capsys):
     assert ev.main(["--workdir", str(tmp_path / "nope")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_demo_helpers_on_the_report(runs, report):
+    from slapjax import demo
+
+    text = demo.headline(report)
+    assert "CLIP-NN" in text and "grounding (chance 33%)" in text and "uniB/7" in text
+    tfds_dir = str(runs["root"] / "tfds")
+    assert demo.demo_takes(tfds_dir, ["uniB/7", "uniA/11"]) == ["uniB_cook_4_1", "uniA_cook_1_2"]
+    with pytest.raises(ValueError, match="'uniC/1' has no takes"):
+        demo.demo_takes(tfds_dir, ["uniC/1"])
