@@ -36,18 +36,18 @@ def get_config(arg=None):
         caption_variants=4,  # training wordings per frame
     )
     c.model = dict(
-        width=128,
+        width=96,
         vision_layers=4,
         text_layers=3,
         heads=4,
-        patch_grid=8,  # patches per image side: patch size = image size / patch_grid
+        patch_size=16,  # 96 px: 6 x 6 patches; 64 px: 4 x 4
         projection_dim=128,
     )
     c.train = dict(
-        steps=500,
+        steps=400,
         batch_size=64,
-        lr=1e-3,
-        warmup_steps=50,
+        lr=2e-3,
+        warmup_steps=40,
         weight_decay=0.1,
         log_every=25,
     )
@@ -56,6 +56,7 @@ def get_config(arg=None):
         c.data.heldout_per_kitchen = 8
         c.data.caption_variants = 2
         c.model.width = 32
+        c.model.patch_size = 8
         c.model.vision_layers = 1
         c.model.text_layers = 1
         c.model.projection_dim = 32

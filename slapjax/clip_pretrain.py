@@ -43,13 +43,13 @@ from slapjax import config as config_lib
 
 def clip_config(model, image_size: int) -> clip.ClipConfig:
     """CLIP's architecture at the config's widths (the real vocabulary, 77-token context)."""
-    if image_size % model.patch_grid:
-        raise ValueError(f"image size {image_size} is not a multiple of model.patch_grid {model.patch_grid}")
+    if image_size % model.patch_size:
+        raise ValueError(f"image size {image_size} is not a multiple of model.patch_size {model.patch_size}")
     base = clip.preset("tiny")
     w = model.width
     vision = base.vision.__class__(hidden_size=w, intermediate_size=4 * w, num_hidden_layers=model.vision_layers,
                                    num_attention_heads=model.heads, image_size=image_size,
-                                   patch_size=image_size // model.patch_grid)
+                                   patch_size=model.patch_size)
     text = base.text.__class__(hidden_size=w, intermediate_size=4 * w, num_hidden_layers=model.text_layers,
                                num_attention_heads=model.heads)
     cfg = base.replace(vision=vision, text=text, projection_dim=model.projection_dim)

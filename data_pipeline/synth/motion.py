@@ -223,9 +223,24 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
         n = np.array(world.FRONTS[st.front], np.float64)
         lateral = np.array([-n[1], n[0]])
         # Where the person stands this visit: near the spot, never exactly on it.
-        spot = st.stand + lateral * rng.uniform(-0.05, 0.05) + n * rng.uniform(-0.03, 0.03)
+        spot = st.stand + lateral * rng.uniform(-0.04, 0.04) + n * rng.uniform(-0.03, 0.03)
+        # --- the stand to come (drawn first: the walk ends where it starts) ---
+        durations = [float(rng.uniform(3.5, 7.0)) for _ in group]
+        total = sum(durations) + 0.4
+        m = int(total * RATE)
+        tt = np.arange(m) * dt
+        ph = rng.uniform(0, 2 * np.pi, 6)
+        wobble = 0.16 * np.sin(2 * np.pi * 0.09 * tt + ph[0]) + 0.07 * np.sin(2 * np.pi * 0.23 * tt + ph[1])
+        pitch = _PITCH[st.kind] + float(rng.uniform(-0.08, 0.08)) + 0.07 * np.sin(2 * np.pi * 0.17 * tt + ph[2])
+        # Sway, plus a slow shuffle along the station's front (about 0.03 m/s at most).
+        # Both centred on the spot, so a task's mean position stays within a few cm of it.
+        sway = 0.01 * np.sin(2 * np.pi * 0.21 * tt + ph[3])
+        drift = 0.05 * np.sin(2 * np.pi * 0.06 * tt + ph[4])
+        sx = sway * n[0] + drift * lateral[0]
+        sy = sway * n[1] + drift * lateral[1]
+        sz = 0.006 * np.sin(2 * np.pi * 0.13 * tt + ph[5])
         # --- walk ---
-        path = plan_path(walk, pos, spot)
+        path = plan_path(walk, pos, spot + np.array([sx[0], sy[0]]))
         seg = np.diff(path, axis=0)
         seglen = np.hypot(seg[:, 0], seg[:, 1])
         L = float(seglen.sum())
@@ -236,12 +251,11 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
             vpk = accel * ta
             tc = max(0.0, (L - vpk * ta) / vpk)
             T = 2 * ta + tc
-            tt = np.arange(1, int(np.ceil(T * RATE)) + 1) * dt
-            tt = np.minimum(tt, T)
-            s = np.where(tt < ta, 0.5 * accel * tt**2,
-                         np.where(tt < ta + tc, 0.5 * vpk * ta + vpk * (tt - ta),
-                                  L - 0.5 * accel * np.maximum(T - tt, 0) ** 2))
-            speed = np.where(tt < ta, accel * tt, np.where(tt < ta + tc, vpk, accel * np.maximum(T - tt, 0)))
+            tw = np.minimum(np.arange(1, int(np.ceil(T * RATE)) + 1) * dt, T)
+            s = np.where(tw < ta, 0.5 * accel * tw**2,
+                         np.where(tw < ta + tc, 0.5 * vpk * ta + vpk * (tw - ta),
+                                  L - 0.5 * accel * np.maximum(T - tw, 0) ** 2))
+            speed = np.where(tw < ta, accel * tw, np.where(tw < ta + tc, vpk, accel * np.maximum(T - tw, 0)))
             px = np.interp(s, cum, path[:, 0])
             py = np.interp(s, cum, path[:, 1])
             heading = np.arctan2(np.gradient(py), np.gradient(px))
@@ -253,30 +267,17 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
             # Step bob and sideways sway, phase-locked to distance walked.
             phase = 2 * np.pi * s / 0.7
             right = np.stack([np.sin(heading), -np.cos(heading)], -1)
-            sway = 0.012 * np.sin(phase / 2)[:, None] * right * np.clip(speed / 0.5, 0, 1)[:, None]
+            side = 0.012 * np.sin(phase / 2)[:, None] * right * np.clip(speed / 0.5, 0, 1)[:, None]
             bob = 0.015 * np.sin(phase) * np.clip(speed / 0.5, 0, 1)
-            for k in range(len(tt)):
-                emit(np.array([px[k], py[k]]) + sway[k], float(heading[k]), 0.3, head + bob[k])
-            t_now += len(tt) * dt
+            for k in range(len(tw)):
+                emit(np.array([px[k], py[k]]) + side[k], float(heading[k]), 0.3, head + bob[k])
+            t_now += len(tw) * dt
             pos = np.array([px[-1], py[-1]])
             yaw = float(heading[-1])
         # --- stand ---
-        durations = [float(rng.uniform(3.5, 7.0)) for _ in group]
-        total = sum(durations) + 0.4
-        m = int(total * RATE)
-        tt = np.arange(m) * dt
-        ph = rng.uniform(0, 2 * np.pi, 6)
-        wobble = 0.16 * np.sin(2 * np.pi * 0.09 * tt + ph[0]) + 0.07 * np.sin(2 * np.pi * 0.23 * tt + ph[1])
-        pitch = _PITCH[st.kind] + float(rng.uniform(-0.08, 0.08)) + 0.07 * np.sin(2 * np.pi * 0.17 * tt + ph[2])
-        # Sway, plus a slow shuffle along the station's front (about 0.03 m/s at most).
-        sway = 0.01 * np.sin(2 * np.pi * 0.21 * tt + ph[3]) - 0.01 * np.sin(ph[3])
-        drift = 0.07 * (np.sin(2 * np.pi * 0.06 * tt + ph[4]) - np.sin(ph[4]))
-        sx = sway * n[0] + drift * lateral[0]
-        sy = sway * n[1] + drift * lateral[1]
-        sz = 0.006 * np.sin(2 * np.pi * 0.13 * tt + ph[5]) - 0.006 * np.sin(ph[5])
         base_yaw = yaw + (facing - yaw + np.pi) % (2 * np.pi) - np.pi
         for k in range(m):
-            emit(pos + np.array([sx[k], sy[k]]), float(base_yaw + wobble[k] - wobble[0]), float(pitch[k]),
+            emit(spot + np.array([sx[k], sy[k]]), float(base_yaw + wobble[k] - wobble[0]), float(pitch[k]),
                  head + sz[k])
         t_start = t_now
         stands.append((t_start, t_start + m * dt, station_name, st.stand.copy()))
@@ -285,7 +286,7 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
             segments.append((round(t + SEGMENT_MARGIN, 3), round(t + d - SEGMENT_MARGIN, 3), step))
             t += d
         t_now += m * dt
-        pos = pos + np.array([sx[-1], sy[-1]])
+        pos = spot + np.array([sx[-1], sy[-1]])
         yaw = float(base_yaw + wobble[-1] - wobble[0])
 
     # A last second standing still.
