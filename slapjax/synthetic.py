@@ -24,6 +24,16 @@ def _run(module_main, argv: list[str], what: str) -> None:
         raise TrainingError(f"{what} failed (exit status {rc}); command: {' '.join(argv)}")
 
 
+def _has_dataset(tfds_dir: str) -> bool:
+    """Whether `build` already wrote a complete dataset below `tfds_dir`."""
+    from slapjax import input_pipeline
+
+    try:
+        return (input_pipeline.dataset_dir(tfds_dir) / input_pipeline.TASK_TABLE).exists()
+    except (FileNotFoundError, ValueError):
+        return False
+
+
 def ensure_data(
     root: str,
     *,
@@ -74,7 +84,7 @@ def ensure_data(
             ],
             "prepare scenes",
         )
-    if not os.path.exists(os.path.join(tfds_dir, "tasks.json")):
+    if not _has_dataset(tfds_dir):
         _run(
             builder.main,
             ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)],
