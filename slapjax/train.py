@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib
 import itertools
 import json
 import os
@@ -764,11 +765,9 @@ def main(argv=None) -> int:
     try:
         config = config_lib.load_experiment(args.exp, args.arg, args.set)
         workdir = args.workdir or os.path.join("runs", args.exp)
-        prepare = getattr(
-            __import__(f"experiments.{args.exp}", fromlist=["prepare"]), "prepare", None
-        )
-        if prepare is not None:
-            prepare(config)  # e.g. generate the synthetic data the experiment needs
+        experiment = importlib.import_module(f"experiments.{args.exp}")
+        if hasattr(experiment, "prepare"):
+            experiment.prepare(config)  # e.g. generate the synthetic data it needs
         metrics = train_and_evaluate(config, workdir)
     except (config_lib.ConfigError, TrainingError) as e:
         print(f"error: {e}", file=sys.stderr)

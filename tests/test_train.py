@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -64,7 +65,7 @@ def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
     train.train_and_evaluate(config, str(tmp_path / "split"), stop_after=7, progress=False)
     for s in os.listdir(tmp_path / "split" / "checkpoints"):
         if s.isdigit() and int(s) > 5:
-            os.system(f"rm -rf {tmp_path / 'split' / 'checkpoints' / s}")
+            shutil.rmtree(tmp_path / "split" / "checkpoints" / s)
     train.train_and_evaluate(config, str(tmp_path / "split"), progress=False)
     _, _, whole = train.load_params(str(tmp_path / "whole"))
     _, _, split = train.load_params(str(tmp_path / "split"))
@@ -86,7 +87,9 @@ def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
     moved = [
         np.abs(a - b).max()
         for a, b in zip(
-            jax.tree.leaves(init["vision_model"]), jax.tree.leaves(params["clip"]["vision_model"])
+            jax.tree.leaves(init["vision_model"]),
+            jax.tree.leaves(params["clip"]["vision_model"]),
+            strict=True,
         )
     ]
     assert max(moved) > 0
@@ -206,3 +209,15 @@ def test_eight_fake_devices_give_the_same_losses(tfds_dir, tmp_path):
         out[n] = losses(tmp_path / str(n))
     assert len(out[1]) == 5
     np.testing.assert_allclose(out[8], out[1], atol=1e-5)
+
+
+def test_base_without_data_or_clip_stops_at_once_saying_what_is_missing(capsys, tmp_path):
+    assert train.main(["--exp", "base", "--workdir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "config.data.dir is empty" in err and "python -m data_pipeline build" in err
+    assert (
+        train.main(["--exp", "base", "--arg", f"data={tmp_path}", "--workdir", str(tmp_path)]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "config.clip.init is empty" in err and "--arg clip=PATH" in err
+    assert not os.path.exists(tmp_path / "checkpoints")
