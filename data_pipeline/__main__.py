@@ -7,8 +7,9 @@ build     prepared scenes -> TFDS dataset (array_record) of rectified examples
 
 from __future__ import annotations
 
-import importlib
 import sys
+
+from slapjax.cli import dispatch
 
 # Each command lives in its own module; import lazily so `--help` is instant.
 COMMANDS = {
@@ -18,24 +19,8 @@ COMMANDS = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: python -m data_pipeline <command> [options]", "", "commands:"]
-    lines += [f"  {name:<10}{doc}" for name, (_, doc) in COMMANDS.items()]
-    lines += ["", "Run `python -m data_pipeline <command> --help` for a command's options."]
-    return "\n".join(lines)
-
-
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(_usage())
-        return 0
-    name, rest = argv[0], argv[1:]
-    if name not in COMMANDS:
-        print(f"unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", file=sys.stderr)
-        return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    return dispatch("python -m data_pipeline", COMMANDS, argv)
 
 
 if __name__ == "__main__":

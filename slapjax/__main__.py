@@ -6,8 +6,9 @@ module; modules are imported only when their command runs.
 
 from __future__ import annotations
 
-import importlib
 import sys
+
+from slapjax.cli import dispatch
 
 COMMANDS = {
     "train": (
@@ -26,31 +27,8 @@ COMMANDS = {
 }
 
 
-def _usage() -> str:
-    lines = ["usage: python -m slapjax <command> [options]", "", "commands:"]
-    lines += [f"  {name:<10}{doc}" for name, (_, doc) in COMMANDS.items()]
-    lines += ["", "Run `python -m slapjax <command> --help` for a command's options."]
-    return "\n".join(lines)
-
-
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
-        print(_usage())
-        return 0
-    name, rest = argv[0], argv[1:]
-    if name not in COMMANDS:
-        print(f"unknown command {name!r}; choose one of: {', '.join(COMMANDS)}", file=sys.stderr)
-        return 2
-    module_name = COMMANDS[name][0]
-    try:
-        module = importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        if e.name and module_name.startswith(e.name):
-            print(f"`{name}` is not built yet ({module_name} does not exist)", file=sys.stderr)
-            return 1
-        raise
-    return int(module.main(rest) or 0)
+    return dispatch("python -m slapjax", COMMANDS, argv)
 
 
 if __name__ == "__main__":
