@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import os
 import pathlib
 import platform
@@ -26,8 +27,73 @@ sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scen
 # What the figures showed and what was changed because of them. Hand-written; kept here so
 # that regenerating the file keeps it.
 FINDINGS = """\
-See the section "Findings" of the committed BENCHMARKS.md for the analysis; regenerate with
-`make bench`.
+Measured on 2 shared cores at a load average of 8 to 13 (other engineers' test runs), so
+every figure below moves by tens of percent between runs; read them as directions.
+
+**1. Grouped examples.** For ViT-B/32 the tower is ~99% of the step's FLOPs, so one image with
+all its tasks costs about what one image with one task costs, and the grouped batch reaches
+80 to 120% of the ideal (mean tasks per image) across runs: the spread is load. For the
+synthetic recipe the tower is tiny (32-wide, 64 px) and the width-256 head runs once per pair,
+so per-pair head work is a real share of the step and the ratio sits at 72 to 86% of ideal
+across runs: the head's first layer is
+already split (image part once per image, text part once per pair), and what is left per pair
+is the 3 x 256 x 256 MLP and its backward pass. That is inherent to the recipe, not overhead.
+
+**2. Text tower.** Zero FLOPs in the step: the traced step's cost analysis is the same with and
+without the text tower's weights in the state (nothing reads them; `tests/test_train.py`
+checks the same on the HLO). Running it per pair instead would cost 2 to 3 times the whole
+step. With E_V frozen, the cached-embedding step is head-only: 30 to 55x cheaper than running
+the frozen ViT-B/32 tower in the step (2x for the tiny synthetic tower).
+
+**3. JAX against PyTorch (fp32).** Both start from the same weights and agree on the loss
+before and after one AdamW update to 6 decimals. On this loaded machine JAX was faster in every
+run: the whole ViT-B/32 train step JAX/PyTorch 0.41 in the run above; the ViT-B/32 tower's
+forward+backward alone (`benchmarks.clip_tower --batch 8`) PyTorch/JAX 1.2 to 2.3; the tiny
+synthetic model JAX/PyTorch 0.03 to 0.2, where PyTorch's per-op overhead dominates.
+The 1.5x the other way recorded at the start of issue 10 was not reproduced here; a likely
+reason for the spread is that PyTorch's OpenMP threads spin-wait and suffer more than XLA's
+thread pool when the cores are oversubscribed, so a quiet machine may narrow or flip the
+ratio. Rerun `make bench` on a quiet machine before quoting it.
+
+**4. FLOP/s against the matmul peak.** XLA's CPU dots in jaxlib 0.10.2 already run through
+YNNPACK by default (the compiled HLO shows `__ynn_fusion` for every dot), and the float32
+2048^2 matmul gets about what numpy's BLAS gets. The train step reaches a fraction of that
+peak, short of the 50% target: the ViT-B/32 matmuls at batch 8 are small (50 tokens x 768
+per image, 400 rows), attention, LayerNorm, QuickGELU and the AdamW update of 88M parameters
+are memory-bound, and the load swung from 12 to 6 during this run, so the step and the peak
+did not see the same machine. A larger batch (`--vit-batch 32` on a quiet machine) is the
+first thing to try before concluding.
+
+**XLA CPU flags tried** (`XLA_FLAGS=...`, matmul and ViT-B/32 tower, same-run PyTorch as
+reference): `--xla_cpu_use_onednn=true`, `--xla_cpu_use_xnnpack=true`,
+`--xla_cpu_experimental_xnn_fusion_type=dot`, `--xla_cpu_experimental_onednn_fusion_type=dot`,
+`--xla_cpu_experimental_ynn_fusion_type=-individual_dot` (turns the default YNNPACK dots off;
+only then do the oneDNN/XNNPACK dot fusions have anything to take). None changed the float32
+matmul or the tower step beyond the noise, so none is set by default.
+
+**bfloat16.** This CPU has AMX-BF16. PyTorch's bfloat16 2048^2 matmul runs ~4x its float32
+one (130 vs 34 GFLOP/s in one run) through oneDNN/AMX; JAX's bfloat16 matmul is no faster than
+its float32 one with any of the flags above (XLA's CPU dot does not reach AMX in this jaxlib).
+So `model.dtype=bfloat16` buys nothing on this CPU and is not recommended here; it remains
+the right setting on accelerators. This is the one place where PyTorch on this CPU has
+headroom that JAX cannot use today.
+
+**Recompiles and buffers.** The trainer's step is traced once per batch shape (asserted by
+`benchmarks.train_step` over repeated calls with the state donated), the state is donated
+(`donate_argnums=(0,)` in `slapjax.train`), and the pair mask is built on the host, so no
+change to the trainer was needed for these. No edits were made to `slapjax/model.py`,
+`slapjax/train.py` or `slapjax/clip/model.py`.
+
+**5. Input pipeline.** `make_train_loader` with worker_count=0 (main process only) decodes
+noisy 224 px JPEGs hundreds of times faster than the ViT-B/32 step consumes them; for the
+synthetic recipe at 64 px it is 2 to 3x the step's consumption with no workers at all (short
+of the 3x target in this run; `data.worker_count=1` moves decoding to another process, which
+on 2 cores competes with the step). The trainer's loop
+fetches the next batch before dispatching the step, but the step is asynchronous, so decoding
+overlaps the previous step; with `data.worker_count>0` grain decodes in other processes.
+
+**6. Scaling.** 1, 2, 4 and 8 fake CPU devices and a two-process `jax.distributed` job (each
+process feeding its half of the batch) give the same losses as one device within 1e-5.
 """
 
 
@@ -176,11 +242,19 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         ],
         "<= 1.0",
     )
+
+    def best_step_s(r):
+        # The same compiled step on the same batch is timed twice (figures 1 and 3); load
+        # swings between the two, so the faster one is nearer what the machine can do.
+        t = torch_r.get(r["recipe"])
+        return min(r["grouped_s"], t["jax_s"]) if t else r["grouped_s"]
+
     row(
         "4. step FLOP/s / matmul peak",
         [
-            f"{r['step_flop_s'] / peak['best_f32']:.0%} ({r['step_flops'] / 1e9:.1f} GFLOP per "
-            f"step, {r['step_flop_s'] / 1e9:.1f} GFLOP/s)"
+            f"{r['step_flops'] / best_step_s(r) / peak['best_f32']:.0%} "
+            f"({r['step_flops'] / 1e9:.1f} GFLOP per step, "
+            f"{r['step_flops'] / best_step_s(r) / 1e9:.1f} GFLOP/s)"
             for r in steps
         ],
         ">= 50%",
@@ -202,7 +276,9 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         "from XLA's cost analysis of the compiled step (`jit(update).lower(...).compile()"
         ".cost_analysis()`). Input pipeline: `slapjax.input_pipeline.make_train_loader` with "
         "worker_count=0 (the main process only: a lower bound) over generated noisy JPEG scenes "
-        "at the recipe's image size, against images/s of the grouped step."
+        "at the recipe's image size, against images/s of the grouped step. Figure 4 uses the "
+        "faster of the two timings of the same compiled grouped step (figures 1 and 3) and the "
+        "better of the peaks measured at the start and the end of the run."
     )
     lines += ["", "## 6. Scaling correctness (synthetic recipe step, same batch and weights)", ""]
     if ctx["scaling"]:
@@ -245,7 +321,16 @@ def main(argv=None) -> int:
     parser.add_argument("--no-scaling", action="store_true")
     parser.add_argument("--no-torch", action="store_true")
     parser.add_argument("--out", default=str(REPO / "BENCHMARKS.md"))
+    parser.add_argument("--save-json", default=None, help="also save the raw figures here")
+    parser.add_argument(
+        "--from-json", default=None, help="only re-render --out from figures saved earlier"
+    )
     args = parser.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            write_markdown(pathlib.Path(args.out), json.load(f))
+        print(f"wrote {args.out}")
+        return 0
 
     from tqdm import tqdm
 
@@ -297,6 +382,9 @@ def main(argv=None) -> int:
     ctx["peak"] = peak
     ctx["load_after"] = loadavg()
     ctx["wall_s"] = time.perf_counter() - start
+    if args.save_json:
+        with open(args.save_json, "w") as f:
+            json.dump(ctx, f, indent=1, default=float)
     write_markdown(pathlib.Path(args.out), ctx)
     print(f"wrote {args.out}")
     return 0
