@@ -71,7 +71,7 @@ def make_views(root, data, seed: int):
     kitchens = synth.load_kitchens(root)
     size = data.image_size or int(gt["image_size"])
     train, held = {"images": [], "wordings": []}, {"images": [], "captions": []}
-    for i, (key, kitchen) in enumerate(tqdm(sorted(kitchens.items()), desc="rendering CLIP views", unit="kitchen")):
+    for i, (_, kitchen) in enumerate(tqdm(sorted(kitchens.items()), desc="rendering CLIP views", unit="kitchen")):
         rng = np.random.default_rng([seed, i, 1])
         imgs, canon, words = views.captioned_views(kitchen, data.frames_per_kitchen, size, rng,
                                                    variants=data.caption_variants,

@@ -194,7 +194,7 @@ def generate(out, *, kitchens: int = 12, takes_per_kitchen: int = 3, seed: int =
     total = sum(len(p[6]) for p in plans)
     specs, truths, sheet_rows = [], {}, []
     bar = tqdm(total=total, desc="rendering synthetic takes", unit="frame", disable=not progress)
-    for kit, k, j, activity, plan, spec, T_world_rgb, steps in plans:
+    for kit, _, j, activity, plan, spec, T_world_rgb, steps in plans:
         frames, _ = render.render_frames(kit, T_world_rgb, image_size, progress=bar)
         spec.frames = frames
         specs.append(spec)

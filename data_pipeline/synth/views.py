@@ -75,7 +75,12 @@ def captioned_views(kitchen: world.Kitchen, n: int, image_size: int, rng: np.ran
                     variants: int = 0, station_fraction: float = 0.6):
     """(images uint8 [n, S, S, 3], canonical captions [n], training wordings [n][variants])."""
     T = sample_poses(kitchen, n, rng, station_fraction)
-    images, maps = render.render_frames(kitchen, T, image_size)
+    # Render views that look the same way together: each batch then tests only the boxes in view.
+    heading = np.arctan2(T[:, 1, 2], T[:, 0, 2])
+    cell = np.floor(T[:, :2, 3] / 1.5) @ np.array([1.0, 100.0])
+    order = np.lexsort((cell, np.round(heading / (np.pi / 4))))
+    images, maps = np.empty((n, image_size, image_size, 3), np.uint8), np.empty((n, image_size, image_size), np.int16)
+    images[order], maps[order] = render.render_frames(kitchen, T[order], image_size)
     canonical = [describe(kitchen, m) for m in maps]
     wordings = [[describe(kitchen, m, rng) for _ in range(variants)] for m in maps]
     return images, canonical, wordings

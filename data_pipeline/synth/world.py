@@ -506,7 +506,7 @@ def _place_units(b: _Builder, runs, island, rng) -> bool:
         free[i] -= width[k]
         tall_count[i] += k in _TALL
 
-    for i, (fr, s_start, s_end) in enumerate(runs):
+    for i, (fr, s_start, _) in enumerate(runs):
         units = assign[i]
         tall = [k for k in units if k in _TALL]
         short = [k for k in units if k not in _TALL]
@@ -612,6 +612,19 @@ def _place_table(b: _Builder, Lx, Ly, rng, walk_ok) -> bool:
     return False
 
 
+def _all_spots_reachable(k: Kitchen) -> bool:
+    """Every standing spot is walkable and all of them are in one connected walkable region."""
+    walk = k.walkable()
+    labels, _ = ndimage.label(walk)
+    cells = []
+    for st in k.stations.values():
+        i, j = (st.stand / GRID_RESOLUTION).astype(int)
+        if not (0 <= j < walk.shape[0] and 0 <= i < walk.shape[1]) or not walk[j, i]:
+            return False
+        cells.append(labels[j, i])
+    return len(set(cells)) == 1
+
+
 def make_kitchen(index: int, rng: np.random.Generator, university: str = "synth",
                  setting_uid: int | None = None) -> Kitchen:
     """Draws kitchen `index` (retries layouts until every standing spot is reachable)."""
@@ -630,21 +643,12 @@ def make_kitchen(index: int, rng: np.random.Generator, university: str = "synth"
         if not _place_units(b, runs, island, rng):
             continue
 
-        def make(start=None):
+        def make(Lx=Lx, Ly=Ly, H=H, layout=layout, looks=looks, b=b):
             return Kitchen(key, index, np.array([Lx, Ly, H]), layout, looks["wall"], looks["floor"], b.boxes,
-                           b.stations, np.zeros(2) if start is None else start)
+                           b.stations, np.zeros(2))
 
-        def reachable():
-            k = make()
-            walk = k.walkable()
-            labels, _ = ndimage.label(walk)
-            cells = []
-            for st in k.stations.values():
-                i, j = (st.stand / GRID_RESOLUTION).astype(int)
-                if not (0 <= j < walk.shape[0] and 0 <= i < walk.shape[1]) or not walk[j, i]:
-                    return False
-                cells.append(labels[j, i])
-            return len(set(cells)) == 1
+        def reachable(make=make):
+            return _all_spots_reachable(make())
 
         if not _place_table(b, Lx, Ly, rng, reachable):
             continue
