@@ -35,7 +35,7 @@ class Region:
     mean: np.ndarray
     sigma: float
 
-    def to_ego(self, origin, yaw) -> "Region":
+    def to_ego(self, origin, yaw) -> Region:
         mean, sigma = region_to_ego(self.mean, self.sigma, origin, yaw)
         return Region(mean, float(sigma))
 
