@@ -124,6 +124,7 @@ def run_sweep(
             if hasattr(exp_module, "prepare"):
                 exp_module.prepare(config)
             metrics = train.train_and_evaluate(config, workdir)
+            os.makedirs(workdir, exist_ok=True)
             train._write_json(result, metrics)
     return write_table(folder, sweep.RUNS)
 
