@@ -221,3 +221,39 @@ def test_base_without_data_or_clip_stops_at_once_saying_what_is_missing(capsys, 
     err = capsys.readouterr().err
     assert "config.clip.init is empty" in err and "--arg clip=PATH" in err
     assert not os.path.exists(tmp_path / "checkpoints")
+
+
+def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_path):
+    # A CLIP checkpoint on disk, loaded through the same path as a real one.
+    clip_config = clip_lib.preset("tiny")
+    clip_params = jax.tree.map(np.asarray, clip_lib.init_params(clip_config, jax.random.key(7)))
+    clip_lib.save_hf(clip_config, clip_params, tmp_path / "clip")
+    config = smoke_config(tfds_dir, "train.epochs=1", f"clip.init={tmp_path / 'clip'}")
+    train.train_and_evaluate(config, str(tmp_path / "base"), progress=False)
+    _, _, base = train.load_params(str(tmp_path / "base"))
+    for a, b in zip(
+        jax.tree.leaves(clip_params["text_model"]),
+        jax.tree.leaves(base["clip"]["text_model"]),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(a, b)
+    # Head-only fine-tuning on one take starts from every parameter of that run.
+    take = "uniB_cook_4_1"
+    ft = cfg.load_experiment(
+        "finetune_head",
+        f"parent=smoke,from={tmp_path / 'base'},take={take}",
+        [f"data.dir={tfds_dir}", "train.epochs=2", "train.batch_size=4"],
+    )
+    train.train_and_evaluate(ft, str(tmp_path / "ft"), progress=False)
+    _, _, tuned = train.load_params(str(tmp_path / "ft"))
+    for a, b in zip(jax.tree.leaves(base["clip"]), jax.tree.leaves(tuned["clip"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert (
+        max(
+            np.abs(a - b).max()
+            for a, b in zip(
+                jax.tree.leaves(base["head"]), jax.tree.leaves(tuned["head"]), strict=True
+            )
+        )
+        > 0
+    )
