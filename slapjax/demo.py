@@ -12,9 +12,10 @@ interrupted training resumes from its last checkpoint):
               `experiments.synthetic.prepare`
   2. train    `synthetic` -> RUNS/synthetic
   3. train    `ev_frozen` on top of it (the E_V-frozen ablation) -> RUNS/synthetic_ev_frozen
-  4. tune     per-scene fine-tuning on one demonstration (the first take) of each
-              kitchen held out of training (`data.exclude_kitchens`), head only and
-              all -> RUNS/synthetic_ft/<take>/{head,all}
+  4. tune     per-scene fine-tuning on one demonstration (one take) of a kitchen
+              held out of training (`data.exclude_kitchens`), head only and all,
+              once per take of those kitchens (--ft-takes limits how many)
+              -> RUNS/synthetic_ft/<take>/{head,all}
   5. eval     `slapjax.evaluate` -> RUNS/synthetic/report.md, report.json, plots
 
 A run counts as done when its folder holds `result.json` (its final metrics,
@@ -77,8 +78,12 @@ def is_done(workdir: str) -> bool:
     return os.path.exists(os.path.join(workdir, RESULT))
 
 
-def demo_takes(tfds_dir: str, kitchens: list[str]) -> list[str]:
-    """The demonstration of each held-out kitchen: its first take by name."""
+def demo_takes(tfds_dir: str, kitchens: list[str], per_kitchen: int = 0) -> list[str]:
+    """The demonstrations: the first `per_kitchen` takes (0: all) of each kitchen, by name.
+
+    Each take is a separate single-demonstration study; several per kitchen
+    give Table III more unseen tasks than one take's 20% split holds.
+    """
     from slapjax import input_pipeline
 
     takes = input_pipeline.load_task_table(tfds_dir)["takes"]
@@ -87,7 +92,7 @@ def demo_takes(tfds_dir: str, kitchens: list[str]) -> list[str]:
         names = sorted(t["take_name"] for t in takes if t["kitchen"] == kitchen)
         if not names:
             raise ValueError(f"held-out kitchen {kitchen!r} has no takes in {tfds_dir}/tasks.json")
-        out.append(names[0])
+        out += names[:per_kitchen] if per_kitchen > 0 else names
     return out
 
 
@@ -106,6 +111,12 @@ def main(argv=None) -> int:
         help="override a field of the synthetic and ev_frozen configs (repeatable)",
     )
     parser.add_argument("--ft-epochs", type=int, default=25, help="fine-tuning epochs")
+    parser.add_argument(
+        "--ft-takes",
+        type=int,
+        default=0,
+        help="demonstrations per held-out kitchen, each fine-tuned separately (0: every take)",
+    )
     args = parser.parse_args(argv)
 
     from experiments import synthetic
@@ -129,7 +140,7 @@ def main(argv=None) -> int:
             lambda: train_run(frozen, frozen_dir),
         )
         held_out = [k for k in config.data.exclude_kitchens.split(",") if k]
-        for take in demo_takes(config.data.dir, held_out):
+        for take in demo_takes(config.data.dir, held_out, args.ft_takes):
             for kind in ("head", "all"):
                 workdir = os.path.join(ft_root, take, kind)
                 ft = config_lib.load_experiment(
@@ -193,8 +204,14 @@ def headline(r: dict) -> str:
         f"{k} {m['accuracy'] * 100:.0f}%" for k, m in g["methods"].items() if m.get("n")
     )
     lines.append(f"  grounding (chance {g['chance'] * 100:.0f}%): {acc}")
+    labels = {"clip_nn": "CLIP-NN", "base": "base", "head": "FT head", "all": "FT all"}
     for take, ft in r.get("finetune", {}).items():
         per = ft["demo_unseen"]
-        vals = ", ".join(f"{k} {v['mean']:.2f}" for k, v in per.items() if v.get("n"))
-        lines.append(f"  fine-tuning {ft['kitchen']} (demo {take}), d_F unseen tasks: {vals}")
+        vals = ", ".join(
+            f"{label} {per[k]['mean']:.2f}"
+            for k, label in labels.items()
+            if per.get(k, {}).get("n")
+        )
+        where = "all demos" if take == "pooled" else f"{ft['kitchen']} (demo {take})"
+        lines.append(f"  fine-tuning, {where}, d_F on the demo's unseen tasks: {vals}")
     return "\n".join(lines)

@@ -251,7 +251,9 @@ def finetune_table(results: dict, test_set: str = "demo_unseen") -> str:
     FT_METHODS present in any column; the best mean of a column in bold.
     """
     takes = [t for t in results if test_set in results[t]]
-    header = [""] + [f"{results[t]['kitchen']} ({t}) d_F ↓" for t in takes]
+    header = [""] + [
+        "all demos d_F ↓" if t == POOLED else f"{results[t]['kitchen']} ({t}) d_F ↓" for t in takes
+    ]
     best = {}
     for t in takes:
         means = {m: s["mean"] for m, s in results[t][test_set].items() if s and s.get("n")}
@@ -673,8 +675,12 @@ def finetune_runs(folder: str) -> list[dict]:
     return sorted(found, key=lambda r: (r["take"], r["kind"]))
 
 
+POOLED = "pooled"
+
+
 def finetune_section(records, base: Run, clip_nn, emb, runs: list[dict], excluded) -> dict:
-    out = {}
+    """{take: results of its demo, ..., "pooled": all demos' pairs} (see the module docstring)."""
+    out, pooled = {}, {}
     take_kitchen = {t["take_name"]: t["kitchen"] for t in records.table["takes"]}
     by_take: dict[str, dict] = {}
     for r in runs:
@@ -707,7 +713,13 @@ def finetune_section(records, base: Run, clip_nn, emb, runs: list[dict], exclude
             e = d_f(method.grid(emb, records, in_kitchen), records)
             for set_name, m in sets.items():
                 res.setdefault(set_name, {})[name] = summary(e[m])
+                pooled.setdefault(set_name, {}).setdefault(name, []).append(e[m])
         out[take] = res
+    if len(out) > 1:
+        # Every demonstration's pairs together (each demo is its own fine-tuning).
+        out[POOLED] = {"kitchen": "all demos", "held_out_of_base": True, "runs": {}}
+        for set_name, per in pooled.items():
+            out[POOLED][set_name] = {k: summary(np.concatenate(v)) for k, v in per.items()}
     return out
 
 
@@ -803,7 +815,9 @@ def plot_finetune(ft: dict, path: str) -> None:
             color=METHOD_COLOURS.get(key if key != "clip_nn" else "clip_nn"),
         )
     ax.set_xticks(np.arange(len(takes)))
-    ax.set_xticklabels([f"{ft[t]['kitchen']}\n(demo {t})" for t in takes])
+    ax.set_xticklabels(
+        ["all demos\n(pooled)" if t == POOLED else f"{ft[t]['kitchen']}\n(demo {t})" for t in takes]
+    )
     ax.set_ylabel("d_F on the demo's unseen tasks (m)")
     ax.set_title("Per-scene fine-tuning on one demonstration")
     ax.legend(frameon=False, fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
@@ -829,9 +843,9 @@ def plot_map(path: str, title: str, kitchen_gt, trajectory, panels: list[dict]) 
     fig, axes = plt.subplots(
         2,
         len(panels),
-        figsize=(5.2 * len(panels), 7.4),
+        figsize=(5.2 * len(panels), 6.4),
         squeeze=False,
-        gridspec_kw={"height_ratios": [1, 3.2]},
+        gridspec_kw={"height_ratios": [1, 2.6], "hspace": 0.08},
     )
     for thumb_ax, panel in zip(axes[0], panels, strict=True):
         # The query image itself, above its map.
@@ -886,7 +900,18 @@ def plot_map(path: str, title: str, kitchen_gt, trajectory, panels: list[dict]) 
                 )
                 marker = {"truth": "o", "slap": "x", "clip_nn": "+"}.get(method, "x")
                 ax.plot(mu[0], mu[1], marker, color=c, ms=6)
-            ax.plot([], [], "-", color=c, label=task["label"][:48])
+                if method != "truth":
+                    # The error itself: true centre to predicted centre.
+                    t_mu = task["truth"][0]
+                    ax.plot(
+                        [t_mu[0], mu[0]],
+                        [t_mu[1], mu[1]],
+                        styles.get(method, "-"),
+                        color=c,
+                        lw=0.8,
+                        alpha=0.7,
+                    )
+            ax.plot([], [], "-", color=c, label=task["label"][:56])
         for method in ["truth", *panel["tasks"][0]["pred"]] if panel["tasks"] else []:
             name = "true region" if method == "truth" else METHOD_LABELS.get(method, method)
             ax.plot([], [], styles.get(method, "-"), color="k", label=name)
@@ -899,8 +924,13 @@ def plot_map(path: str, title: str, kitchen_gt, trajectory, panels: list[dict]) 
     _save(fig, path)
 
 
-def map_panels(records: Records, preds: dict, take: str, rows, slots, thumbs) -> list[dict]:
-    """Panels for `plot_map`: the given records (cameras) and target slots (tasks)."""
+def map_panels(
+    records: Records, preds: dict, take: str, rows, slots, thumbs, demo: bool = False
+) -> list[dict]:
+    """Panels for `plot_map`: the given records (cameras) and target slots (tasks).
+
+    `demo`: the take is a fine-tuning demonstration, trained on every image.
+    """
     from slapjax import geometry
 
     panels = []
@@ -917,10 +947,11 @@ def map_panels(records: Records, preds: dict, take: str, rows, slots, thumbs) ->
                 pred[name] = (geometry.ego_to_world(mu, o, yaw), p.sigma[r, t])
             split = "seen" if task["seen"] else "unseen"
             tasks.append(
-                {"label": f"{task['description']} ({split})", "truth": truth, "pred": pred}
+                {"label": f"[{split}] {task['description']}", "truth": truth, "pred": pred}
             )
         frame = int(records.meta["frame_index"][r])
         held = "held-out" if records.meta["heldout"][r] else "seen"
+        held = "demo" if demo else held
         panels.append(
             {
                 "origin": o,
@@ -933,13 +964,38 @@ def map_panels(records: Records, preds: dict, take: str, rows, slots, thumbs) ->
     return panels
 
 
-def pick_map_examples(records: Records, take: str, k: int = 3):
-    """Up to k held-out images of `take` spread over its block, and up to 3 tasks (unseen first)."""
-    rows = np.flatnonzero(records.rows(takes=[take]) & records.meta["heldout"])
-    if not len(rows):
-        rows = np.flatnonzero(records.rows(takes=[take]))
-    rows = rows[np.argsort(records.meta["frame_index"][rows])]
-    rows = rows[np.unique(np.linspace(0, len(rows) - 1, min(k, len(rows))).round().astype(int))]
+def _spread_out(positions, first: int, k: int, chosen=()) -> list[int]:
+    """Greedy farthest-point choice of k indices into positions, starting from `first`."""
+    chosen = list(chosen) or [first]
+    while len(chosen) < min(k, len(positions)):
+        d = np.min(
+            np.linalg.norm(positions[:, None, :2] - positions[chosen][None, :, :2], axis=-1), 1
+        )
+        chosen.append(int(np.argmax(d)))
+    return chosen
+
+
+def pick_map_examples(records: Records, take: str, k: int = 3, min_apart: float = 0.5):
+    """Up to k images of `take` and up to 3 of its tasks (unseen first) for the map.
+
+    Held-out images first, chosen far apart; a held-out block often stands at
+    one station, so when they are within `min_apart` metres of each other the
+    other panels come from the rest of the take, again far apart.
+    """
+    take_rows = np.flatnonzero(records.rows(takes=[take]))
+    take_rows = take_rows[np.argsort(records.meta["frame_index"][take_rows])]
+    pos = records.meta["position"][take_rows]
+    held = np.flatnonzero(records.meta["heldout"][take_rows])
+    start = int(held[0]) if len(held) else 0
+    if len(held):
+        picked = [int(held[i]) for i in _spread_out(pos[held], 0, k)]
+        spread = np.linalg.norm(pos[picked][:, None, :2] - pos[picked][None, :, :2], axis=-1)
+        if spread.max() < min_apart:
+            picked = picked[:1]
+    else:
+        picked = [start]
+    picked = _spread_out(pos, picked[0], k, chosen=picked)
+    rows = take_rows[picked]
     r0 = rows[0]
     real = np.flatnonzero(records.meta["task_mask"][r0])
     seen = records.meta["task_seen"][r0, real]
@@ -1085,7 +1141,7 @@ def evaluate(
     report["ground_truth"] = gt_path if gt else None
     maps = []
     test_takes = sorted(set(records.meta["take_name"][test_rows].tolist()))
-    ft_takes = list(report["finetune"])
+    ft_takes = [t for t in report["finetune"] if t != POOLED]
     for take, kind in [(test_takes[0], "test")] + ([(ft_takes[0], "ft")] if ft_takes else []):
         kitchen = str(records.meta["kitchen"][records.rows(takes=[take])][0])
         rows, slots = pick_map_examples(records, take)
@@ -1100,7 +1156,9 @@ def evaluate(
             what = "base vs fine-tuned on this take"
         kitchen_gt = gt["kitchens"].get(kitchen) if gt else None
         traj = records.meta["position"][records.rows(takes=[take])]
-        panels = map_panels(records, shown, take, rows, slots, thumbnails(records, rows))
+        panels = map_panels(
+            records, shown, take, rows, slots, thumbnails(records, rows), demo=kind == "ft"
+        )
         name = f"map_{kind}_{take}.png".replace("/", "_")
         plot_map(os.path.join(workdir, name), f"{kitchen}: {what}", kitchen_gt, traj, panels)
         maps.append({"file": name, "kitchen": kitchen, "take": take, "kind": kind})
@@ -1126,6 +1184,10 @@ def _p(p) -> str:
     if p is None:
         return "—"
     return "< 0.001" if p < 1e-3 else f"{p:.3f}"
+
+
+def _mean_or_inf(s) -> float:
+    return s["mean"] if s and s.get("n") and s.get("mean") is not None else float("inf")
 
 
 def render_markdown(r: dict) -> str:
@@ -1185,7 +1247,7 @@ def render_markdown(r: dict) -> str:
     ]
     rows = []
     for kitchen, per in loc["per_kitchen"].items():
-        best = min(cols, key=lambda c: per.get(c, {}).get("mean") or np.inf)
+        best = min(cols, key=lambda c: _mean_or_inf(per.get(c)))
         rows.append(
             [kitchen]
             + [(f"**{fmt_stat(per.get(c))}**" if c == best else fmt_stat(per.get(c))) for c in cols]
@@ -1269,7 +1331,7 @@ def render_markdown(r: dict) -> str:
                 finetune_table(ft, "other_takes"),
                 "",
             ]
-        notes = [f"{v['kitchen']}" for v in ft.values() if not v["held_out_of_base"]]
+        notes = sorted({v["kitchen"] for v in ft.values() if not v["held_out_of_base"]})
         if notes:
             out += [f"Note: {', '.join(notes)} was not held out of the base run's training.", ""]
         out += [f"![finetune]({r['plots']['finetune']})", ""]

@@ -146,6 +146,11 @@ def test_finetune_table_assembles_from_given_numbers():
         },
     }
     table = ev.finetune_table(results, "demo_unseen").splitlines()
+    pooled = {"kitchen": "all demos", "demo_unseen": {"base": s(0.6, 0.3), "head": s(0.25, 0.3)}}
+    with_pooled = ev.finetune_table({**results, ev.POOLED: pooled}, "demo_unseen").splitlines()
+    assert with_pooled[0].endswith("| all demos d_F ↓ |")
+    assert with_pooled[3] == "| SLAP (base) | 0.55 ± 0.30 | 0.70 ± 0.30 | 0.60 ± 0.30 |"
+    assert with_pooled[2] == "| CLIP-NN | 0.28 ± 0.30 | 0.34 ± 0.50 | — |"
     assert table[0] == "|  | synth/1011 (synth_k10_0) d_F ↓ | synth/1012 (synth_k11_0) d_F ↓ |"
     assert table[2] == "| CLIP-NN | 0.28 ± 0.30 | 0.34 ± 0.50 |"
     assert table[3] == "| SLAP (base) | 0.55 ± 0.30 | 0.70 ± 0.30 |"
@@ -295,6 +300,7 @@ def test_demo_helpers_on_the_report(runs, report):
     text = demo.headline(report)
     assert "CLIP-NN" in text and "grounding (chance 33%)" in text and "uniB/7" in text
     tfds_dir = str(runs["root"] / "tfds")
-    assert demo.demo_takes(tfds_dir, ["uniB/7", "uniA/11"]) == ["uniB_cook_4_1", "uniA_cook_1_2"]
+    assert demo.demo_takes(tfds_dir, ["uniB/7", "uniA/11"], 1) == ["uniB_cook_4_1", "uniA_cook_1_2"]
+    assert demo.demo_takes(tfds_dir, ["uniA/11"]) == ["uniA_cook_1_2", "uniA_cook_1_3"]
     with pytest.raises(ValueError, match="'uniC/1' has no takes"):
         demo.demo_takes(tfds_dir, ["uniC/1"])
