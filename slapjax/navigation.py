@@ -4,8 +4,10 @@
     python -m slapjax navigate --exp synthetic [--workdir runs/synthetic] [--episodes 100] \
         [--seed 0] [--out runs/synthetic/navigation]
 
-An episode: a robot stands at a random free pose of a held-in kitchen and is
-given an unseen task. It renders its own egocentric view (the kitchens'
+An episode: a robot stands where a person could work (by default another
+station's standing spot, facing it, like the demonstrations' still frames;
+`--start free`: any free pose and heading) in a held-in kitchen and is given
+an unseen task. It renders its own egocentric view (the kitchens'
 renderer, camera at head height with a slight downward pitch, as the training
 frames are), predicts the task's region with the trained model, picks as goal
 the reachable cell nearest the predicted mean, and plans a collision-free path
@@ -527,6 +529,40 @@ def sample_start(planner: Planner, true_mean, r_succ: float, rng, tries: int = 2
     return None
 
 
+def sample_station_start(
+    planner: Planner,
+    kitchen,
+    true_mean,
+    r_succ: float,
+    rng,
+    jitter: float = 0.1,
+    yaw_jitter: float = 0.3,
+):
+    """A start where a person would stand: another station's spot, facing that station.
+
+    The demonstrations only hold still frames of people working at stations, so
+    these are the views the model was trained on; a random pose on the open
+    floor (`sample_start`) shows the room from places no demonstration stood.
+    The spot and heading are jittered so that episodes do not repeat views.
+    """
+    names = list(kitchen.stations)
+    for i in rng.permutation(len(names)):
+        station = kitchen.stations[names[int(i)]]
+        xy = np.asarray(station.stand, np.float64)[:2] + rng.uniform(-jitter, jitter, 2)
+        if np.linalg.norm(xy - np.asarray(true_mean)[:2]) < MIN_START_DISTANCE:
+            continue
+        found = planner.nearest_reachable(xy, xy, within=0.2)
+        if found is None:
+            continue
+        xy = np.asarray(found[0], np.float64)
+        if np.isfinite(planner.shortest_to_disc(xy, true_mean, r_succ)):
+            return xy, station.facing_yaw() + float(rng.uniform(-yaw_jitter, yaw_jitter))
+    return None
+
+
+START_MODES = ("station", "free")
+
+
 def run_episodes(
     model,
     kitchens: dict,
@@ -540,8 +576,15 @@ def run_episodes(
     render=None,
     keep_images: int = 0,
     progress: bool = True,
+    start_mode: str = "station",
 ) -> list[Episode]:
-    """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows)."""
+    """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
+
+    `start_mode`: "station" starts at another station's standing spot facing it
+    (`sample_station_start`), "free" anywhere on the free floor with any heading.
+    """
+    if start_mode not in START_MODES:
+        raise NavigationError(f"start mode must be one of {START_MODES}, got {start_mode!r}")
     tasks = [t for t in tasks if t["kitchen"] in kitchens]
     if not tasks:
         raise NavigationError("no task of the task table is in a kitchen of the ground truth")
@@ -563,7 +606,10 @@ def run_episodes(
             planners[kitchen.key] = Planner(grid_from_kitchen(kitchen, radius=radius))
         planner = planners[kitchen.key]
         r_succ = success_radius(t["sigma"])
-        start = sample_start(planner, t["mean"], r_succ, rng)
+        if start_mode == "station":
+            start = sample_station_start(planner, kitchen, t["mean"], r_succ, rng)
+        else:
+            start = sample_start(planner, t["mean"], r_succ, rng)
         if start is None:
             continue
         out.append(
@@ -937,7 +983,8 @@ def write_report(
         f"Command: `{setup['command']}`",
         "",
         f"Run: `{setup['workdir']}` (step {setup['step']}); {s['episodes']} episodes in "
-        f"{len(setup['kitchens'])} held-in kitchens, unseen tasks only, seed {setup['seed']}; "
+        f"{len(setup['kitchens'])} held-in kitchens, unseen tasks only, starts: {setup['start']}, "
+        f"seed {setup['seed']}; "
         f"robot radius {setup['robot_radius']} m, camera {setup['camera_pitch']} rad down at head "
         f"height, {setup['image_size']} px views.",
         "",
@@ -1000,6 +1047,14 @@ def main(argv=None) -> int:
     parser.add_argument("--root", default=None, help="synthetic root (default: the experiment's)")
     parser.add_argument("--plots", type=int, default=4, help="episodes to plot")
     parser.add_argument("--radius", type=float, default=ROBOT_RADIUS, help="robot radius (m)")
+    parser.add_argument(
+        "--start",
+        choices=START_MODES,
+        default="station",
+        help="where episodes start: at another station's spot facing it, as "
+        "the demonstrations' still frames do (default), or anywhere on the "
+        "free floor with any heading",
+    )
     args = parser.parse_args(argv)
     workdir = args.workdir or os.path.join("runs", args.exp)
     out = args.out or os.path.join(workdir, "navigation")
@@ -1030,6 +1085,7 @@ def main(argv=None) -> int:
             image_size=image_size,
             radius=args.radius,
             keep_images=args.plots,
+            start_mode=args.start,
         )
         figures, demo = [], None
         for i, e in enumerate(episodes[: args.plots]):
@@ -1069,6 +1125,7 @@ def main(argv=None) -> int:
         "workdir": workdir,
         "step": model.step,
         "seed": args.seed,
+        "start": args.start,
         "kitchens": sorted(held_in),
         "robot_radius": args.radius,
         "camera_pitch": CAMERA_PITCH,

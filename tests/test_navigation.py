@@ -149,6 +149,11 @@ def test_episode_loop_with_an_oracle_predictor(kitchen):
         for i, name in enumerate(names)
     ]
     model = OracleModel({t["description"]: (t["mean"], t["sigma"]) for t in tasks})
+    for start_mode in navigation.START_MODES:
+        check_oracle_episodes(model, kitchen, tasks, start_mode)
+
+
+def check_oracle_episodes(model, kitchen, tasks, start_mode):
     episodes = navigation.run_episodes(
         model,
         {kitchen.key: kitchen},
@@ -160,7 +165,13 @@ def test_episode_loop_with_an_oracle_predictor(kitchen):
         render=model.render,
         keep_images=1,
         progress=False,
+        start_mode=start_mode,
     )
+    if start_mode == "station":
+        # Starts stand on some station's spot (within jitter and snapping), facing it.
+        spots = np.array([st.stand[:2] for st in kitchen.stations.values()])
+        for e in episodes:
+            assert np.min(np.linalg.norm(spots - e.start, axis=1)) < 0.4
     summary = navigation.summarize(episodes)
     # Perfect regions: every episode ends at the task, along a path no longer than ~the shortest.
     assert summary["episodes"] == 6 and summary["collisions"] == 0
