@@ -44,7 +44,7 @@ def get_config(arg=None):
         projection_dim=128,
     )
     c.train = dict(
-        steps=400,
+        steps=800,
         batch_size=64,
         lr=2e-3,
         warmup_steps=40,

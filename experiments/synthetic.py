@@ -1,4 +1,4 @@
-"""The paper's recipe on the synthetic kitchens, sized for about 10 minutes on 2 CPU cores.
+"""The paper's recipe on the synthetic kitchens, sized for about 10 minutes on 2 CPU cores (7 minutes of training measured).
 
     make train EXP=synthetic
     python -m slapjax train --exp synthetic [--arg epochs=40]
@@ -24,7 +24,7 @@ HELDOUT_KITCHENS = "synth/1011,synth/1012"
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, root=ROOT, clip_run=CLIP_RUN, epochs=30, kitchens=12, image_size=64)
+    arg = parse_arg(arg, root=ROOT, clip_run=CLIP_RUN, epochs=60, kitchens=12, image_size=64)
     c = base.get_config()
     c.synthetic = ml_collections.ConfigDict(
         dict(root=arg.root, clip_run=arg.clip_run, kitchens=arg.kitchens, takes_per_kitchen=3)
