@@ -51,7 +51,6 @@ from __future__ import annotations
 import dataclasses
 import fractions
 import json
-import os
 import re
 import uuid
 from pathlib import Path
@@ -59,7 +58,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from slapjax import geometry
+from slapjax import files, geometry
 
 # ---------------------------------------------------------------------------
 # Format constants shared with the reader.
@@ -249,10 +248,7 @@ def _uid(*parts) -> str:
 
 
 def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    os.replace(tmp, path)
+    files.atomic_write_json(path, obj, indent=1)
 
 
 def _write_timesync(path: Path, specs: list[TakeSpec]) -> dict[str, tuple[int, int]]:

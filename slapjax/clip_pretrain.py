@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -33,7 +32,7 @@ import numpy as np
 import optax
 from tqdm import tqdm
 
-from slapjax import clip
+from slapjax import clip, files
 from slapjax import config as config_lib
 
 # ---------------------------------------------------------------------------
@@ -184,9 +183,7 @@ def pretrain(config, data_root, workdir) -> dict:
               "train_views": n, "image_size": size, "params": clip.count_params(state.params),
               "loss_first": float(np.mean(losses[:k])), "loss_last": float(np.mean(losses[-k:])),
               "seconds_rendering": round(t_views, 1), "seconds_training": round(t_train, 1)}
-    tmp = workdir / "retrieval.json.tmp"
-    tmp.write_text(json.dumps(result, indent=1))
-    os.replace(tmp, workdir / "retrieval.json")
+    files.atomic_write_json(workdir / "retrieval.json", result, indent=1)
     return result
 
 

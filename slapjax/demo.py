@@ -32,14 +32,9 @@ import os
 import sys
 import time
 
+from slapjax import files
+
 RESULT = "result.json"
-
-
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 class Steps:
@@ -70,7 +65,7 @@ def train_run(config, workdir: str) -> dict:
     start = time.time()
     metrics = train.train_and_evaluate(config, workdir)
     metrics["seconds"] = round(time.time() - start, 1)
-    _write_json(os.path.join(workdir, RESULT), metrics)
+    files.atomic_write_json(os.path.join(workdir, RESULT), metrics)
     return metrics
 
 
@@ -155,8 +150,8 @@ def main(argv=None) -> int:
                 )
         report_path = os.path.join(base_dir, "report.json")
         inputs = [os.path.join(base_dir, RESULT), os.path.join(frozen_dir, RESULT)]
-        for dirpath, _, files in os.walk(ft_root):
-            inputs += [os.path.join(dirpath, f) for f in files if f == RESULT]
+        for dirpath, _, names in os.walk(ft_root):
+            inputs += [os.path.join(dirpath, f) for f in names if f == RESULT]
         fresh = os.path.exists(report_path) and all(
             os.path.getmtime(p) < os.path.getmtime(report_path) for p in inputs
         )
@@ -172,7 +167,7 @@ def main(argv=None) -> int:
         with open(report_path) as f:
             report = json.load(f)
     total = round(time.time() - steps.t0, 1)
-    _write_json(
+    files.atomic_write_json(
         os.path.join(base_dir, "demo.json"), {"step_seconds": steps.times, "total_seconds": total}
     )
     print(f"\n{headline(report)}")

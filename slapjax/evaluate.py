@@ -53,11 +53,12 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 
 import numpy as np
 from scipy import stats
+
+from slapjax import files
 
 # =============================================================================
 # Metrics: pure functions over arrays
@@ -1027,14 +1028,6 @@ def _default_ground_truth(config) -> str | None:
     return None
 
 
-def _write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -1167,8 +1160,8 @@ def evaluate(
     report["seconds"] = round(time.time() - t0, 1)
 
     report = _jsonable(report)
-    _write_atomic(os.path.join(workdir, "report.json"), json.dumps(report, indent=2))
-    _write_atomic(os.path.join(workdir, "report.md"), render_markdown(report))
+    files.atomic_write_text(os.path.join(workdir, "report.json"), json.dumps(report, indent=2))
+    files.atomic_write_text(os.path.join(workdir, "report.md"), render_markdown(report))
     say(f"report: {os.path.join(workdir, 'report.md')}")
     return report
 

@@ -57,7 +57,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from tqdm import tqdm
 
-from slapjax import geometry, obstacles
+from slapjax import files, geometry, obstacles
 
 ROBOT_RADIUS = 0.25  # m; the synthetic person's radius, a little under a Fetch base's
 CAMERA_HEIGHT = 1.6  # m; used when the ground truth has no head height
@@ -958,17 +958,10 @@ def plot_obstacle(demo: dict, kitchen, path: str, title: str) -> None:
     os.replace(path + ".tmp.png", path)
 
 
-def _atomic_write(path: str, text: str) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def write_report(
     out: str, summary: dict, rows: list[dict], setup: dict, figures: list[str]
 ) -> None:
-    _atomic_write(
+    files.atomic_write_text(
         os.path.join(out, "navigation.json"),
         json.dumps({"setup": setup, "summary": summary, "episodes": rows}, indent=1),
     )
@@ -1007,7 +1000,7 @@ def write_report(
         "",
     ]
     lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures]
-    _atomic_write(os.path.join(out, "navigation.md"), "\n".join(lines) + "\n")
+    files.atomic_write_text(os.path.join(out, "navigation.md"), "\n".join(lines) + "\n")
 
 
 # =============================================================================

@@ -28,6 +28,7 @@ import pkgutil
 import sys
 
 from slapjax import config as config_lib
+from slapjax import files
 
 
 def sweep_names() -> list[str]:
@@ -87,11 +88,8 @@ def write_table(folder: str, runs: list[dict]) -> str:
     if missing:
         lines += ["", f"Not finished yet: {', '.join(missing)}"]
     text = "\n".join(lines) + "\n"
-    for fname, content in (("summary.md", text), ("summary.json", json.dumps(rows, indent=2))):
-        tmp = os.path.join(folder, fname + ".tmp")
-        with open(tmp, "w") as f:
-            f.write(content)
-        os.replace(tmp, os.path.join(folder, fname))
+    files.atomic_write_text(os.path.join(folder, "summary.md"), text)
+    files.atomic_write_json(os.path.join(folder, "summary.json"), rows)
     return text
 
 
@@ -125,7 +123,7 @@ def run_sweep(
                 exp_module.prepare(config)
             metrics = train.train_and_evaluate(config, workdir)
             os.makedirs(workdir, exist_ok=True)
-            train._write_json(result, metrics)
+            files.atomic_write_json(result, metrics)
     return write_table(folder, sweep.RUNS)
 
 

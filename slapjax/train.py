@@ -49,7 +49,7 @@ from tqdm import tqdm
 
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
-from slapjax import input_pipeline, model, regions, text_cache
+from slapjax import files, input_pipeline, model, regions, text_cache
 
 # =============================================================================
 # Setup
@@ -480,13 +480,6 @@ def load_params(workdir: str, step: int | None = None):
 # =============================================================================
 
 
-def _write_json(path: str, obj) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
-
-
 class MetricWriter:
     """metrics.jsonl plus TensorBoard events; only process 0 writes."""
 
@@ -621,8 +614,8 @@ def train_and_evaluate(
     # --- checkpoint restore ---------------------------------------------------
     mngr = checkpoint_manager(workdir, config)
     if jax.process_index() == 0:
-        _write_json(os.path.join(workdir, "config.json"), config.to_dict())
-        _write_json(os.path.join(workdir, "clip_config.json"), clip_config.to_hf())
+        files.atomic_write_json(os.path.join(workdir, "config.json"), config.to_dict())
+        files.atomic_write_json(os.path.join(workdir, "clip_config.json"), clip_config.to_hf())
     save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
     start = mngr.latest_step()
     if start is not None:

@@ -28,3 +28,20 @@ def test_unknown_and_unbuilt_commands(capsys):
     assert "unknown command 'nope'; choose one of: ok, later" in capsys.readouterr().err
     assert cli.dispatch("prog", table, ["later"]) == 1
     assert "`later` is not built yet" in capsys.readouterr().err
+
+
+def test_atomic_writes_replace_whole_files_with_normal_modes(tmp_path):
+    import json
+    import os
+
+    from slapjax import files
+
+    path = tmp_path / "sub" / "a.json"
+    files.atomic_write_json(path, {"x": 1})
+    files.atomic_write_json(path, {"x": 2}, indent=1)
+    assert json.loads(path.read_text()) == {"x": 2}
+    assert path.read_text() == json.dumps({"x": 2}, indent=1)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == 0o666 & ~umask
+    assert os.listdir(path.parent) == ["a.json"]  # no temporary left behind

@@ -21,7 +21,6 @@ seconds from the first frame.
 
 from __future__ import annotations
 
-import json
 import os
 import uuid
 from pathlib import Path
@@ -32,7 +31,7 @@ from tqdm import tqdm
 
 from data_pipeline import egoexo_layout as layout
 from data_pipeline.synth import language, motion, render, world
-from slapjax import geometry
+from slapjax import files, geometry
 
 GROUND_TRUTH = "synth_ground_truth.json"
 CONTACT_SHEET = "contact_sheet.png"
@@ -127,9 +126,7 @@ def _take_truth(plan, spec, activity, steps):
 
 
 def _write_json_atomic(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=False))
-    os.replace(tmp, path)
+    files.atomic_write_json(path, obj, indent=1)
 
 
 def ground_truth(kitchens, truths, *, seed, image_size, fps, traj_rate) -> dict:
