@@ -15,19 +15,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 
+from benchmarks.timing import median_time
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 0) -> dict:
@@ -64,8 +56,8 @@ def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 
     jax.block_until_ready(forward_backward(vision, pixels_jax))
     compile_bwd = time.perf_counter() - start
 
-    jax_fwd = _median_time(lambda: jax.block_until_ready(forward(vision, pixels_jax)), repeats)
-    jax_bwd = _median_time(
+    jax_fwd = median_time(lambda: jax.block_until_ready(forward(vision, pixels_jax)), repeats)
+    jax_bwd = median_time(
         lambda: jax.block_until_ready(forward_backward(vision, pixels_jax)), repeats
     )
 
@@ -81,8 +73,8 @@ def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 
 
     reference = torch_forward().numpy()
     torch_forward_backward()  # warm-up
-    torch_fwd = _median_time(torch_forward, repeats)
-    torch_bwd = _median_time(torch_forward_backward, repeats)
+    torch_fwd = median_time(torch_forward, repeats)
+    torch_bwd = median_time(torch_forward_backward, repeats)
 
     return {
         "preset": preset,

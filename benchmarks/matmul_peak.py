@@ -12,20 +12,17 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.timing import wall_times
+
 
 def _best(fn, repeats: int) -> float:
     # The fastest repeat: the peak is what the machine can do, not what the load left.
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
+    times = wall_times(fn, repeats)
     return min(times), statistics.median(times)
 
 

@@ -252,15 +252,6 @@ def compiled_flops(compiled) -> float:
     return float(cost.get("flops", 0.0))
 
 
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def interleaved_times(fns: dict, repeats: int) -> dict:
     """Median seconds of each callable, timed round-robin so load changes hit all alike."""
     times = {k: [] for k in fns}
