@@ -27,70 +27,62 @@ sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scen
 # What the figures showed and what was changed because of them. Hand-written; kept here so
 # that regenerating the file keeps it.
 FINDINGS = """\
-Measured on 2 shared cores at a load average of 8 to 13 (other engineers' test runs), so
-every figure below moves by tens of percent between runs; read them as directions.
+The findings come from two kinds of runs: two on a quiet machine (load about 2 on 2 cores,
+i.e. the benchmark alone; the table above is the second) and earlier runs on the same machine
+while other sessions' test suites loaded it to 8-13. Ranges below are over the quiet runs. The two disagree on figure 3,
+which is the main thing to know about these numbers.
 
 **1. Grouped examples.** For ViT-B/32 the tower is ~99% of the step's FLOPs, so one image with
-all its tasks costs about what one image with one task costs, and the grouped batch reaches
-80 to 120% of the ideal (mean tasks per image) across runs: the spread is load. For the
-synthetic recipe the tower is tiny (32-wide, 64 px) and the width-256 head runs once per pair,
-so per-pair head work is a real share of the step and the ratio sits at 72 to 86% of ideal
-across runs: the head's first layer is
-already split (image part once per image, text part once per pair), and what is left per pair
-is the 3 x 256 x 256 MLP and its backward pass. That is inherent to the recipe, not overhead.
+all its tasks costs about what one image with one task costs: the grouped batch reaches
+101-108% of the ideal (mean tasks per image) on a quiet machine. For the synthetic recipe the tower is
+small and the width-256 head runs once per pair, so per-pair head work is a share of the step
+(98-106% quiet, 72-86% loaded). The head's first layer is already split (image part once per
+image, text part once per task string); what is left per pair is the 3 x 256 x 256 MLP.
 
 **2. Text tower.** Zero FLOPs in the step: the traced step's cost analysis is the same with and
 without the text tower's weights in the state (nothing reads them; `tests/test_train.py`
 checks the same on the HLO). Running it per pair instead would cost 2 to 3 times the whole
 step. With E_V frozen, the cached-embedding step is head-only: 30 to 55x cheaper than running
-the frozen ViT-B/32 tower in the step (2x for the tiny synthetic tower).
+the frozen ViT-B/32 tower in the step.
 
 **3. JAX against PyTorch (fp32).** Both start from the same weights and agree on the loss
-before and after one AdamW update to 6 decimals. On this loaded machine JAX was faster in every
-run: the whole ViT-B/32 train step JAX/PyTorch 0.41 in the run above; the ViT-B/32 tower's
-forward+backward alone (`benchmarks.clip_tower --batch 8`) PyTorch/JAX 1.2 to 2.3; the tiny
-synthetic model JAX/PyTorch 0.03 to 0.2, where PyTorch's per-op overhead dominates.
-The 1.5x the other way recorded at the start of issue 10 was not reproduced here; a likely
-reason for the spread is that PyTorch's OpenMP threads spin-wait and suffer more than XLA's
-thread pool when the cores are oversubscribed, so a quiet machine may narrow or flip the
-ratio. Rerun `make bench` on a quiet machine before quoting it.
+before and after one AdamW update to 6 decimals. On a quiet machine PyTorch is slightly faster:
+JAX/PyTorch 1.06-1.11 for the ViT-B/32 step and 1.27-1.34 for the synthetic step (target
+<= 1.0: not met). On the loaded machine the order flipped (0.41 and 0.03-0.2): PyTorch's OpenMP threads
+spin-wait and lose far more than XLA's pool when the cores are oversubscribed. The remaining
+quiet-machine gap has not been profiled per op; candidates are attention (PyTorch's fused SDPA
+kernel against XLA's two dots and a softmax) and the optimizer update over 88M parameters
+(PyTorch's foreach AdamW against XLA's fused elementwise loops).
 
 **4. FLOP/s against the matmul peak.** XLA's CPU dots in jaxlib 0.10.2 already run through
 YNNPACK by default (the compiled HLO shows `__ynn_fusion` for every dot), and the float32
-2048^2 matmul gets about what numpy's BLAS gets. The train step reaches a fraction of that
-peak, short of the 50% target: the ViT-B/32 matmuls at batch 8 are small (50 tokens x 768
-per image, 400 rows), attention, LayerNorm, QuickGELU and the AdamW update of 88M parameters
-are memory-bound, and the load swung from 12 to 6 during this run, so the step and the peak
-did not see the same machine. A larger batch (`--vit-batch 32` on a quiet machine) is the
-first thing to try before concluding.
+2048^2 matmul gets about what numpy's BLAS gets. On a quiet machine the ViT-B/32 step reaches
+47-58% of that peak (target 50%: met in one of the two runs, so it sits at the target); the
+small synthetic model reaches 26-28%, being dominated by
+memory-bound LayerNorm, activations and the optimizer update rather than by matmuls.
 
 **XLA CPU flags tried** (`XLA_FLAGS=...`, matmul and ViT-B/32 tower, same-run PyTorch as
-reference): `--xla_cpu_use_onednn=true`, `--xla_cpu_use_xnnpack=true`,
+reference, on the loaded machine): `--xla_cpu_use_onednn=true`, `--xla_cpu_use_xnnpack=true`,
 `--xla_cpu_experimental_xnn_fusion_type=dot`, `--xla_cpu_experimental_onednn_fusion_type=dot`,
 `--xla_cpu_experimental_ynn_fusion_type=-individual_dot` (turns the default YNNPACK dots off;
 only then do the oneDNN/XNNPACK dot fusions have anything to take). None changed the float32
-matmul or the tower step beyond the noise, so none is set by default.
+matmul or the tower step beyond the noise, so none is set by default; they deserve a rerun on
+a quiet machine.
 
-**bfloat16.** This CPU has AMX-BF16. PyTorch's bfloat16 2048^2 matmul runs ~4x its float32
-one (130 vs 34 GFLOP/s in one run) through oneDNN/AMX; JAX's bfloat16 matmul is no faster than
-its float32 one with any of the flags above (XLA's CPU dot does not reach AMX in this jaxlib).
-So `model.dtype=bfloat16` buys nothing on this CPU and is not recommended here; it remains
-the right setting on accelerators. This is the one place where PyTorch on this CPU has
-headroom that JAX cannot use today.
+**bfloat16.** This CPU has AMX-BF16. PyTorch's bfloat16 2048^2 matmul ran ~4x its float32
+one through oneDNN/AMX; JAX's bfloat16 matmul is no faster than its float32 one with any of
+the flags above (XLA's CPU dot does not reach AMX in this jaxlib). So `model.dtype=bfloat16`
+buys nothing on this CPU; it remains the right setting on accelerators.
 
 **Recompiles and buffers.** The trainer's step is traced once per batch shape (asserted by
 `benchmarks.train_step` over repeated calls with the state donated), the state is donated
-(`donate_argnums=(0,)` in `slapjax.train`), and the pair mask is built on the host, so no
-change to the trainer was needed for these. No edits were made to `slapjax/model.py`,
-`slapjax/train.py` or `slapjax/clip/model.py`.
+(`donate_argnums=(0,)` in `slapjax.train`), and the pair mask is built on the host.
 
-**5. Input pipeline.** `make_train_loader` with worker_count=0 (main process only) decodes
-noisy 224 px JPEGs hundreds of times faster than the ViT-B/32 step consumes them; for the
-synthetic recipe at 64 px it is 2 to 3x the step's consumption with no workers at all (short
-of the 3x target in this run; `data.worker_count=1` moves decoding to another process, which
-on 2 cores competes with the step). The trainer's loop
-fetches the next batch before dispatching the step, but the step is asynchronous, so decoding
-overlaps the previous step; with `data.worker_count>0` grain decodes in other processes.
+**5. Input pipeline.** `make_train_loader` with worker_count=0 (main process only) keeps far
+ahead of the ViT-B/32 step and, on a quiet machine, 7.5-8.7x ahead of the synthetic step
+(target 3x: met; on the loaded machine it was 2-3x). The step is dispatched asynchronously, so
+decoding the next batch overlaps the current step; `data.worker_count>0` moves decoding to
+other processes.
 
 **6. Scaling.** 1, 2, 4 and 8 fake CPU devices and a two-process `jax.distributed` job (each
 process feeding its half of the batch) give the same losses as one device within 1e-5.
