@@ -181,11 +181,12 @@ def check_data_dir(config) -> str:
 PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
 
 
-def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: bool = False) -> dict:
-    """The arrays the step needs, with the pair mask computed on the host.
+def pair_mask(batch: dict, eval_pairs: str | None = None, use_heldout: bool = False) -> np.ndarray:
+    """bool [B, T]: which (image, task) pairs count.
 
-    Training pairs: real targets of seen tasks on images outside the held-out
-    block. `eval_pairs` = "unseen" | "seen" | "all" selects evaluation pairs.
+    Training pairs (`eval_pairs` None): real targets of seen tasks on images
+    outside the held-out block (inside it too with `use_heldout`). Evaluation:
+    `eval_pairs` = "unseen" | "seen" | "all" selects by task.
     """
     mask = np.asarray(batch["task_mask"], bool)
     seen = np.asarray(batch["task_seen"], bool)
@@ -197,6 +198,12 @@ def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: boo
         mask = mask & ~seen
     elif eval_pairs == "seen":
         mask = mask & seen
+    return mask
+
+
+def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: bool = False) -> dict:
+    """The arrays the step needs, with the pair mask (`pair_mask`) computed on the host."""
+    mask = pair_mask(batch, eval_pairs, use_heldout)
     out = {k: np.asarray(batch[k]) for k in PAIR_FIELDS}
     out["pair_mask"] = mask
     for key in ("image", "image_emb"):
@@ -368,7 +375,7 @@ def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen
         mu, sigma = predict(params, text, b)
         d = np.asarray(regions.frechet_distance(mu, sigma, b["target_mean"], b["target_sigma"]))
         for kind in pair_kinds:
-            m = device_batch(batch, eval_pairs=kind)["pair_mask"]
+            m = pair_mask(batch, kind)
             total[kind] += float((d * m).sum())
             count[kind] += int(m.sum())
     out = {}
