@@ -143,6 +143,32 @@ class Encoder(nn.Module):
 # ---------------------------------------------------------------------------------- towers
 
 
+class PatchEmbedding(nn.Module):
+    """The stride-`patch` convolution of ViT as one matmul over flattened patches.
+
+    Same parameter (`kernel`, (patch, patch, channels, width), as `nn.Conv` would hold it)
+    and the same function as the convolution, but XLA's CPU backend runs the kernel gradient
+    of a strided convolution several times slower than the equivalent matmul's.
+    Output: (batch, patches, width), row-major over the patch grid (torch's flatten(2) of
+    the NCHW convolution output).
+    """
+
+    patch: int
+    width: int
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, pixels):
+        batch, height, width_px, channels = pixels.shape
+        p = self.patch
+        kernel = self.param("kernel", _normal(0.02), (p, p, channels, self.width))
+        gh, gw = height // p, width_px // p
+        x = pixels[:, : gh * p, : gw * p]  # VALID padding drops a ragged border
+        x = x.reshape(batch, gh, p, gw, p, channels).transpose(0, 1, 3, 2, 4, 5)
+        x = x.reshape(batch, gh * gw, p * p * channels)
+        return x @ kernel.astype(self.dtype).reshape(p * p * channels, self.width)
+
+
 class VisionEmbeddings(nn.Module):
     config: VisionConfig
     dtype: jnp.dtype = jnp.float32
@@ -152,18 +178,7 @@ class VisionEmbeddings(nn.Module):
         c = self.config
         width = c.hidden_size
         class_embedding = self.param("class_embedding", _normal(width**-0.5), (width,))
-        patches = nn.Conv(
-            width,
-            (c.patch_size, c.patch_size),
-            strides=(c.patch_size, c.patch_size),
-            padding="VALID",
-            use_bias=False,
-            dtype=self.dtype,
-            kernel_init=_normal(0.02),
-            name="patch_embedding",
-        )(pixels)
-        # Row-major over the patch grid, as torch's flatten(2) of the NCHW conv output.
-        patches = patches.reshape(patches.shape[0], -1, width)
+        patches = PatchEmbedding(c.patch_size, width, self.dtype, name="patch_embedding")(pixels)
         cls = jnp.broadcast_to(class_embedding.astype(patches.dtype), (patches.shape[0], 1, width))
         x = jnp.concatenate([cls, patches], axis=1)
         positions = nn.Embed(
