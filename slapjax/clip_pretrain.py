@@ -43,14 +43,25 @@ from slapjax import config as config_lib
 def clip_config(model, image_size: int) -> clip.ClipConfig:
     """CLIP's architecture at the config's widths (the real vocabulary, 77-token context)."""
     if image_size % model.patch_size:
-        raise ValueError(f"image size {image_size} is not a multiple of model.patch_size {model.patch_size}")
+        raise ValueError(
+            f"image size {image_size} is not a multiple of model.patch_size {model.patch_size}"
+        )
     base = clip.preset("tiny")
     w = model.width
-    vision = base.vision.__class__(hidden_size=w, intermediate_size=4 * w, num_hidden_layers=model.vision_layers,
-                                   num_attention_heads=model.heads, image_size=image_size,
-                                   patch_size=model.patch_size)
-    text = base.text.__class__(hidden_size=w, intermediate_size=4 * w, num_hidden_layers=model.text_layers,
-                               num_attention_heads=model.heads)
+    vision = base.vision.__class__(
+        hidden_size=w,
+        intermediate_size=4 * w,
+        num_hidden_layers=model.vision_layers,
+        num_attention_heads=model.heads,
+        image_size=image_size,
+        patch_size=model.patch_size,
+    )
+    text = base.text.__class__(
+        hidden_size=w,
+        intermediate_size=4 * w,
+        num_hidden_layers=model.text_layers,
+        num_attention_heads=model.heads,
+    )
     cfg = base.replace(vision=vision, text=text, projection_dim=model.projection_dim)
     cfg.validate()
     return cfg
@@ -70,16 +81,24 @@ def make_views(root, data, seed: int):
     kitchens = synth.load_kitchens(root)
     size = data.image_size or int(gt["image_size"])
     train, held = {"images": [], "wordings": []}, {"images": [], "captions": []}
-    for i, (_, kitchen) in enumerate(tqdm(sorted(kitchens.items()), desc="rendering CLIP views", unit="kitchen")):
+    for i, (_, kitchen) in enumerate(
+        tqdm(sorted(kitchens.items()), desc="rendering CLIP views", unit="kitchen")
+    ):
         rng = np.random.default_rng([seed, i, 1])
-        imgs, canon, words = views.captioned_views(kitchen, data.frames_per_kitchen, size, rng,
-                                                   variants=data.caption_variants,
-                                                   station_fraction=data.station_fraction)
+        imgs, canon, words = views.captioned_views(
+            kitchen,
+            data.frames_per_kitchen,
+            size,
+            rng,
+            variants=data.caption_variants,
+            station_fraction=data.station_fraction,
+        )
         train["images"].append(imgs)
         train["wordings"] += [[c] + w for c, w in zip(canon, words, strict=True)]
         rng = np.random.default_rng([seed, i, 2])
-        imgs, canon, _ = views.captioned_views(kitchen, data.heldout_per_kitchen, size, rng,
-                                               station_fraction=data.station_fraction)
+        imgs, canon, _ = views.captioned_views(
+            kitchen, data.heldout_per_kitchen, size, rng, station_fraction=data.station_fraction
+        )
         held["images"].append(imgs)
         held["captions"] += canon
     train["images"] = np.concatenate(train["images"])
@@ -107,19 +126,31 @@ def retrieval(params, cfg, images, captions, batch: int = 128) -> dict:
     target = np.array([pool.index(c) for c in captions])
     enc_i = jax.jit(lambda p, x: clip.encode_image(p, cfg, x))
     enc_t = jax.jit(lambda p, t: clip.encode_text(p, cfg, t))
-    ei = np.concatenate([np.asarray(enc_i(params, clip.preprocess_images(images[i:i + batch],
-                                                                             cfg.vision.image_size)))
-                         for i in range(0, len(images), batch)])
+    ei = np.concatenate(
+        [
+            np.asarray(
+                enc_i(params, clip.preprocess_images(images[i : i + batch], cfg.vision.image_size))
+            )
+            for i in range(0, len(images), batch)
+        ]
+    )
     ids = tokenize_all(pool)
-    et = np.concatenate([np.asarray(enc_t(params, ids[i:i + batch])) for i in range(0, len(ids), batch)])
+    et = np.concatenate(
+        [np.asarray(enc_t(params, ids[i : i + batch])) for i in range(0, len(ids), batch)]
+    )
     ei /= np.linalg.norm(ei, axis=1, keepdims=True)
     et /= np.linalg.norm(et, axis=1, keepdims=True)
     sim = ei @ et.T
     rank = (sim > sim[np.arange(len(sim)), target][:, None]).sum(1)  # 0 = best
     k5 = min(5, len(pool))
-    return {"top1": float((rank < 1).mean()), "top5": float((rank < k5).mean()),
-            "chance_top1": 1.0 / len(pool), "chance_top5": k5 / len(pool),
-            "views": len(captions), "captions": len(pool)}
+    return {
+        "top1": float((rank < 1).mean()),
+        "top5": float((rank < k5).mean()),
+        "chance_top1": 1.0 / len(pool),
+        "chance_top5": k5 / len(pool),
+        "views": len(captions),
+        "captions": len(pool),
+    }
 
 
 # ---------------------------------------------------------------------------
@@ -138,8 +169,9 @@ def pretrain(config, data_root, workdir) -> dict:
     t_views = time.time() - t0
 
     tc = config.train
-    schedule = optax.warmup_cosine_decay_schedule(0.0, tc.lr, max(tc.warmup_steps, 1), max(tc.steps, 2),
-                                                  tc.lr * 0.05)
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, tc.lr, max(tc.warmup_steps, 1), max(tc.steps, 2), tc.lr * 0.05
+    )
     optimizer = optax.adamw(schedule, weight_decay=tc.weight_decay)
     key = jax.random.key(config.seed)
     state = clip.init_train_state(cfg, optimizer, key)
@@ -160,12 +192,14 @@ def pretrain(config, data_root, workdir) -> dict:
         for step in tqdm(range(tc.steps), desc="CLIP pretraining", unit="step"):
             if pos + tc.batch_size > n:
                 order, pos = rng.permutation(n), 0
-            idx = order[pos:pos + tc.batch_size]
+            idx = order[pos : pos + tc.batch_size]
             pos += tc.batch_size
             # One of each view's wordings per step (the canonical one among them).
             which = rng.integers(0, per, len(idx))
-            batch = {"pixels": jnp.asarray(clip.preprocess_images(train["images"][idx], size)),
-                     "token_ids": jnp.asarray(ids_all[idx * per + which])}
+            batch = {
+                "pixels": jnp.asarray(clip.preprocess_images(train["images"][idx], size)),
+                "token_ids": jnp.asarray(ids_all[idx * per + which]),
+            }
             state, m = step_fn(state, batch)
             loss = float(m["loss"])
             if not np.isfinite(loss):
@@ -179,32 +213,49 @@ def pretrain(config, data_root, workdir) -> dict:
     clip.save_hf(cfg, jax.device_get(state.params), workdir / "clip")
     after = retrieval(state.params, cfg, held["images"], held["captions"])
     k = max(1, min(20, len(losses) // 5))
-    result = {**after, "before_training": before, "steps": tc.steps, "batch_size": tc.batch_size,
-              "train_views": n, "image_size": size, "params": clip.count_params(state.params),
-              "loss_first": float(np.mean(losses[:k])), "loss_last": float(np.mean(losses[-k:])),
-              "seconds_rendering": round(t_views, 1), "seconds_training": round(t_train, 1)}
+    result = {
+        **after,
+        "before_training": before,
+        "steps": tc.steps,
+        "batch_size": tc.batch_size,
+        "train_views": n,
+        "image_size": size,
+        "params": clip.count_params(state.params),
+        "loss_first": float(np.mean(losses[:k])),
+        "loss_last": float(np.mean(losses[-k:])),
+        "seconds_rendering": round(t_views, 1),
+        "seconds_training": round(t_train, 1),
+    }
     files.atomic_write_json(workdir / "retrieval.json", result, indent=1)
     return result
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m slapjax.clip_pretrain", description=__doc__.split("\n")[0])
-    p.add_argument("--data", required=True, help="synthetic dataset root (has synth_ground_truth.json)")
+    p = argparse.ArgumentParser(
+        prog="python -m slapjax.clip_pretrain", description=__doc__.split("\n")[0]
+    )
+    p.add_argument(
+        "--data", required=True, help="synthetic dataset root (has synth_ground_truth.json)"
+    )
     p.add_argument("--out", required=True, help="workdir")
     p.add_argument("--exp", default="clip_synthetic")
     p.add_argument("--arg", default=None, help="experiment switches, e.g. runlocal")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     args = p.parse_args(argv)
     try:
-        config = config_lib.load_experiment(args.exp, args.arg, [f"data.root={args.data}", *args.set])
+        config = config_lib.load_experiment(
+            args.exp, args.arg, [f"data.root={args.data}", *args.set]
+        )
         result = pretrain(config, args.data, args.out)
     except (config_lib.ConfigError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"caption retrieval on {result['views']} held-out views ({result['captions']} captions): "
-          f"top-1 {result['top1']:.3f} (chance {result['chance_top1']:.3f}), "
-          f"top-5 {result['top5']:.3f} (chance {result['chance_top5']:.3f}); "
-          f"before training {result['before_training']['top1']:.3f} / {result['before_training']['top5']:.3f}")
+    print(
+        f"caption retrieval on {result['views']} held-out views ({result['captions']} captions): "
+        f"top-1 {result['top1']:.3f} (chance {result['chance_top1']:.3f}), "
+        f"top-5 {result['top5']:.3f} (chance {result['chance_top5']:.3f}); "
+        f"before training {result['before_training']['top1']:.3f} / {result['before_training']['top5']:.3f}"
+    )
     return 0
 
 

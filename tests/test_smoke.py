@@ -10,8 +10,18 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def test_smoke_experiment_trains_from_scratch(tmp_path):
     workdir, root = tmp_path / "run", tmp_path / "data"
-    cmd = [sys.executable, "-m", "slapjax", "train", "--exp", "smoke", "--arg", f"root={root}",
-           "--workdir", str(workdir)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "slapjax",
+        "train",
+        "--exp",
+        "smoke",
+        "--arg",
+        f"root={root}",
+        "--workdir",
+        str(workdir),
+    ]
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     # The data steps ran through the real reader and builder.

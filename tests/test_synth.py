@@ -10,7 +10,15 @@ import pytest
 from data_pipeline import prepare
 from data_pipeline.synth import dataset, language, load_kitchens, motion, render_view, world
 
-TINY = dict(kitchens=2, takes_per_kitchen=1, seed=3, image_size=32, fps=10.0, keystep_range=(3, 4), progress=False)
+TINY = dict(
+    kitchens=2,
+    takes_per_kitchen=1,
+    seed=3,
+    image_size=32,
+    fps=10.0,
+    keystep_range=(3, 4),
+    progress=False,
+)
 
 
 @pytest.fixture(scope="module")
@@ -25,14 +33,29 @@ def roots(tmp_path_factory):
 @pytest.fixture(scope="module")
 def prepared(roots, tmp_path_factory):
     out = tmp_path_factory.mktemp("synth_prepared")
-    rc = prepare.main(["--root", str(roots[0]), "--out", str(out), "--rephrasings",
-                       str(roots[0] / "rephrasings.json"), "--image-size", "32"])
+    rc = prepare.main(
+        [
+            "--root",
+            str(roots[0]),
+            "--out",
+            str(out),
+            "--rephrasings",
+            str(roots[0] / "rephrasings.json"),
+            "--image-size",
+            "32",
+        ]
+    )
     return rc, out
 
 
 def _files(root):
-    names = ["takes.json", "annotations/keystep_train.json", "annotations/keystep_val.json",
-             "synth_ground_truth.json", "rephrasings.json"]
+    names = [
+        "takes.json",
+        "annotations/keystep_train.json",
+        "annotations/keystep_val.json",
+        "synth_ground_truth.json",
+        "rephrasings.json",
+    ]
     names += sorted(str(p.relative_to(root)) for p in root.glob("takes/*/trajectory/*"))
     names += sorted(str(p.relative_to(root)) for p in root.glob("captures/*/timesync.csv"))
     return names
@@ -104,13 +127,17 @@ def test_rephrasings_for_every_keystep(roots):
 def test_keystep_words_tie_to_stations():
     # Every keystep of a kind shares vocabulary with other keysteps of that kind, so an
     # unseen keystep still looks like its station's seen ones.
-    words = lambda s: set(s.lower().replace(",", "").split()) - {"the", "a", "in", "on", "of", "to", "with",
-                                                                  "and", "from", "at", "into", "out", "some"}
+    words = lambda s: (
+        set(s.lower().replace(",", "").split())
+        - {"the", "a", "in", "on", "of", "to", "with", "and", "from", "at", "into", "out", "some"}
+    )
     for k in language.KEYSTEPS:
         others = [o for o in language.KEYSTEPS if o.kind == k.kind and o is not k]
         shared = set().union(*(words(o.description) for o in others)) & words(k.description)
         assert shared, k.description
-    assert all(sum(k.kind == kind for k in language.KEYSTEPS) >= 5 for kind in language.STATION_KINDS)
+    assert all(
+        sum(k.kind == kind for k in language.KEYSTEPS) >= 5 for kind in language.STATION_KINDS
+    )
 
 
 def test_takes_walk_and_stand():
