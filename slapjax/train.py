@@ -341,8 +341,8 @@ def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: 
         metrics = {
             "loss": loss,
             "pairs": pairs,
+            # The clipping computes the same norm: XLA reads the gradients once for both.
             "grad_norm": optax.global_norm(grads),
-            "param_norm": optax.global_norm(params),
         }
         return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
 
@@ -683,6 +683,7 @@ def train_and_evaluate(
         dynamic_ncols=True,
     )
     t0, s0 = time.perf_counter(), start
+    param_norm = jax.jit(optax.global_norm)
     try:
         for step in range(start, end):
             batch = device_batch(next(train_iter), use_heldout=train_heldout is None)
@@ -696,6 +697,8 @@ def train_and_evaluate(
                     if not np.isfinite(loss):
                         raise TrainingError(f"non-finite loss {loss} at step {s}")
                 last = jax.device_get(pending[-1][1])
+                # Once per log interval, not in the step: a whole extra pass over the weights.
+                last["param_norm"] = float(param_norm(state.params))
                 rate = (done - s0) / max(time.perf_counter() - t0, 1e-9)
                 t0, s0 = time.perf_counter(), done
                 writer.write(done, {**last, "steps_per_s": rate, "epoch": done / steps_per_epoch})

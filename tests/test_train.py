@@ -56,6 +56,16 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     steps = sorted(int(s) for s in os.listdir(tmp_path / "checkpoints") if s.isdigit())
     assert steps[-1] == 100 and len(steps) <= config.train.keep_checkpoints
     assert np.isfinite(final["eval/unseen_dF"]) and final["eval/unseen_pairs"] > 0
+    # The norms are logged; param_norm (computed at log time, outside the step) is that of
+    # the final parameters.
+    with open(os.path.join(tmp_path, "metrics.jsonl")) as f:
+        last = [json.loads(line) for line in f if '"loss"' in line][-1]
+    _, _, params = train.load_params(str(tmp_path))
+    mask = train.trainable_mask(params, train.effective_rules(config))
+    trained = [v for k, v in train.flatten(params).items() if mask[k]]
+    assert last["grad_norm"] > 0
+    expected = np.sqrt(sum(float(np.sum(np.square(np.asarray(v, np.float64)))) for v in trained))
+    np.testing.assert_allclose(last["param_norm"], expected, rtol=1e-5)
 
 
 def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
