@@ -94,8 +94,13 @@ def _torch_model(setup: ts.Setup):
     return tower, head
 
 
-def make_torch_step(setup: ts.Setup):
-    """(step(batch) -> loss float, the two modules)."""
+def make_torch_step(setup: ts.Setup, *, fused: bool = False):
+    """(step(batch) -> loss float, the two modules, phases).
+
+    fused: `torch.optim.AdamW(fused=True)` (one kernel over all parameters) instead of the
+    default multi-tensor ("foreach") implementation. `phases` holds `forward(batch)` (the
+    loss, autograd recording) and `forward_backward(batch)` (loss and gradients, no update).
+    """
     import torch
 
     from slapjax import model as model_lib
@@ -115,7 +120,7 @@ def make_torch_step(setup: ts.Setup):
         groups.append(
             {"params": [q for _, q in named if q.ndim < 2], "lr": o.lr * mult, "weight_decay": 0.0}
         )
-    optimizer = torch.optim.AdamW(groups, betas=(o.b1, o.b2), eps=1e-8)
+    optimizer = torch.optim.AdamW(groups, betas=(o.b1, o.b2), eps=1e-8, fused=fused)
     params = [q for g in groups for q in g["params"]]
     mean = torch.tensor(model_lib.CLIP_MEAN, dtype=torch.float32)
     std = torch.tensor(model_lib.CLIP_STD, dtype=torch.float32)
@@ -127,7 +132,7 @@ def make_torch_step(setup: ts.Setup):
         positive = ~(d2 <= 1e-18)
         return torch.where(positive, torch.sqrt(torch.where(positive, d2, 1.0)), 0.0)
 
-    def step(batch):
+    def forward(batch):
         x = batch["image"].float() / 255.0
         x = ((x - mean) / std).permute(0, 3, 1, 2)
         e_v = tower(pixel_values=x).image_embeds
@@ -136,15 +141,22 @@ def make_torch_step(setup: ts.Setup):
         mu, sigma = head(e_v, e_l)
         d = frechet(mu, sigma, batch["target_mean"], batch["target_sigma"])
         m = batch["pair_mask"].float()
-        loss = (d * m).sum() / m.sum().clamp(min=1.0)
+        return (d * m).sum() / m.sum().clamp(min=1.0)
+
+    def forward_backward(batch):
+        loss = forward(batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        return loss
+
+    def step(batch):
+        loss = forward_backward(batch)
         if o.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(params, o.grad_clip)
         optimizer.step()
         return float(loss.detach())
 
-    return step, tower, head
+    return step, tower, head, {"forward": forward, "forward_backward": forward_backward}
 
 
 def torch_batch(batch: dict) -> dict:
@@ -161,9 +173,18 @@ def run(
     *,
     repeats: int = 3,
     jax_step: ts.StepFn | None = None,
+    phases: bool = True,
 ) -> dict:
-    """JAX against PyTorch on `grouped`; `jax_step` must use rephrase=False (built if None)."""
+    """JAX against PyTorch on `grouped`; `jax_step` must use rephrase=False (built if None).
+
+    PyTorch runs twice: with the default AdamW (multi-tensor "foreach") and with
+    `fused=True`; the figure is against the faster. With `phases`, the forward pass (autograd
+    recording in PyTorch) and forward + backward are timed alone on both sides too, so the
+    step splits into forward, backward and optimizer.
+    """
     import torch
+
+    from slapjax import train
 
     threads = os.cpu_count()
     torch.set_num_threads(threads)
@@ -174,12 +195,36 @@ def run(
     device_batch = jax_step_parity.shard(grouped)
     jax_losses = [float(jax_step_parity.run_compiled(device_batch)["loss"]) for _ in range(2)]
     del jax_step_parity
-    step, tower, _ = make_torch_step(setup)
+    step, tower, _, torch_phases = make_torch_step(setup)
+    fused_step, *_ = make_torch_step(setup, fused=True)
     tb = torch_batch(grouped)
     torch_losses = [step(tb) for _ in range(2)]
+    fused_losses = [fused_step(tb) for _ in range(2)]
 
-    run_jax = ts.step_runner(jax_step, grouped)
-    times = ts.interleaved_times({"jax": run_jax, "torch": lambda: step(tb)}, repeats)
+    fns = {
+        "jax": ts.step_runner(jax_step, grouped),
+        "torch": lambda: step(tb),
+        "torch_fused": lambda: fused_step(tb),
+    }
+    if phases:
+        loss_fn = train.make_loss(
+            setup.clip_config, setup.head, rephrase=False, cached_images=False
+        )
+        state = ts.StepFn(setup, rephrase=False).state
+        rng = jax.random.key(0)
+        forward = jax.jit(loss_fn)
+        forward_backward = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+        fns["jax_forward"] = lambda: jax.block_until_ready(
+            forward(state.params, state, device_batch, rng)
+        )
+        fns["jax_forward_backward"] = lambda: jax.block_until_ready(
+            forward_backward(state.params, state, device_batch, rng)
+        )
+        fns["torch_forward"] = lambda: float(torch_phases["forward"](tb).detach())
+        fns["torch_forward_backward"] = lambda: float(torch_phases["forward_backward"](tb).detach())
+        for k in ("jax_forward", "jax_forward_backward", "torch_forward", "torch_forward_backward"):
+            fns[k]()  # compile / warm up
+    times = ts.interleaved_times(fns, repeats)
     return {
         "recipe": setup.recipe,
         "batch": int(grouped["image"].shape[0]),
@@ -190,20 +235,44 @@ def run(
         "jax_devices": f"{jax.device_count()} x {jax.devices()[0].platform}",
         "jax_losses": jax_losses,
         "torch_losses": torch_losses,
+        "torch_fused_losses": fused_losses,
         "jax_s": times["jax"],
         "torch_s": times["torch"],
+        "torch_fused_s": times["torch_fused"],
+        "torch_best_s": min(times["torch"], times["torch_fused"]),
+        "phases": {k: v for k, v in times.items() if k.endswith(("forward", "backward"))},
     }
 
 
+def split(r: dict, side: str, step_s: float) -> dict | None:
+    """Seconds of forward, backward (forward+backward minus forward) and the optimizer."""
+    p = r.get("phases") or {}
+    if f"{side}_forward" not in p:
+        return None
+    fwd, fwd_bwd = p[f"{side}_forward"], p[f"{side}_forward_backward"]
+    return {"forward": fwd, "backward": fwd_bwd - fwd, "optimizer": step_s - fwd_bwd}
+
+
 def report(r: dict) -> list[str]:
-    return [
+    lines = [
         f"{r['recipe']}: JAX vs PyTorch {r['torch_version']} ({r['torch_threads']} threads, "
-        f"{r['torch_attention']} attention), batch {r['batch']}, median of {r['repeats']}",
+        f"{r['torch_attention']} attention), batch {r['batch']}, fastest of {r['repeats']}",
         f"  losses step 1, 2: JAX {r['jax_losses'][0]:.6f}, {r['jax_losses'][1]:.6f}; "
-        f"PyTorch {r['torch_losses'][0]:.6f}, {r['torch_losses'][1]:.6f}",
-        f"  step: JAX {r['jax_s'] * 1e3:.1f} ms, PyTorch {r['torch_s'] * 1e3:.1f} ms: "
-        f"JAX/PyTorch {r['jax_s'] / r['torch_s']:.2f}",
+        f"PyTorch {r['torch_losses'][0]:.6f}, {r['torch_losses'][1]:.6f} "
+        f"(fused AdamW {r['torch_fused_losses'][0]:.6f}, {r['torch_fused_losses'][1]:.6f})",
+        f"  step: JAX {r['jax_s'] * 1e3:.1f} ms, PyTorch {r['torch_s'] * 1e3:.1f} ms "
+        f"(fused AdamW {r['torch_fused_s'] * 1e3:.1f} ms): "
+        f"JAX/PyTorch {r['jax_s'] / r['torch_best_s']:.2f} against the faster",
     ]
+    jax_split = split(r, "jax", r["jax_s"])
+    torch_split = split(r, "torch", r["torch_s"])  # the phases ran on the default-AdamW model
+    if jax_split and torch_split:
+        for k in jax_split:
+            lines.append(
+                f"  {k:10s} JAX {jax_split[k] * 1e3:8.1f} ms  PyTorch {torch_split[k] * 1e3:8.1f} ms"
+                f"  ratio {jax_split[k] / max(torch_split[k], 1e-9):.2f}"
+            )
+    return lines
 
 
 def main(argv=None) -> list[dict]:
@@ -211,12 +280,13 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--recipe", nargs="+", default=list(ts.RECIPES), choices=ts.RECIPES)
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-phases", action="store_true", help="time only the whole steps")
     args = parser.parse_args(argv)
     results = []
     for recipe in args.recipe:
         setup = ts.make_setup(recipe)
         grouped, _ = ts.make_batches(setup, args.batch or ts.DEFAULT_BATCH[recipe])
-        r = run(setup, grouped, repeats=args.repeats)
+        r = run(setup, grouped, repeats=args.repeats, phases=not args.no_phases)
         print("\n".join(report(r)), flush=True)
         results.append(r)
     return results

@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import statistics
 import time
 from typing import Any
 
@@ -253,14 +252,19 @@ def compiled_flops(compiled) -> float:
 
 
 def interleaved_times(fns: dict, repeats: int) -> dict:
-    """Median seconds of each callable, timed round-robin so load changes hit all alike."""
+    """Fastest seconds of each callable over `repeats` rounds, timed round-robin.
+
+    Round-robin so that slow drifts in load hit all alike; the minimum because on a shared
+    machine interference only ever adds time, in bursts that make medians of a few repeats
+    jump by half (seen here: medians 1.3-1.9 s for one step whose fastest runs agree within 2%).
+    """
     times = {k: [] for k in fns}
     for _ in range(repeats):
         for k, fn in fns.items():
             start = time.perf_counter()
             fn()
             times[k].append(time.perf_counter() - start)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return {k: min(v) for k, v in times.items()}
 
 
 def step_runner(step: StepFn, batch: dict):

@@ -320,7 +320,9 @@ def pair_loss(mu, sigma, batch):
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
 
 
-def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: bool):
+def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
+    """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count)."""
+
     def loss_fn(train_params, state: TrainState, batch, rng):
         params = merge_params(train_params, state.frozen)
         if cached_images:
@@ -330,6 +332,12 @@ def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: 
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
         mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
         return pair_loss(mu, sigma, batch)
+
+    return loss_fn
+
+
+def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: bool):
+    loss_fn = make_loss(clip_config, head, rephrase=rephrase, cached_images=cached_images)
 
     def update(state: TrainState, batch, rng):
         rng = jax.random.fold_in(rng, state.step)
