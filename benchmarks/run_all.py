@@ -1,6 +1,6 @@
 """Runs every benchmark and writes BENCHMARKS.md at the repository root (`make bench`).
 
-    .venv/bin/python -m benchmarks.run_all [--recipe vit_b32 synthetic] [--repeats 2]
+    .venv/bin/python -m benchmarks.run_all [--recipe vit_b32 synthetic] [--repeats 5]
         [--vit-batch 8] [--synthetic-batch 32] [--no-scaling] [--out BENCHMARKS.md]
 
 Every figure is a ratio of two numbers measured in this run on this machine: the machine is
@@ -27,17 +27,18 @@ sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scen
 # What the figures showed and what was changed because of them. Hand-written; kept here so
 # that regenerating the file keeps it.
 FINDINGS = """\
-The findings come from two kinds of runs: two on a quiet machine (load about 2 on 2 cores,
-i.e. the benchmark alone; the table above is the second) and earlier runs on the same machine
-while other sessions' test suites loaded it to 8-13. Ranges below are over the quiet runs. The two disagree on figure 3,
-which is the main thing to know about these numbers.
+Session 2 reran everything on a quiet machine (load about 1-2 on 2 cores: the benchmark alone)
+after the changes below; the table above is one such run. Since the machine's noise comes in
+bursts that only ever add time, every timing is now the fastest of its repeats rather than the
+median (across runs, medians of 3-5 repeats of the same ViT-B/32 step ranged 1.3-1.9 s, the
+fastest repeats 1.16-1.33 s).
 
 **1. Grouped examples.** For ViT-B/32 the tower is ~99% of the step's FLOPs, so one image with
 all its tasks costs about what one image with one task costs: the grouped batch reaches
-101-108% of the ideal (mean tasks per image) on a quiet machine. For the synthetic recipe the tower is
-small and the width-256 head runs once per pair, so per-pair head work is a share of the step
-(98-106% quiet, 72-86% loaded). The head's first layer is already split (image part once per
-image, text part once per task string); what is left per pair is the 3 x 256 x 256 MLP.
+about 100-108% of the ideal (mean tasks per image). For the synthetic recipe the width-256 head
+runs once per pair, a small share of the step (98-106%). The head's first layer is split
+(image part once per image, text part once per task string); what is left per pair is the
+3 x 256 x 256 MLP.
 
 **2. Text tower.** Zero FLOPs in the step: the traced step's cost analysis is the same with and
 without the text tower's weights in the state (nothing reads them; `tests/test_train.py`
@@ -46,28 +47,48 @@ step. With E_V frozen, the cached-embedding step is head-only: 30 to 55x cheaper
 the frozen ViT-B/32 tower in the step.
 
 **3. JAX against PyTorch (fp32).** Both start from the same weights and agree on the loss
-before and after one AdamW update to 6 decimals. On a quiet machine PyTorch is slightly faster:
-JAX/PyTorch 1.06-1.11 for the ViT-B/32 step and 1.27-1.34 for the synthetic step (target
-<= 1.0: not met). On the loaded machine the order flipped (0.41 and 0.03-0.2): PyTorch's OpenMP threads
-spin-wait and lose far more than XLA's pool when the cores are oversubscribed. The remaining
-quiet-machine gap has not been profiled per op; candidates are attention (PyTorch's fused SDPA
-kernel against XLA's two dots and a softmax) and the optimizer update over 88M parameters
-(PyTorch's foreach AdamW against XLA's fused elementwise loops).
+before and after one AdamW update to 6 decimals. PyTorch runs with its default AdamW (the
+multi-tensor "foreach" one) and with `fused=True`, the faster of the two being the reference.
+Profiling the JAX step per op (`jax.profiler` trace, grouped by the HLO's op names) and
+splitting both steps into forward, backward and optimizer (section 3a) found:
 
-**4. FLOP/s against the matmul peak.** XLA's CPU dots in jaxlib 0.10.2 already run through
-YNNPACK by default (the compiled HLO shows `__ynn_fusion` for every dot), and the float32
-2048^2 matmul gets about what numpy's BLAS gets. On a quiet machine the ViT-B/32 step reaches
-47-58% of that peak (target 50%: met in one of the two runs, so it sits at the target); the
-small synthetic model reaches 26-28%, being dominated by
-memory-bound LayerNorm, activations and the optimizer update rather than by matmuls.
+- *The optimizer was the largest gap.* optax's `chain(clip_by_global_norm, multi_transform(
+  adamw...))` compiled to separate loops that materialised the clipped gradients and the
+  update tree: 285 ms per update over ViT-B/32's 88M parameters, against 125 ms for the same
+  arithmetic written as one expression per parameter (`slapjax/optim.py`, checked against the
+  optax chain in `tests/test_optim.py`) and 108 ms for PyTorch's fused AdamW. The trainer now
+  uses the fused one; the parameter norm (another full read of the weights) moved out of the
+  step to the log interval; the ViT patch embedding became a matmul (XLA's strided-convolution
+  kernel gradient was 2x slower).
+- *What is left is the matmul kernels.* Section 3b times the step's matmuls alone: XLA's CPU
+  dot (YNNPACK in jaxlib 0.10.2) reaches 60-90% of MKL's GFLOP/s at ViT-B/32's sizes (one
+  layer's matmuls 1.27x PyTorch's time) and 45-80% at the synthetic model's small ones (1.62x),
+  worst for the weight gradients x^T @ dy with a long contraction (2x). The whole ViT-B/32
+  step is closer (backward 1.17x) because XLA wins back time on the fused elementwise work
+  (forward 0.87x, optimizer 0.6x against foreach).
 
-**XLA CPU flags tried** (`XLA_FLAGS=...`, matmul and ViT-B/32 tower, same-run PyTorch as
-reference, on the loaded machine): `--xla_cpu_use_onednn=true`, `--xla_cpu_use_xnnpack=true`,
+Result: ViT-B/32 JAX/PyTorch about 0.93 against PyTorch's default AdamW and 1.05-1.11 against
+its fused AdamW; the synthetic step 1.39-1.49 (its backward is 2x PyTorch's, the small-matmul
+kernels). Target <= 1.0: met against default PyTorch for the paper's recipe, not against fused
+AdamW, not for the synthetic model. Not closable from the model code: none of the dot
+back-ends jaxlib 0.10.2 offers (`--xla_cpu_experimental_ynn_fusion_type=-dot` for Eigen,
 `--xla_cpu_experimental_xnn_fusion_type=dot`, `--xla_cpu_experimental_onednn_fusion_type=dot`,
-`--xla_cpu_experimental_ynn_fusion_type=-individual_dot` (turns the default YNNPACK dots off;
-only then do the oneDNN/XNNPACK dot fusions have anything to take). None changed the float32
-matmul or the tower step beyond the noise, so none is set by default; they deserve a rerun on
-a quiet machine.
+`--xla_cpu_use_onednn=true`) matched MKL at these shapes, each measured by `benchmarks.gemm`
+and `benchmarks.torch_step` in its own process, and neither did a fused QKV projection,
+heads-first attention layouts, `jax.nn.dot_product_attention` or splitting the weight
+gradient's contraction (all within 15% of each other, inside the noise).
+
+**4. FLOP/s against the matmul peak.** The ViT-B/32 step reaches 60-65% of the float32
+2048^2 matmul peak measured in the same run (target 50%: met; it was 47-58% before the
+optimizer change). The small synthetic model reaches 30%: its matmuls are small (width 128,
+section 3b shows XLA's dot at 100-230 GFLOP/s there) and LayerNorm, activations and softmax
+are a larger share.
+
+**XLA CPU flags.** Besides the dot back-ends above, `--xla_cpu_enable_concurrency_optimized_scheduler=false`,
+`--xla_cpu_use_thunk_runtime=false`, `--xla_cpu_use_fusion_emitters=false`,
+`--xla_cpu_multi_thread_eigen=false`, `--xla_cpu_use_xnnpack=false` and
+`--xla_cpu_enable_fast_math=true` moved the synthetic step's ratio by less than the run-to-run
+spread; none is set.
 
 **bfloat16.** This CPU has AMX-BF16. PyTorch's bfloat16 2048^2 matmul ran ~4x its float32
 one through oneDNN/AMX; JAX's bfloat16 matmul is no faster than its float32 one with any of
@@ -76,13 +97,13 @@ buys nothing on this CPU; it remains the right setting on accelerators.
 
 **Recompiles and buffers.** The trainer's step is traced once per batch shape (asserted by
 `benchmarks.train_step` over repeated calls with the state donated), the state is donated
-(`donate_argnums=(0,)` in `slapjax.train`), and the pair mask is built on the host.
+(`donate_argnums=(0,)` in `slapjax.train`; the compiled step aliases every state buffer to its
+output, no copies), and the pair mask is built on the host.
 
 **5. Input pipeline.** `make_train_loader` with worker_count=0 (main process only) keeps far
-ahead of the ViT-B/32 step and, on a quiet machine, 7.5-8.7x ahead of the synthetic step
-(target 3x: met; on the loaded machine it was 2-3x). The step is dispatched asynchronously, so
-decoding the next batch overlaps the current step; `data.worker_count>0` moves decoding to
-other processes.
+ahead of the ViT-B/32 step and 7-9x ahead of the synthetic step (target 3x: met). The step is
+dispatched asynchronously, so decoding the next batch overlaps the current step;
+`data.worker_count>0` moves decoding to other processes.
 
 **6. Scaling.** 1, 2, 4 and 8 fake CPU devices and a two-process `jax.distributed` job (each
 process feeding its half of the batch) give the same losses as one device within 1e-5.
@@ -218,20 +239,20 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         ],
         "",
     )
+
+    def fig3(t):
+        return (
+            f"{t['jax_s'] / t['torch_best_s']:.2f} ({fmt_ms(t['jax_s'])} vs "
+            f"{fmt_ms(t['torch_best_s'])}, the faster of AdamW foreach {fmt_ms(t['torch_s'])} "
+            f"and fused {fmt_ms(t['torch_fused_s'])}; against foreach "
+            f"{t['jax_s'] / t['torch_s']:.2f}; first losses {t['jax_losses'][0]:.5f} / "
+            f"{t['torch_losses'][0]:.5f}, after one update {t['jax_losses'][1]:.5f} / "
+            f"{t['torch_losses'][1]:.5f})"
+        )
+
     row(
         "3. JAX step / PyTorch step (fp32, same batch)",
-        [
-            f"{torch_r[r['recipe']]['jax_s'] / torch_r[r['recipe']]['torch_s']:.2f} "
-            f"({fmt_ms(torch_r[r['recipe']]['jax_s'])} vs "
-            f"{fmt_ms(torch_r[r['recipe']]['torch_s'])}; first losses "
-            f"{torch_r[r['recipe']]['jax_losses'][0]:.5f} / "
-            f"{torch_r[r['recipe']]['torch_losses'][0]:.5f}, after one update "
-            f"{torch_r[r['recipe']]['jax_losses'][1]:.5f} / "
-            f"{torch_r[r['recipe']]['torch_losses'][1]:.5f})"
-            if r["recipe"] in torch_r
-            else "not run"
-            for r in steps
-        ],
+        [fig3(torch_r[r["recipe"]]) if r["recipe"] in torch_r else "not run" for r in steps],
         "<= 1.0",
     )
 
@@ -272,6 +293,55 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         "faster of the two timings of the same compiled grouped step (figures 1 and 3) and the "
         "better of the peaks measured at the start and the end of the run."
     )
+    lines += ["", "## 3a. Where the step's time goes (same run as figure 3)", ""]
+    lines += [
+        "| recipe | part | JAX | PyTorch (AdamW foreach) | JAX / PyTorch |",
+        "|---|---|---|---|---|",
+    ]
+    from benchmarks import torch_step
+
+    for t in ctx["torch"]:
+        jax_split = torch_step.split(t, "jax", t["jax_s"])
+        torch_split = torch_step.split(t, "torch", t["torch_s"])
+        if not (jax_split and torch_split):
+            continue
+        for part in jax_split:
+            lines.append(
+                f"| {t['recipe']} | {part} | {fmt_ms(jax_split[part])} | "
+                f"{fmt_ms(torch_split[part])} | "
+                f"{jax_split[part] / max(torch_split[part], 1e-9):.2f} |"
+            )
+    lines += [
+        "",
+        "Forward: the loss alone (PyTorch recording autograd, as in training); backward: "
+        "forward+backward minus forward; optimizer: the whole step minus forward+backward "
+        "(clipping, AdamW, and in JAX the gradient-norm metric). Each is a difference of two "
+        "fastest-of-N timings, so small parts carry the noise of large ones.",
+    ]
+    if ctx.get("gemm"):
+        lines += ["", "## 3b. The step's matmuls alone: XLA's CPU dot against MKL", ""]
+        lines += [
+            "| recipe | matmul | pass | m x k x n | JAX GFLOP/s | PyTorch GFLOP/s | "
+            "JAX / PyTorch |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for g in ctx["gemm"]:
+            for q in g["rows"]:
+                lines.append(
+                    f"| {g['recipe']} | {q['name']} | {q['pass']} | {q['m']}x{q['k']}x{q['n']} | "
+                    f"{q['flops'] / q['jax_s'] / 1e9:.0f} | {q['flops'] / q['torch_s'] / 1e9:.0f} "
+                    f"| {q['jax_s'] / q['torch_s']:.2f} |"
+                )
+            lines.append(
+                f"| {g['recipe']} | one encoder layer (projections x4) | all | | | | "
+                f"**{g['jax_s'] / g['torch_s']:.2f}** |"
+            )
+        lines += [
+            "",
+            "`python -m benchmarks.gemm`: each matmul jitted alone in JAX and as `torch.matmul` "
+            "(transposes as views), float32, at the step's sizes (m = images x tokens), "
+            "fastest of the repeats.",
+        ]
     lines += ["", "## 6. Scaling correctness (synthetic recipe step, same batch and weights)", ""]
     if ctx["scaling"]:
         from benchmarks import scaling
@@ -287,7 +357,8 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         "make bench                                   # this file",
         ".venv/bin/python -m benchmarks.train_step   # figures 1, 2, 4 (--recipe, --batch, "
         "--dtype bfloat16)",
-        ".venv/bin/python -m benchmarks.torch_step   # figure 3",
+        ".venv/bin/python -m benchmarks.torch_step   # figure 3 and 3a",
+        ".venv/bin/python -m benchmarks.gemm         # 3b, the matmul kernels alone",
         ".venv/bin/python -m benchmarks.matmul_peak  # the peak",
         ".venv/bin/python -m benchmarks.input_pipeline  # figure 5, more stages and workers",
         ".venv/bin/python -m benchmarks.scaling      # figure 6",
@@ -307,7 +378,7 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--recipe", nargs="+", default=["vit_b32", "synthetic"])
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--vit-batch", type=int, default=8)
     parser.add_argument("--synthetic-batch", type=int, default=32)
     parser.add_argument("--no-scaling", action="store_true")
@@ -326,7 +397,7 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    from benchmarks import matmul_peak, scaling, torch_step
+    from benchmarks import gemm, matmul_peak, scaling, torch_step
     from benchmarks import train_step as ts
 
     start = time.perf_counter()
@@ -339,8 +410,10 @@ def main(argv=None) -> int:
         "torch": [],
         "pipeline": [],
         "scaling": None,
+        "gemm": [],
     }
     work = [(r, "step") for r in args.recipe] + [(r, "pipeline") for r in args.recipe]
+    work += [] if args.no_torch else [(r, "gemm") for r in args.recipe]
     work += [] if args.no_scaling else [("synthetic", "scaling")]
     peak = matmul_peak.run(repeats=5)
     batch = {"vit_b32": args.vit_batch, "synthetic": args.synthetic_batch}
@@ -363,6 +436,10 @@ def main(argv=None) -> int:
             p = pipeline_rate(recipe, size, batch[recipe], ts.TASK_SLOTS[recipe])
             print(f"{recipe}: input pipeline {p['rate']:.0f} examples/s", flush=True)
             ctx["pipeline"].append(p)
+        elif what == "gemm":
+            g = gemm.run(recipe, batch=batch[recipe])
+            print("\n".join(gemm.report(g)), flush=True)
+            ctx["gemm"].append(g)
         else:
             ctx["scaling"] = scaling.run(steps=2)
             print("\n".join(scaling.report(ctx["scaling"], 1e-5)), flush=True)
