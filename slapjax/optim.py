@@ -3,11 +3,12 @@
 The trainer's optimizer is what `optax.chain(optax.clip_by_global_norm(c),
 optax.multi_transform({label: optax.adamw(mult * schedule, mask=decay)}, labels))` computes,
 but written as a single function per parameter: clip scale, both moments, bias correction,
-decoupled weight decay and the learning rate in one expression. XLA then emits one loop per
-parameter that reads (param, grad, mu, nu) and writes (param, mu, nu), where the optax chain
-materialises the clipped gradients and the update tree in between. On the 88M parameters of
+decoupled weight decay and the learning rate in one expression. XLA then emits three loops
+per parameter (new mu, new nu, and the new parameter reading both) and nothing in between,
+where the optax chain also materialised the clipped gradients and the update tree (PyTorch's
+fused AdamW is one loop: it stays about 15% faster). On the 88M parameters of
 ViT-B/32 that is 2.3x less time in the update on a 2-core CPU
-(`python -m benchmarks.optimizer`), about a fifth of the whole train step.
+(`python -m benchmarks.optimizer`), where the update was a fifth of the whole train step.
 
 Per-parameter learning-rate multipliers and weight-decay flags are static (Python values in
 a tree shaped like the parameters); the schedule is one function of the step count, scaled
