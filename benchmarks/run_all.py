@@ -342,6 +342,21 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
             "(transposes as views), float32, at the step's sizes (m = images x tokens), "
             "fastest of the repeats.",
         ]
+    if ctx.get("optimizer"):
+        r = ctx["optimizer"]
+        lines += ["", "## 3c. The optimizer update alone (ViT-B/32, all parameters trained)", ""]
+        lines += ["| update | time | GB/s at one pass | x the fused |", "|---|---|---|---|"]
+        fused = r["times"]["fused (slapjax.optim)"]
+        for name, t in r["times"].items():
+            lines.append(
+                f"| {name} | {fmt_ms(t)} | {7 * 4 * r['params'] / t / 1e9:.1f} | {t / fused:.2f} |"
+            )
+        lines += [
+            "",
+            f"`python -m benchmarks.optimizer`: clipping plus AdamW over {r['params'] / 1e6:.1f}M "
+            "parameters with the same gradients; one pass = reading param, grad and both "
+            "moments and writing param and moments once.",
+        ]
     lines += ["", "## 6. Scaling correctness (synthetic recipe step, same batch and weights)", ""]
     if ctx["scaling"]:
         from benchmarks import scaling
@@ -359,6 +374,7 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         "--dtype bfloat16)",
         ".venv/bin/python -m benchmarks.torch_step   # figure 3 and 3a",
         ".venv/bin/python -m benchmarks.gemm         # 3b, the matmul kernels alone",
+        ".venv/bin/python -m benchmarks.optimizer    # 3c, the AdamW update alone",
         ".venv/bin/python -m benchmarks.matmul_peak  # the peak",
         ".venv/bin/python -m benchmarks.input_pipeline  # figure 5, more stages and workers",
         ".venv/bin/python -m benchmarks.scaling      # figure 6",
@@ -397,7 +413,7 @@ def main(argv=None) -> int:
 
     from tqdm import tqdm
 
-    from benchmarks import gemm, matmul_peak, scaling, torch_step
+    from benchmarks import gemm, matmul_peak, optimizer, scaling, torch_step
     from benchmarks import train_step as ts
 
     start = time.perf_counter()
@@ -411,9 +427,11 @@ def main(argv=None) -> int:
         "pipeline": [],
         "scaling": None,
         "gemm": [],
+        "optimizer": None,
     }
     work = [(r, "step") for r in args.recipe] + [(r, "pipeline") for r in args.recipe]
     work += [] if args.no_torch else [(r, "gemm") for r in args.recipe]
+    work += [("vit_b32", "optimizer")] if "vit_b32" in args.recipe and not args.no_torch else []
     work += [] if args.no_scaling else [("synthetic", "scaling")]
     peak = matmul_peak.run(repeats=5)
     batch = {"vit_b32": args.vit_batch, "synthetic": args.synthetic_batch}
@@ -436,6 +454,9 @@ def main(argv=None) -> int:
             p = pipeline_rate(recipe, size, batch[recipe], ts.TASK_SLOTS[recipe])
             print(f"{recipe}: input pipeline {p['rate']:.0f} examples/s", flush=True)
             ctx["pipeline"].append(p)
+        elif what == "optimizer":
+            ctx["optimizer"] = optimizer.run(recipe)
+            print("\n".join(optimizer.report(ctx["optimizer"])), flush=True)
         elif what == "gemm":
             g = gemm.run(recipe, batch=batch[recipe])
             print("\n".join(gemm.report(g)), flush=True)
