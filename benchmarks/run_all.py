@@ -28,22 +28,23 @@ sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scen
 # that regenerating the file keeps it.
 FINDINGS = """\
 Session 2 reran everything on a quiet machine (load about 1-2 on 2 cores: the benchmark alone)
-after the changes below; the table above is one such run. Since the machine's noise comes in
+after the changes below; the table above is the second of two such runs, and ranges below are
+over both (plus one standalone `benchmarks.torch_step` run for figure 3). Since the machine's noise comes in
 bursts that only ever add time, every timing is now the fastest of its repeats rather than the
 median (across runs, medians of 3-5 repeats of the same ViT-B/32 step ranged 1.3-1.9 s, the
 fastest repeats 1.16-1.33 s).
 
 **1. Grouped examples.** For ViT-B/32 the tower is ~99% of the step's FLOPs, so one image with
 all its tasks costs about what one image with one task costs: the grouped batch reaches
-about 100-108% of the ideal (mean tasks per image). For the synthetic recipe the width-256 head
-runs once per pair, a small share of the step (98-106%). The head's first layer is split
+100-105% of the ideal (mean tasks per image). For the synthetic recipe the width-256 head runs
+once per pair, a small share of the step (102-107%). The head's first layer is split
 (image part once per image, text part once per task string); what is left per pair is the
 3 x 256 x 256 MLP.
 
 **2. Text tower.** Zero FLOPs in the step: the traced step's cost analysis is the same with and
 without the text tower's weights in the state (nothing reads them; `tests/test_train.py`
 checks the same on the HLO). Running it per pair instead would cost 2 to 3 times the whole
-step. With E_V frozen, the cached-embedding step is head-only: 30 to 55x cheaper than running
+step. With E_V frozen, the cached-embedding step is head-only: 40 to 45x cheaper than running
 the frozen ViT-B/32 tower in the step.
 
 **3. JAX against PyTorch (fp32).** Both start from the same weights and agree on the loss
@@ -54,33 +55,35 @@ splitting both steps into forward, backward and optimizer (section 3a) found:
 
 - *The optimizer was the largest gap.* optax's `chain(clip_by_global_norm, multi_transform(
   adamw...))` compiled to separate loops that materialised the clipped gradients and the
-  update tree: 285 ms per update over ViT-B/32's 88M parameters, against 125 ms for the same
-  arithmetic written as one expression per parameter (`slapjax/optim.py`, checked against the
-  optax chain in `tests/test_optim.py`) and 108 ms for PyTorch's fused AdamW. The trainer now
+  update tree: 250-285 ms per update over ViT-B/32's 88.9M parameters, against 125-130 ms for
+  the same arithmetic written as one expression per parameter (`slapjax/optim.py`, checked
+  against the optax chain in `tests/test_optim.py`), 106-108 ms for PyTorch's fused AdamW and
+  268-284 ms for its default one (section 3c). The trainer now
   uses the fused one; the parameter norm (another full read of the weights) moved out of the
   step to the log interval; the ViT patch embedding became a matmul (XLA's strided-convolution
   kernel gradient was 2x slower).
 - *What is left is the matmul kernels.* Section 3b times the step's matmuls alone: XLA's CPU
   dot (YNNPACK in jaxlib 0.10.2) reaches 60-90% of MKL's GFLOP/s at ViT-B/32's sizes (one
-  layer's matmuls 1.27x PyTorch's time) and 45-80% at the synthetic model's small ones (1.62x),
-  worst for the weight gradients x^T @ dy with a long contraction (2x). The whole ViT-B/32
-  step is closer (backward 1.17x) because XLA wins back time on the fused elementwise work
-  (forward 0.87x, optimizer 0.6x against foreach).
+  layer's matmuls 1.27-1.34x PyTorch's time) and 45-80% at the synthetic model's small ones
+  (1.62-1.89x), worst for the weight gradients x^T @ dy with a long contraction (about 2x). The
+  whole ViT-B/32 step is closer (backward 1.04-1.17x) because XLA wins back time on the fused
+  elementwise work (optimizer 0.6x PyTorch's default one).
 
-Result: ViT-B/32 JAX/PyTorch about 0.93 against PyTorch's default AdamW and 1.05-1.11 against
-its fused AdamW; the synthetic step 1.39-1.49 (its backward is 2x PyTorch's, the small-matmul
-kernels). Target <= 1.0: met against default PyTorch for the paper's recipe, not against fused
+Result (three runs): ViT-B/32 JAX/PyTorch 0.92-0.98 against PyTorch's default AdamW and
+1.05-1.14 against its fused AdamW (before this work: 1.06-1.11 against the default); the
+synthetic step 1.28-1.39 against the default and 1.44-1.49 against fused (its backward is
+2.1x PyTorch's: the small-matmul kernels). Target <= 1.0: met against default PyTorch for the paper's recipe, not against fused
 AdamW, not for the synthetic model. Not closable from the model code: none of the dot
 back-ends jaxlib 0.10.2 offers (`--xla_cpu_experimental_ynn_fusion_type=-dot` for Eigen,
 `--xla_cpu_experimental_xnn_fusion_type=dot`, `--xla_cpu_experimental_onednn_fusion_type=dot`,
-`--xla_cpu_use_onednn=true`) matched MKL at these shapes, each measured by `benchmarks.gemm`
-and `benchmarks.torch_step` in its own process, and neither did a fused QKV projection,
+`--xla_cpu_use_onednn=true`) matched MKL at these shapes, each measured on the step's matmul
+shapes and on the synthetic step in its own process, and neither did a fused QKV projection,
 heads-first attention layouts, `jax.nn.dot_product_attention` or splitting the weight
 gradient's contraction (all within 15% of each other, inside the noise).
 
-**4. FLOP/s against the matmul peak.** The ViT-B/32 step reaches 60-65% of the float32
+**4. FLOP/s against the matmul peak.** The ViT-B/32 step reaches 64-65% of the float32
 2048^2 matmul peak measured in the same run (target 50%: met; it was 47-58% before the
-optimizer change). The small synthetic model reaches 30%: its matmuls are small (width 128,
+optimizer change). The small synthetic model reaches 27-30%: its matmuls are small (width 128,
 section 3b shows XLA's dot at 100-230 GFLOP/s there) and LayerNorm, activations and softmax
 are a larger share.
 
@@ -101,7 +104,7 @@ buys nothing on this CPU; it remains the right setting on accelerators.
 output, no copies), and the pair mask is built on the host.
 
 **5. Input pipeline.** `make_train_loader` with worker_count=0 (main process only) keeps far
-ahead of the ViT-B/32 step and 7-9x ahead of the synthetic step (target 3x: met). The step is
+ahead of the ViT-B/32 step and 4.6-6.9x ahead of the synthetic step (target 3x: met). The step is
 dispatched asynchronously, so decoding the next batch overlaps the current step;
 `data.worker_count>0` moves decoding to other processes.
 
