@@ -636,14 +636,24 @@ def train_and_evaluate(
     save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
     start = mngr.latest_step()
     if start is not None:
-        restored = mngr.restore(
-            start,
-            args=ocp.args.Composite(
-                params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
-                opt_state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.opt_state)),
-                data=ocp.args.JsonRestore(),
-            ),
-        )
+        try:
+            restored = mngr.restore(
+                start,
+                args=ocp.args.Composite(
+                    params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
+                    opt_state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.opt_state)),
+                    data=ocp.args.JsonRestore(),
+                ),
+            )
+        except ValueError as e:
+            raise TrainingError(
+                f"{os.path.join(workdir, 'checkpoints', str(start))}: cannot resume, the "
+                "checkpoint's parameters or optimizer state do not match this run's "
+                f"({str(e).splitlines()[0]}). It was written with another config or an older "
+                "slapjax (the optimizer state became slapjax.optim.AdamWState); use a new "
+                "--workdir, or start from its weights with an experiment that reads a parent "
+                "run's parameters (e.g. finetune_head's from=)."
+            ) from e
         state = jax.device_put(
             state.replace(
                 step=jnp.asarray(start, jnp.int32),

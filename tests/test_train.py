@@ -68,6 +68,14 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     np.testing.assert_allclose(last["param_norm"], expected, rtol=1e-5)
 
 
+def test_resuming_a_mismatched_checkpoint_says_which_and_why(tfds_dir, tmp_path):
+    config = smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
+    train.train_and_evaluate(config, str(tmp_path), stop_after=2, progress=False)
+    other = smoke_config(tfds_dir, "train.epochs=1", "model.head_depth=3")
+    with pytest.raises(train.TrainingError, match=r"checkpoints/2: cannot resume"):
+        train.train_and_evaluate(other, str(tmp_path), progress=False)
+
+
 def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
     config = smoke_config(tfds_dir, "train.epochs=2", "train.checkpoint_every=5")
     train.train_and_evaluate(config, str(tmp_path / "whole"), progress=False)
