@@ -189,6 +189,7 @@ def test_torch_predictor_matches_jax(predictor, jax_ref):
 def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypatch):
     ids = predictor.token_ids(STRINGS).numpy()
     np.testing.assert_array_equal(ids, clip_lib.tokenize(STRINGS))
+    predictor.text_embeddings(["turn on the stove"])  # cached whatever ran before this test
     calls = []
     real = predictor.clip.get_text_features
     monkeypatch.setattr(
@@ -198,7 +199,7 @@ def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypat
     )
     predictor.text_embeddings(["a new task", "turn on the stove", "a new task"])
     predictor.text_embeddings(["a new task", "another new task"])
-    assert calls == [1, 1]  # "turn on the stove" was cached by the parity test
+    assert calls == [1, 1]  # only the strings not yet cached, each once
 
 
 def test_other_image_sizes_get_clip_preprocessing(predictor):
