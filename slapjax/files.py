@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import pathlib
 import tempfile
 
 
@@ -23,9 +24,7 @@ def atomic_write_text(path, text: str) -> None:
         with os.fdopen(fd, "w") as f:
             f.write(text)
         # mkstemp makes the file 0600; give it the mode a plain open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -36,3 +35,20 @@ def atomic_write_text(path, text: str) -> None:
 def atomic_write_json(path, obj, *, indent: int | None = 2, sort_keys: bool = False) -> None:
     """`json.dumps(obj, indent=indent, sort_keys=sort_keys)` written atomically."""
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=sort_keys))
+
+
+def _umask() -> int:
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
+
+
+def open_permissions(folder) -> None:
+    """rwxr-xr-x folders and rw-r--r-- files under the umask, for all of `folder`.
+
+    For folders built in a `tempfile.mkdtemp` sibling (created 0700) before being renamed
+    into place: afterwards they read like folders made with `mkdir` and `open`.
+    """
+    umask = _umask()
+    for path in [pathlib.Path(folder), *pathlib.Path(folder).rglob("*")]:
+        os.chmod(path, (0o755 if path.is_dir() else 0o644) & ~umask)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import numpy as np
@@ -98,6 +99,11 @@ def test_save_hf_then_load_is_bit_identical_and_atomic(tmp_path):
     # The old folder was replaced whole and no temporary folder is left beside it.
     assert sorted(p.name for p in target.iterdir()) == ["config.json", "model.safetensors"]
     assert [p.name for p in tmp_path.iterdir()] == ["clip"]
+    # Readable like a folder made with mkdir, although it was built in a private mkdtemp one.
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o755 & ~umask
+    assert (target / "model.safetensors").stat().st_mode & 0o777 == 0o644 & ~umask
 
 
 # ---------------------------------------------------------------------------------- OpenAI

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 from flax import traverse_util
 
+from slapjax import files
 from slapjax.clip.config import ClipConfig, TextConfig, VisionConfig
 from slapjax.clip.model import param_shapes
 
@@ -465,6 +466,7 @@ def save_hf(config: ClipConfig, params: Mapping, folder: str | os.PathLike) -> P
         (tmp / "config.json").write_text(json.dumps(config.to_hf(), indent=2) + "\n")
         # transformers checks this metadata to know the layout is torch's.
         save_file(tensors, str(tmp / "model.safetensors"), metadata={"format": "pt"})
+        files.open_permissions(tmp)  # mkdtemp made it private
         if folder.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old-", dir=folder.parent))
             os.replace(folder, old / folder.name)

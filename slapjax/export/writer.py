@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from slapjax import clip as clip_lib
+from slapjax import files as files_lib
 from slapjax import model as model_lib
 from slapjax import train
 from slapjax.clip import tokenizer as clip_tokenizer
@@ -324,7 +325,7 @@ def export_run(
             )
         )
         write_manifest(tmp)
-        _open_permissions(tmp)
+        files_lib.open_permissions(tmp)
         diffs = verify(tmp, params, clip_config, head, atol) if check else None
         _replace(tmp, out)
     except BaseException:
@@ -334,14 +335,6 @@ def export_run(
         str(p.relative_to(out)): p.stat().st_size for p in sorted(out.rglob("*")) if p.is_file()
     }
     return {"folder": str(out), "step": int(step), "files": files, "max_abs_diff": diffs}
-
-
-def _open_permissions(folder: Path) -> None:
-    """rwxr-xr-x / rw-r--r-- under the umask: temporary folders and safetensors start private."""
-    umask = os.umask(0)
-    os.umask(umask)
-    for path in [folder, *folder.rglob("*")]:
-        os.chmod(path, (0o755 if path.is_dir() else 0o644) & ~umask)
 
 
 def _replace(tmp: Path, out: Path) -> None:
