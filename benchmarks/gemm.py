@@ -113,8 +113,8 @@ def report(r: dict) -> list[str]:
             f"{row['jax_s'] / row['torch_s']:12.2f}"
         )
     lines.append(
-        f"  one layer (attention projections x4): JAX {r['jax_s'] * 1e3:.1f} ms, PyTorch {r['torch_s'] * 1e3:.1f} ms: "
-        f"JAX/PyTorch {r['jax_s'] / r['torch_s']:.2f}"
+        f"  one layer (attention projections x4): JAX {r['jax_s'] * 1e3:.1f} ms, "
+        f"PyTorch {r['torch_s'] * 1e3:.1f} ms: JAX/PyTorch {r['jax_s'] / r['torch_s']:.2f}"
     )
     return lines
 

@@ -1,4 +1,4 @@
-"""AdamW with global-norm clipping as one elementwise pass per parameter.
+"""AdamW with global-norm clipping written as one expression per parameter.
 
 The trainer's optimizer is what `optax.chain(optax.clip_by_global_norm(c),
 optax.multi_transform({label: optax.adamw(mult * schedule, mask=decay)}, labels))` computes,
@@ -6,8 +6,8 @@ but written as a single function per parameter: clip scale, both moments, bias c
 decoupled weight decay and the learning rate in one expression. XLA then emits three loops
 per parameter (new mu, new nu, and the new parameter reading both) and nothing in between,
 where the optax chain also materialised the clipped gradients and the update tree (PyTorch's
-fused AdamW is one loop: it stays about 15% faster). On the 88M parameters of
-ViT-B/32 that is 2.3x less time in the update on a 2-core CPU
+fused AdamW is one loop: it stays about 20% faster). On the 88.9M parameters of
+ViT-B/32 that is 1.9-2.3x less time in the update on a 2-core CPU
 (`python -m benchmarks.optimizer`), where the update was a fifth of the whole train step.
 
 Per-parameter learning-rate multipliers and weight-decay flags are static (Python values in
@@ -53,10 +53,8 @@ def fused_adamw(
     """
 
     def init(params):
-        zeros = lambda p: jnp.zeros_like(p)
-        return AdamWState(
-            jnp.zeros((), jnp.int32), jax.tree.map(zeros, params), jax.tree.map(zeros, params)
-        )
+        zeros = lambda: jax.tree.map(jnp.zeros_like, params)  # two trees: both get donated
+        return AdamWState(jnp.zeros((), jnp.int32), zeros(), zeros())
 
     def update(grads, state: AdamWState, params=None):
         if params is None:
@@ -85,7 +83,7 @@ def fused_adamw(
                 step = step + weight_decay * p
             return (-(lr * mult) * step).astype(p.dtype), mu, nu
 
-        out = [
+        leaves = [
             leaf(*args)
             for args in zip(
                 treedef.flatten_up_to(grads),
@@ -97,9 +95,7 @@ def fused_adamw(
                 strict=True,
             )
         ]
-        updates, mu, nu = (
-            (treedef.unflatten(list(x)) for x in zip(*out, strict=True)) if out else ({}, {}, {})
-        )
+        updates, mu, nu = (treedef.unflatten([x[i] for x in leaves]) for i in range(3))
         return updates, AdamWState(count, mu, nu)
 
     return optax.GradientTransformation(init, update)

@@ -270,8 +270,8 @@ def make_optimizer(
     )
     # Decay matrices only, not biases, LayerNorm scales or embeddings of rank < 2.
     decay = unflatten({k: bool(np.ndim(v) >= 2) for k, v in trainable.items()})
-    # One fused elementwise pass per parameter (`slapjax.optim`): the same arithmetic as
-    # optax.chain(clip_by_global_norm, multi_transform(adamw per label)), 2.3x faster.
+    # One expression per parameter (`slapjax.optim`): the same arithmetic as
+    # optax.chain(clip_by_global_norm, multi_transform(adamw per label)), about 2x faster.
     return optim.fused_adamw(
         schedule,
         lr_mult=lr_mult,
