@@ -5,7 +5,7 @@
 
 ROOT is a synthetic dataset (`python -m data_pipeline synth --out ROOT`); the
 kitchens are rebuilt from its ground-truth file and views are rendered and
-captioned directly (`data_pipeline.synth.views`), so no video is decoded.
+captioned directly (`slapjax.sim.views`), so no video is decoded.
 WORKDIR gets:
 
   config.json      the experiment config
@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from slapjax import clip, files
 from slapjax import config as config_lib
+from slapjax.sim import ground_truth, views
 
 # ---------------------------------------------------------------------------
 # Model.
@@ -74,11 +75,8 @@ def clip_config(model, image_size: int) -> clip.ClipConfig:
 
 def make_views(root, data, seed: int):
     """Renders and captions training and held-out views of every kitchen in `root`."""
-    from data_pipeline import synth
-    from data_pipeline.synth import views
-
-    gt = synth.load_ground_truth(root)
-    kitchens = synth.load_kitchens(root)
+    truth = ground_truth.load(root)
+    gt, kitchens = truth.raw, truth.kitchens
     size = data.image_size or int(gt["image_size"])
     train, held = {"images": [], "wordings": []}, {"images": [], "captions": []}
     for i, (_, kitchen) in enumerate(

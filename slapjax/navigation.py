@@ -12,7 +12,7 @@ renderer, camera at head height with a slight downward pitch, as the training
 frames are), predicts the task's region with the trained model, picks as goal
 the reachable cell nearest the predicted mean, and plans a collision-free path
 to it on an occupancy grid. The kitchens' ground truth
-(`synth_ground_truth.json`, see `data_pipeline.synth.world` for its kitchens)
+(`synth_ground_truth.json`, see `slapjax.sim.world` for its kitchens)
 gives the boxes; the truth for a task is its region in the dataset's task
 table (`tasks.json`: the Gaussian fitted to where the person stood).
 
@@ -90,14 +90,14 @@ def find_ground_truth(root: str) -> str:
 
 @dataclasses.dataclass
 class GroundTruth:
-    kitchens: dict  # kitchen key -> data_pipeline.synth.world.Kitchen
+    kitchens: dict  # kitchen key -> slapjax.sim.world.Kitchen
     heights: dict  # kitchen key -> camera height (the kitchen's mean head height, m)
     keysteps: dict  # keystep unique id (str) -> {"name", "description", "kind" (station kind)}
 
 
 def load_kitchens(root: str) -> GroundTruth:
     """The synthetic kitchens, their head heights and the keystep table from the ground truth."""
-    from data_pipeline.synth import world
+    from slapjax.sim import world
 
     path = find_ground_truth(root)
     try:
@@ -217,7 +217,7 @@ def grid_from_occupancy(occupied, resolution: float, radius: float = ROBOT_RADIU
 
 
 def grid_from_kitchen(kitchen, resolution: float = 0.05, radius: float = ROBOT_RADIUS) -> Grid:
-    """The grid of a `data_pipeline.synth.world.Kitchen` (its floor boxes and walls)."""
+    """The grid of a `slapjax.sim.world.Kitchen` (its floor boxes and walls)."""
     boxes = [[b.lo[0], b.lo[1], b.hi[0], b.hi[1]] for b in kitchen.boxes if b.lo[2] < FLOOR_BOX_TOP]
     return grid_from_boxes(kitchen.size[:2], boxes, resolution, radius)
 
@@ -368,7 +368,7 @@ def collides(path, grid: Grid) -> bool:
 
 def robot_camera(xy, yaw: float, height: float = CAMERA_HEIGHT, pitch: float = CAMERA_PITCH):
     """T_world_rgb [4, 4] of the robot's upright camera (x right, y down, z forward)."""
-    from data_pipeline.synth import motion
+    from slapjax.sim import motion
 
     T = np.eye(4)
     T[:3, :3] = motion.camera_rotation(yaw, pitch, 0.0)
@@ -456,7 +456,7 @@ def run_episode(
     synthetic renderer; `model` is anything with `predict(images, texts)`.
     """
     if render is None:
-        from data_pipeline.synth.render import render_view as render
+        from slapjax.sim.render import render_view as render
     T = robot_camera(start_xy, start_yaw, camera_height)
     image = render(kitchen, T, image_size)
     origin, yaw = geometry.ego_frame(T)
@@ -732,7 +732,7 @@ def obstacle_demo(
     when the robot stands inside it).
     """
     if render is None:
-        from data_pipeline.synth.render import render_view as render
+        from slapjax.sim.render import render_view as render
     texts = [t["description"] for t in nearest] if texts is None else list(texts)
     target = np.mean([np.asarray(t["mean"])[:2] for t in nearest], 0)
     grid = grid_from_kitchen(kitchen, radius=radius)

@@ -50,6 +50,7 @@ from tqdm import tqdm
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax import files, input_pipeline, model, optim, regions, text_cache
+from slapjax.selection import Selection
 
 # =============================================================================
 # Setup
@@ -123,35 +124,6 @@ def effective_rules(config) -> tuple:
 # =============================================================================
 # Data
 # =============================================================================
-
-
-def _csv(text: str) -> list[str] | None:
-    items = [s.strip() for s in (text or "").split(",") if s.strip()]
-    return items or None
-
-
-@dataclasses.dataclass(frozen=True)
-class TakeFilter:
-    """Picklable example predicate (grain workers get a copy): kitchen and take exclusions."""
-
-    exclude_kitchens: tuple[str, ...] = ()
-    takes: tuple[str, ...] = ()
-
-    def __call__(self, meta: dict) -> bool:
-        if meta["kitchen"] in self.exclude_kitchens:
-            return False
-        return not self.takes or meta["take_name"] in self.takes
-
-
-def selection(config) -> dict:
-    """The `kitchens` and `example_filter` arguments of the loaders for `config.data`."""
-    exclude, takes = _csv(config.data.exclude_kitchens), _csv(config.data.takes)
-    return {
-        "kitchens": _csv(config.data.kitchens),
-        "example_filter": TakeFilter(tuple(exclude or ()), tuple(takes or ()))
-        if exclude or takes
-        else None,
-    }
 
 
 def check_data_dir(config) -> str:
@@ -570,7 +542,7 @@ def train_and_evaluate(
     train_heldout = None if config.data.train_on_heldout_images else False
     if cached_images:
         batches = input_pipeline.make_eval_loader(
-            data_dir, batch_size=64 * n_proc, heldout=train_heldout, **selection(config)
+            data_dir, batch_size=64 * n_proc, heldout=train_heldout, **Selection.from_config(config).loader_args()
         )
         examples = embed_all_images(params["clip"], clip_config, batches)
         train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
@@ -583,10 +555,10 @@ def train_and_evaluate(
             shuffle=True,
             heldout=train_heldout,
             worker_count=config.data.worker_count,
-            **selection(config),
+            **Selection.from_config(config).loader_args(),
         )
         n_train = len(
-            input_pipeline.select_examples(data_dir, heldout=train_heldout, **selection(config))
+            input_pipeline.select_examples(data_dir, heldout=train_heldout, **Selection.from_config(config).loader_args())
         )
         steps_per_epoch = n_train // batch_size
         train_iter = iter(loader)
@@ -681,7 +653,7 @@ def train_and_evaluate(
     def run_eval(step: int) -> dict:
         """d_F on the held-out images, for unseen and for seen tasks."""
         batches = input_pipeline.make_eval_loader(
-            data_dir, batch_size=64 * n_proc, heldout=True, **selection(config)
+            data_dir, batch_size=64 * n_proc, heldout=True, **Selection.from_config(config).loader_args()
         )
         if config.train.eval_batches:
             batches = itertools.islice(batches, config.train.eval_batches)

@@ -6,7 +6,8 @@ import json
 
 import numpy as np
 
-from data_pipeline.synth import dataset, views, world
+from data_pipeline.synth import dataset
+from slapjax.sim import views, world
 from slapjax import clip, clip_pretrain
 from slapjax import config as config_lib
 

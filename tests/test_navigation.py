@@ -131,7 +131,7 @@ class OracleModel:
 
 @pytest.fixture(scope="module")
 def kitchen():
-    from data_pipeline.synth import world
+    from slapjax.sim import world
 
     return world.make_kitchen(0, np.random.default_rng(0))
 

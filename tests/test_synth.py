@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from data_pipeline import prepare
-from data_pipeline.synth import dataset, language, load_kitchens, motion, render_view, world
+from data_pipeline.synth import dataset
+from slapjax.sim import ground_truth, language, motion, world
+from slapjax.sim.render import render_view
 
 TINY = dict(
     kitchens=2,
@@ -97,7 +99,7 @@ def test_regions_land_on_station_spots(roots, prepared):
 
 
 def test_frames_differ_between_kitchens_and_reload(roots):
-    kitchens = load_kitchens(roots[0])
+    kitchens = ground_truth.load(roots[0]).kitchens
     assert sorted(kitchens) == ["synth/1001", "synth/1002"]
     T = np.eye(4)
     T[:3, :3] = motion.camera_rotation(0.3, 0.4, 0.0)

@@ -30,10 +30,10 @@ from PIL import Image, ImageDraw
 from tqdm import tqdm
 
 from data_pipeline import egoexo_layout as layout
-from data_pipeline.synth import language, motion, render, world
+from slapjax.sim import language, motion, render, world
+from slapjax.sim.ground_truth import FILE as GROUND_TRUTH
 from slapjax import files, geometry
 
-GROUND_TRUTH = "synth_ground_truth.json"
 CONTACT_SHEET = "contact_sheet.png"
 SCHEMA_VERSION = 1
 UNIVERSITY = "synth"

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from data_pipeline.synth import world
+from slapjax.sim import world
 
 FOV_DEG = 90.0
 # Material tables are padded to a multiple of this (at least one spare row) so

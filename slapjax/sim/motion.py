@@ -22,7 +22,7 @@ import heapq
 import numpy as np
 from scipy import ndimage
 
-from data_pipeline.synth import language, world
+from slapjax.sim import language, world
 
 RATE = 200.0  # Hz, the internal clock
 SEGMENT_MARGIN = 0.25  # s trimmed from each end of a stand to make its segments

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_pipeline.synth import language, motion, render, world
+from slapjax.sim import language, motion, render, world
 
 MIN_FRACTION = 0.03
 
