@@ -52,3 +52,30 @@ def open_permissions(folder) -> None:
     umask = _umask()
     for path in [pathlib.Path(folder), *pathlib.Path(folder).rglob("*")]:
         os.chmod(path, (0o755 if path.is_dir() else 0o644) & ~umask)
+
+
+def atomic_save_figure(fig, path, *, close: bool = True, **savefig_kwargs) -> None:
+    """`fig.savefig(path, **savefig_kwargs)` through a temporary sibling and a rename.
+
+    The format comes from `path`'s suffix (png when it has none); the figure is
+    closed afterwards unless `close=False`.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fmt = os.path.splitext(path)[1].lstrip(".") or "png"
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix="." + fmt)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, format=fmt, **savefig_kwargs)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        if close:
+            import matplotlib.pyplot as plt
+
+            plt.close(fig)

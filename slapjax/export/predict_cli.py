@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from pathlib import Path
 
 import numpy as np
+
+from slapjax import files
 
 
 def describe(task: str, mean, sigma: float) -> str:
@@ -79,10 +80,7 @@ def plot(path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, ti
     )
     fig.suptitle(title, fontsize=10)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format=path.suffix.lstrip(".") or "png")
-    os.replace(tmp, path)
+    files.atomic_save_figure(fig, path, dpi=110)
 
 
 def main(argv=None) -> int:
