@@ -1,7 +1,9 @@
 """slapjax command line: `python -m slapjax <command> --help`.
 
 Each command is a thin flag parser over an importable function in its own
-module; modules are imported only when their command runs.
+module; modules are imported only when their command runs. `demo` and `sweep`
+orchestrate experiments, so they live above slapjax, in `experiments.orchestrate`,
+and are named here as strings, never imported.
 """
 
 from __future__ import annotations
@@ -16,14 +18,14 @@ COMMANDS = {
         "train an experiment: --exp NAME [--arg ...] [--set field=value ...]",
     ),
     "eval": ("slapjax.evaluate", "evaluate a trained run: report.md, report.json and plots"),
-    "sweep": ("slapjax.sweep", "run the overrides listed in experiments/sweeps/<name>.py"),
+    "sweep": ("experiments.orchestrate.sweep", "run the overrides listed in experiments/sweeps/<name>.py"),
     "export": ("slapjax.export.cli", "export a run for the PyTorch service"),
     "predict": ("slapjax.export.predict_cli", "predict a task region from an image with an export"),
     "navigate": (
         "slapjax.navigation",
         "task-directed navigation episodes in the synthetic kitchens",
     ),
-    "demo": ("slapjax.demo", "the whole method end to end on the synthetic kitchens"),
+    "demo": ("experiments.orchestrate.demo", "the whole method end to end on the synthetic kitchens"),
 }
 
 

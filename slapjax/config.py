@@ -21,7 +21,9 @@ from typing import Any
 
 import ml_collections
 
-import experiments
+# Experiments sit above slapjax (they import it), so they are found by name, never imported
+# statically from here.
+EXPERIMENTS = "experiments"
 
 _TRUE = {"1", "true", "yes", "on"}
 _FALSE = {"0", "false", "no", "off"}
@@ -97,7 +99,7 @@ def experiment_names() -> list[str]:
     """Names of the experiment files under `experiments/` (not sweeps or helpers)."""
     return sorted(
         m.name
-        for m in pkgutil.iter_modules(experiments.__path__)
+        for m in pkgutil.iter_modules(importlib.import_module(EXPERIMENTS).__path__)
         if not m.ispkg and not m.name.startswith("_")
     )
 
@@ -109,7 +111,7 @@ def load_experiment(
     names = experiment_names()
     if name not in names:
         raise ConfigError(f"unknown experiment {name!r}; valid: {', '.join(names)}")
-    module = importlib.import_module(f"experiments.{name}")
+    module = importlib.import_module(f"{EXPERIMENTS}.{name}")
     config = module.get_config(arg)
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"experiments/{name}.py: get_config must return a ConfigDict")

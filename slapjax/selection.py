@@ -80,6 +80,6 @@ def takes_of_kitchens(table: dict, kitchens, per_kitchen: int = 0) -> list[str]:
     for kitchen in kitchens:
         names = sorted(t["take_name"] for t in table["takes"] if t["kitchen"] == kitchen)
         if not names:
-            raise ValueError(f"kitchen {kitchen!r} has no takes in the task table (tasks.json)")
+            raise ValueError(f"kitchen {kitchen!r} has no takes in the task table")
         out += names[:per_kitchen] if per_kitchen > 0 else names
     return out

@@ -7,7 +7,8 @@ import types
 import pytest
 
 from slapjax import config as cfg
-from slapjax import sweep, train
+from experiments.orchestrate import sweep
+from slapjax import train
 
 
 @pytest.fixture

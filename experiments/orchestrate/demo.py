@@ -79,16 +79,13 @@ def demo_takes(tfds_dir: str, kitchens: list[str], per_kitchen: int = 0) -> list
     Each take is a separate single-demonstration study; several per kitchen
     give Table III more unseen tasks than one take's 20% split holds.
     """
-    from slapjax import input_pipeline
+    from slapjax import input_pipeline, selection
 
-    takes = input_pipeline.load_task_table(tfds_dir)["takes"]
-    out = []
-    for kitchen in kitchens:
-        names = sorted(t["take_name"] for t in takes if t["kitchen"] == kitchen)
-        if not names:
-            raise ValueError(f"held-out kitchen {kitchen!r} has no takes in {tfds_dir}/tasks.json")
-        out += names[:per_kitchen] if per_kitchen > 0 else names
-    return out
+    table = input_pipeline.load_task_table(tfds_dir)
+    try:
+        return selection.takes_of_kitchens(table, kitchens, per_kitchen)
+    except ValueError as e:
+        raise ValueError(f"held-out {e} ({tfds_dir}/tasks.json)") from None
 
 
 def main(argv=None) -> int:
@@ -116,7 +113,7 @@ def main(argv=None) -> int:
 
     from experiments import synthetic
     from slapjax import config as config_lib
-    from slapjax import evaluate, train
+    from slapjax import evaluate, selection, train
 
     steps = Steps()
     base_dir = os.path.join(args.runs, "synthetic")
@@ -134,8 +131,8 @@ def main(argv=None) -> int:
             is_done(frozen_dir),
             lambda: train_run(frozen, frozen_dir),
         )
-        held_out = [k for k in config.data.exclude_kitchens.split(",") if k]
-        for take in demo_takes(config.data.dir, held_out, args.ft_takes):
+        held_out = selection.Selection.from_config(config).exclude_kitchens
+        for take in demo_takes(config.data.dir, list(held_out), args.ft_takes):
             for kind in ("head", "all"):
                 workdir = os.path.join(ft_root, take, kind)
                 ft = config_lib.load_experiment(

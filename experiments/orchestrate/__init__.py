@@ -1,0 +1,1 @@
+"""Orchestration on top of the experiments: the demo, the synthetic data recipe, sweeps."""
