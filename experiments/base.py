@@ -25,15 +25,13 @@ def get_config(arg=None):
     c = ml_collections.ConfigDict()
     c.seed = 0
 
-    # Prepared data: what `prepare` keeps and how `build` splits it.
+    # The dataset: still frames (< 0.1 m/s), the 80/20 task split and the 10% held-out block
+    # are chosen when it is made (`data_pipeline prepare --velocity-threshold`, `build
+    # --seen-fraction --heldout-fraction --seed`) and recorded in its metadata, not here.
     c.data = dict(
         dir=arg.data,  # TFDS dir from `python -m data_pipeline build`
         egoexo_root="",  # only for messages: where raw takes come from
         image_size=224,
-        velocity_threshold=0.1,  # m/s; still frames only
-        seen_fraction=0.8,  # tasks per take: 80% seen, 20% unseen
-        heldout_fraction=0.1,  # consecutive block of each take's images
-        split_seed=0,
         rephrase=True,  # sample rephrasings as the task text when training
         kitchens="",  # comma-separated kitchens to train on ("" = all)
         exclude_kitchens="",  # held out of training (the fine-tuning study)

@@ -11,10 +11,16 @@ def test_base_holds_the_paper_recipe():
     assert c.model.train_vision is True
     assert c.model.head_depth == 4
     assert c.train.epochs == 150
-    assert c.data.seen_fraction == 0.8 and c.data.heldout_fraction == 0.1
-    assert c.data.velocity_threshold == 0.1
     rules = dict(c.freeze_rules)
     assert rules["clip/text_model/.*"] == "frozen" and rules["clip/vision_model/.*"] == "train"
+
+
+def test_dataset_properties_are_not_training_fields():
+    # The still-frame threshold, the task split and the held-out block are chosen when the
+    # dataset is prepared and built; a training field of the same name would do nothing.
+    for field in ("velocity_threshold", "seen_fraction", "heldout_fraction", "split_seed"):
+        with pytest.raises(cfg.ConfigError, match=f"data has no '{field}'"):
+            cfg.load_experiment("base", None, [f"data.{field}=1"])
 
 
 def test_arg_string_types_come_from_defaults():
