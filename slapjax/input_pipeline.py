@@ -26,10 +26,9 @@ batch_size // process_count examples per batch from its own shard, ready for
 `jax.make_array_from_process_local_data` on a ('data',) mesh.
 
 Training iterators (`make_train_loader`) shuffle, repeat and drop the
-remainder; their state is a few bytes (`get_state`/`set_state`), and orbax
-saves it alongside a checkpoint with `grain.python.PyGrainCheckpointSave(it)`
-/ `PyGrainCheckpointRestore(it)` under a `grain.python.PyGrainCheckpointHandler`
-item. A state only restores into a loader with the same selection, seed and
+remainder; their state is a few bytes (`get_state`/`set_state`), which the
+trainer saves in every checkpoint step as a JSON item (`data`, through
+`ocp.args.JsonSave`) and sets back on resume. A state only restores into a loader with the same selection, seed and
 worker_count (each worker batches its own records, so the order depends on
 it). Evaluation (`make_eval_loader`) is one ordered pass over every selected
 example, in record order (TFDS's fixed order, not frame order; use
