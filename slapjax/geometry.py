@@ -1,8 +1,8 @@
 """Rigid transforms and the gravity-aligned egocentric frame.
 
-Conventions (../shared/DESIGN.md): the world frame is metric, right-handed and
-+z up. `T_a_b` is a 4x4 homogeneous matrix mapping points from frame b into
-frame a, so `T_a_c = T_a_b @ T_b_c`.
+Conventions (docs/conventions.md, "Frames"): the world frame is metric,
+right-handed and +z up. `T_a_b` is a 4x4 homogeneous matrix mapping points
+from frame b into frame a, so `T_a_c = T_a_b @ T_b_c`.
 
 The egocentric frame of an image has its origin at the camera centre, +z the
 world up, +x the camera's viewing direction projected onto the ground plane and
