@@ -29,6 +29,11 @@ import jax.numpy as jnp
 from slapjax import clip as clip_lib
 
 CLIP_MEAN, CLIP_STD = clip_lib.CLIP_MEAN, clip_lib.CLIP_STD
+# The head's LayerNorm epsilon: flax.linen.LayerNorm's default, written out because the
+# export tells the torch side (whose default, like CLIP's towers, is 1e-5).
+HEAD_LAYER_NORM_EPS = 1e-6
+# `normalize`: e / (|e| + EMBEDDING_EPS), for both embeddings.
+EMBEDDING_EPS = 1e-6
 
 
 class AffordanceHead(nn.Module):
@@ -54,10 +59,10 @@ class AffordanceHead(nn.Module):
         h_v = nn.Dense(self.width, name="in_image")(e_v)
         h_l = nn.Dense(self.width, use_bias=False, name="in_text")(e_l)
         h = h_v[:, None, :] + h_l
-        h = nn.gelu(nn.LayerNorm(name="norm_0")(h))
+        h = nn.gelu(nn.LayerNorm(epsilon=HEAD_LAYER_NORM_EPS, name="norm_0")(h))
         for i in range(1, self.depth - 1):
             h = nn.Dense(self.width, name=f"dense_{i}")(h)
-            h = nn.gelu(nn.LayerNorm(name=f"norm_{i}")(h))
+            h = nn.gelu(nn.LayerNorm(epsilon=HEAD_LAYER_NORM_EPS, name=f"norm_{i}")(h))
         out = nn.Dense(4, name="out")(h)
         mu = out[..., :3]
         sigma = nn.softplus(out[..., 3]) + self.sigma_min
@@ -72,7 +77,7 @@ def head_from_config(config) -> AffordanceHead:
     )
 
 
-def normalize(x, eps=1e-6):
+def normalize(x, eps=EMBEDDING_EPS):
     return x / (jnp.linalg.norm(x, axis=-1, keepdims=True) + eps)
 
 

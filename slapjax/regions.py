@@ -1,13 +1,14 @@
 """Task regions and the Fréchet distance between them.
 
-A task region (../shared/DESIGN.md) is a Gaussian with a 3D mean (the head
+A task region (docs/conventions.md) is a Gaussian with a 3D mean (the head
 position of the person doing the task) and an isotropic covariance sigma^2 I on
 the ground plane, with no vertical spread: covariance diag(s^2, s^2, 0).
 
 Between two such Gaussians the 2-Wasserstein (Fréchet) distance has the closed
 form  d_F = sqrt(|mu1 - mu2|^2 + 2 (sigma1 - sigma2)^2), because the trace term
 tr(S1 + S2 - 2 (S1^1/2 S2 S1^1/2)^1/2) reduces to 2 (s1 - s2)^2 for commuting
-isotropic 2x2 blocks.
+isotropic 2x2 blocks. `frechet_distance` is the JAX form the training loss
+differentiates; `frechet_distance_np` the numpy form evaluation reports.
 """
 
 from __future__ import annotations
@@ -75,6 +76,17 @@ def frechet_distance(mu1, sigma1, mu2, sigma2):
     # The inner where keeps sqrt away from 0 so its gradient is finite on the
     # branch that the outer where discards.
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0)
+
+
+def frechet_distance_np(mu1, sigma1, mu2, sigma2) -> np.ndarray:
+    """Fréchet distance between regions, in numpy float64; broadcasts over batch dims.
+
+    The same closed form as `frechet_distance`, for evaluation: NaN inputs give NaN.
+    """
+    mu1, mu2 = np.asarray(mu1, np.float64), np.asarray(mu2, np.float64)
+    d2 = np.sum((mu1 - mu2) ** 2, axis=-1)
+    d2 = d2 + 2.0 * (np.asarray(sigma1, np.float64) - np.asarray(sigma2, np.float64)) ** 2
+    return np.sqrt(d2)
 
 
 def region_to_ego(mean_world, sigma, origin, yaw):

@@ -1,14 +1,18 @@
 """A trained SLAP run folder as one object: images and task strings in, regions out.
 
-    run = Run.from_workdir("runs/synthetic")
+    run = Run.from_workdir("runs/synthetic")            # latest step; step=N for another
     mu, sigma = run.predict(images_uint8, ["turn on the stove", "wash the dishes"])
     # mu [B, T, 3] in each image's egocentric frame (x forward, y left, z up), sigma [B, T]
 
 Every image is paired with every string (the head's pair grid), so one call
 answers "where are these T tasks, seen from these B images". Text embeddings
-are cached per distinct string: E_L is frozen, so a string is embedded once
-for the life of the object. The image tower and the head run in one jitted
-function, compiled once per batch shape.
+are cached per distinct string (`text_cache.Strings`): E_L is frozen, so a
+string is embedded once for the life of the object, by a text tower jitted
+once per CLIP config. The image tower and the head run in one jitted function,
+compiled once per batch shape.
+
+Evaluation, export, navigation and the predictor (`predictor.SlapModel`) all
+load runs here; the folder's layout and its reader are `slapjax.checkpoints`.
 """
 
 from __future__ import annotations
@@ -18,23 +22,30 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
+from slapjax import checkpoints, text_cache
 from slapjax import model as model_lib
-from slapjax import text_cache, train
+
+RunError = checkpoints.RunError
 
 
 class Run:
     """Wraps (config, clip_config, params) of a run; see the module docstring."""
 
-    def __init__(self, config, clip_config, params, step: int | None = None):
+    # Pairs per call of the head in `pairs`: every call is padded to it, so it compiles once.
+    PAIR_CHUNK = 2048
+
+    def __init__(
+        self, config, clip_config, params, step: int | None = None, workdir: str | None = None
+    ):
         self.config = config
         self.step = step  # the checkpoint step, when loaded from a run
+        self.workdir = workdir  # the run folder, when loaded from one
         self.clip_config = clip_config
         self.params = params
         self.head = model_lib.head_from_config(config)
         self.image_size = int(clip_config.vision.image_size)
-        self._text: dict[str, np.ndarray] = {}
+        self._texts = text_cache.Strings(params["clip"], clip_config)
 
         def _predict(params, images, e_l):
             e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
@@ -43,26 +54,22 @@ class Run:
             return self.head.apply({"params": params["head"]}, e_v, e_l)
 
         self._predict = jax.jit(_predict)
+        # One text per image: the head on a [P, 1] grid.
+        self._pairs = jax.jit(lambda p, v, t: self.head.apply({"params": p}, v, t[:, None, :]))
 
     @classmethod
     def from_workdir(cls, workdir: str, step: int | None = None) -> Run:
-        """Loads a run folder written by `python -m slapjax train` (latest step by default)."""
-        if step is None:
-            step = ocp.CheckpointManager(
-                os.path.join(os.path.abspath(workdir), "checkpoints")
-            ).latest_step()
-        return cls(*train.load_params(workdir, step), step=step)
+        """Loads a run folder written by `python -m slapjax train` (latest step by default).
+
+        Raises RunError (no config.json, no checkpoint).
+        """
+        workdir = os.path.abspath(workdir)
+        config, clip_config, params, step = checkpoints.restore(workdir, step)
+        return cls(config, clip_config, params, step=step, workdir=workdir)
 
     def text_embeddings(self, texts) -> np.ndarray:
         """Normalised E_L embeddings [T, D] of `texts`, embedding only the new strings."""
-        texts = [str(t) for t in texts]
-        missing = list(dict.fromkeys(t for t in texts if t not in self._text))
-        if missing:
-            emb = text_cache.embed_strings(
-                self.params["clip"], self.clip_config, missing, progress=False
-            )
-            self._text.update(zip(missing, emb, strict=True))
-        return np.stack([self._text[t] for t in texts]).astype(np.float32)
+        return self._texts(texts)
 
     def predict(self, images_uint8, texts) -> tuple[np.ndarray, np.ndarray]:
         """Regions of every text for every image: mu [B, T, 3] (ego, metres), sigma [B, T].
@@ -84,3 +91,22 @@ class Run:
         e_l = self.text_embeddings(texts)
         mu, sigma = self._predict(self.params, jnp.asarray(images), jnp.asarray(e_l))
         return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
+
+    def pairs(self, e_v, e_l) -> tuple[np.ndarray, np.ndarray]:
+        """The head on P (image [P, D], text [P, D]) embedding pairs -> mu [P, 3], sigma [P].
+
+        For evaluation, which embeds every image once and pairs it with chosen texts.
+        """
+        mus, sigmas = [], []
+        for start in range(0, len(e_v), self.PAIR_CHUNK):
+            v = e_v[start : start + self.PAIR_CHUNK]
+            t = e_l[start : start + self.PAIR_CHUNK]
+            pad = self.PAIR_CHUNK - len(v)
+            v = np.pad(v, ((0, pad), (0, 0)))
+            t = np.pad(t, ((0, pad), (0, 0)))
+            mu, sigma = self._pairs(self.params["head"], v, t)
+            mus.append(np.asarray(mu)[: len(v) - pad, 0])
+            sigmas.append(np.asarray(sigma)[: len(v) - pad, 0])
+        if not mus:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
+        return np.concatenate(mus), np.concatenate(sigmas)

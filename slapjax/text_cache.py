@@ -4,11 +4,19 @@
 (descriptions and rephrasings) of a task table, and for every task the indices
 of its strings: position 0 is the description, the rest its rephrasings. The
 training step gathers from these arrays; the text tower never runs inside it.
+
+`Strings` is the same idea for strings met one call at a time (a predictor, an
+evaluation): it embeds each distinct string once and looks it up after.
+
+The jitted text tower is built once per CLIP config (`text_tower`) and every
+batch is padded to one size, so it traces once however many calls embed
+strings.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -33,11 +41,21 @@ class TextCache:
         self._lookup = {s: i for i, s in enumerate(self.strings)}
 
 
+@functools.cache
+def text_tower(clip_config):
+    """The jitted E_L of `clip_config`: (params, token ids [N, L]) -> normalised [N, D].
+
+    One per config (ClipConfig is hashable), so it traces once per batch shape
+    for the life of the process instead of once per call.
+    """
+    return jax.jit(lambda p, ids: model_lib.text_embeddings(p, clip_config, ids))
+
+
 def embed_strings(
     clip_params, clip_config, strings, batch_size: int = 256, progress: bool = True
 ) -> np.ndarray:
     """Normalised text embeddings [len(strings), D] of a list of strings."""
-    fn = jax.jit(lambda p, ids: model_lib.text_embeddings(p, clip_config, ids))
+    fn = text_tower(clip_config)
     out = []
     # Pad every chunk to the same size so the tower compiles once.
     chunks = range(0, len(strings), batch_size)
@@ -48,6 +66,31 @@ def embed_strings(
     if not out:
         return np.zeros((0, clip_config.projection_dim), np.float32)
     return np.concatenate(out).astype(np.float32)
+
+
+class Strings:
+    """E_L embeddings of any strings, each distinct string embedded once.
+
+    E_L is frozen, so an embedding never goes stale: the cache lives as long as
+    the object. Each call embeds only the strings it has not seen, in one
+    `embed_strings` call, in their first-seen order. `cache` ({string: [D]})
+    may be shared by towers known to be identical.
+    """
+
+    def __init__(self, clip_params, clip_config, cache: dict | None = None):
+        self.clip_params, self.clip_config = clip_params, clip_config
+        self._cache: dict[str, np.ndarray] = {} if cache is None else cache
+
+    def __call__(self, strings) -> np.ndarray:
+        """[len(strings), D] float32, L2-normalised."""
+        strings = [str(s) for s in strings]
+        missing = list(dict.fromkeys(s for s in strings if s not in self._cache))
+        if missing:
+            emb = embed_strings(self.clip_params, self.clip_config, missing, progress=False)
+            self._cache.update(zip(missing, emb, strict=True))
+        if not strings:
+            return np.zeros((0, self.clip_config.projection_dim), np.float32)
+        return np.stack([self._cache[s] for s in strings]).astype(np.float32)
 
 
 def build(clip_params, clip_config, tasks: list[dict], progress: bool = True) -> TextCache:

@@ -24,7 +24,6 @@ The text tower never runs in the step: its embeddings are cached
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import importlib
 import itertools
 import json
@@ -47,9 +46,10 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
+from slapjax import checkpoints, files, input_pipeline, model, optim, regions, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
-from slapjax import files, input_pipeline, model, optim, regions, text_cache
+from slapjax.checkpoints import merge_params
 from slapjax.selection import Selection
 
 # =============================================================================
@@ -264,10 +264,6 @@ def split_params(params, mask):
     return train, frozen
 
 
-def merge_params(train, frozen):
-    return unflatten({**flatten(frozen), **flatten(train)})
-
-
 # =============================================================================
 # Update step
 # =============================================================================
@@ -423,45 +419,15 @@ def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]
 # =============================================================================
 
 
+# The run folder's layout, its frozen-parameter writer and its one reader (`restore`, and
+# `load_params` without the step: evaluation, export, `init_from`) are slapjax.checkpoints.
+
+
 def checkpoint_manager(workdir: str, config) -> ocp.CheckpointManager:
     options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
     return ocp.CheckpointManager(
-        os.path.join(os.path.abspath(workdir), "checkpoints"), options=options
+        os.path.join(os.path.abspath(workdir), checkpoints.CHECKPOINTS), options=options
     )
-
-
-def save_frozen(workdir: str, frozen) -> None:
-    path = os.path.join(os.path.abspath(workdir), "frozen")
-    if frozen and not os.path.exists(path):
-        with ocp.StandardCheckpointer() as ckptr:
-            ckptr.save(path, frozen)
-
-
-def load_frozen(workdir: str, like=None):
-    path = os.path.join(os.path.abspath(workdir), "frozen")
-    if not os.path.exists(path):
-        return {}
-    with ocp.StandardCheckpointer() as ckptr:
-        return ckptr.restore(path, like) if like is not None else ckptr.restore(path)
-
-
-def load_params(workdir: str, step: int | None = None):
-    """(config, clip_config, params) of a trained run, for evaluation and export."""
-    workdir = os.path.abspath(workdir)
-    config_path = os.path.join(workdir, "config.json")
-    if not os.path.exists(config_path):
-        raise TrainingError(f"{workdir} is not a training run (no config.json)")
-    with open(config_path) as f:
-        config = ml_collections.ConfigDict(json.load(f))
-    mngr = ocp.CheckpointManager(os.path.join(workdir, "checkpoints"))
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        raise TrainingError(f"{workdir}/checkpoints holds no checkpoint")
-    restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
-    params = merge_params(restored["params"], load_frozen(workdir))
-    with open(os.path.join(workdir, "clip_config.json")) as f:
-        clip_config = clip_lib.ClipConfig.from_hf(json.load(f)).replace(dtype=config.model.dtype)
-    return config, clip_config, jax.tree.map(np.asarray, params)
 
 
 # =============================================================================
@@ -517,7 +483,10 @@ def train_and_evaluate(
     head = model.head_from_config(config)
     if config.init_from:
         # Fine-tuning: every parameter (and the CLIP architecture) from that run.
-        _, clip_config, params = load_params(config.init_from)
+        try:
+            _, clip_config, params = checkpoints.load_params(config.init_from)
+        except checkpoints.RunError as e:
+            raise TrainingError(str(e)) from e
         clip_config = clip_config.replace(dtype=config.model.dtype)
     else:
         clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
@@ -542,7 +511,10 @@ def train_and_evaluate(
     train_heldout = None if config.data.train_on_heldout_images else False
     if cached_images:
         batches = input_pipeline.make_eval_loader(
-            data_dir, batch_size=64 * n_proc, heldout=train_heldout, **Selection.from_config(config).loader_args()
+            data_dir,
+            batch_size=64 * n_proc,
+            heldout=train_heldout,
+            **Selection.from_config(config).loader_args(),
         )
         examples = embed_all_images(params["clip"], clip_config, batches)
         train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
@@ -558,7 +530,9 @@ def train_and_evaluate(
             **Selection.from_config(config).loader_args(),
         )
         n_train = len(
-            input_pipeline.select_examples(data_dir, heldout=train_heldout, **Selection.from_config(config).loader_args())
+            input_pipeline.select_examples(
+                data_dir, heldout=train_heldout, **Selection.from_config(config).loader_args()
+            )
         )
         steps_per_epoch = n_train // batch_size
         train_iter = iter(loader)
@@ -605,7 +579,7 @@ def train_and_evaluate(
     if jax.process_index() == 0:
         files.atomic_write_json(os.path.join(workdir, "config.json"), config.to_dict())
         files.atomic_write_json(os.path.join(workdir, "clip_config.json"), clip_config.to_hf())
-    save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
+    checkpoints.save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
     start = mngr.latest_step()
     if start is not None:
         try:
@@ -653,7 +627,10 @@ def train_and_evaluate(
     def run_eval(step: int) -> dict:
         """d_F on the held-out images, for unseen and for seen tasks."""
         batches = input_pipeline.make_eval_loader(
-            data_dir, batch_size=64 * n_proc, heldout=True, **Selection.from_config(config).loader_args()
+            data_dir,
+            batch_size=64 * n_proc,
+            heldout=True,
+            **Selection.from_config(config).loader_args(),
         )
         if config.train.eval_batches:
             batches = itertools.islice(batches, config.train.eval_batches)

@@ -14,7 +14,7 @@ from data_pipeline import builder
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax import evaluate as ev
-from slapjax import geometry, model, train
+from slapjax import geometry, model, regions, train
 
 sys.path.insert(0, os.path.dirname(__file__))
 import scene_fixture  # noqa: E402
@@ -24,10 +24,18 @@ import scene_fixture  # noqa: E402
 # ----------------------------------------------------------------------------
 
 
-def test_frechet_matches_the_formula():
+def test_frechet_matches_the_formula_and_the_training_loss():
     mu1, mu2 = np.array([1.0, 2.0, 0.5]), np.array([0.0, 0.0, 0.5])
     assert ev.frechet(mu1, 0.3, mu2, 0.1) == pytest.approx(np.sqrt(1 + 4 + 2 * 0.2**2))
     assert ev.viewer_distance(np.array([3.0, 4.0, 0.0]), 0.5) == pytest.approx(np.sqrt(25 + 0.5))
+    # The numpy form evaluation reports is the JAX form training differentiates.
+    rng = np.random.default_rng(0)
+    mu, sigma = rng.normal(size=(2, 5, 3)), rng.uniform(0.0, 1.0, (2, 5))
+    np.testing.assert_allclose(
+        regions.frechet_distance_np(mu[0], sigma[0], mu[1], sigma[1]),
+        np.asarray(regions.frechet_distance(mu[0], sigma[0], mu[1], sigma[1])),
+        rtol=1e-6,
+    )
 
 
 def truth_case():
@@ -262,11 +270,12 @@ def test_evaluate_writes_every_section_and_plot(runs, report):
 
 
 def test_slap_predictions_equal_the_run_applied_by_hand(runs):
-    run = ev.Run(runs["base"])
+    slap = ev.Slap.load(runs["base"])
+    run = slap.run
     records = ev.Records.load(run.config.data.dir)
     emb = ev.Embeddings(records, progress=False)
     rows = records.rows(kitchens=["uniA/11"])
-    pred = run.grid(emb, records, rows)
+    pred = slap.grid(emb, records, rows)
     r = int(np.flatnonzero(rows)[0])
     from slapjax import input_pipeline
 
@@ -295,7 +304,7 @@ def test_cli_names_a_missing_run(tmp_path, capsys):
 
 
 def test_demo_helpers_on_the_report(runs, report):
-    from slapjax import demo
+    from experiments.orchestrate import demo
 
     text = demo.headline(report)
     assert "CLIP-NN" in text and "grounding (chance 33%)" in text and "uniB/7" in text

@@ -17,9 +17,9 @@ from PIL import Image
 from safetensors.numpy import load_file, save_file
 
 from data_pipeline import builder
+from slapjax import checkpoints, model, train
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
-from slapjax import model, train
 from slapjax.export import cli as export_cli
 from slapjax.export import torch_predictor as tp
 from slapjax.export import writer
@@ -58,7 +58,7 @@ def run(tmp_path_factory):
         assert export_cli.main(["--exp", "smoke"]) == 0
     finally:
         os.chdir(cwd)
-    _, clip_config, params = train.load_params(str(workdir))
+    _, clip_config, params = checkpoints.load_params(str(workdir))
     return dict(
         root=root,
         workdir=workdir,

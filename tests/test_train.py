@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from data_pipeline import builder
+from slapjax import checkpoints, model, train
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
-from slapjax import model, train
 
 sys.path.insert(0, os.path.dirname(__file__))
 import scene_fixture  # noqa: E402
@@ -60,7 +60,7 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     # the final parameters.
     with open(os.path.join(tmp_path, "metrics.jsonl")) as f:
         last = [json.loads(line) for line in f if '"loss"' in line][-1]
-    _, _, params = train.load_params(str(tmp_path))
+    _, _, params = checkpoints.load_params(str(tmp_path))
     mask = train.trainable_mask(params, train.effective_rules(config))
     trained = [v for k, v in train.flatten(params).items() if mask[k]]
     assert last["grad_norm"] > 0
@@ -85,8 +85,8 @@ def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
         if s.isdigit() and int(s) > 5:
             shutil.rmtree(tmp_path / "split" / "checkpoints" / s)
     train.train_and_evaluate(config, str(tmp_path / "split"), progress=False)
-    _, _, whole = train.load_params(str(tmp_path / "whole"))
-    _, _, split = train.load_params(str(tmp_path / "split"))
+    _, _, whole = checkpoints.load_params(str(tmp_path / "whole"))
+    _, _, split = checkpoints.load_params(str(tmp_path / "split"))
     for a, b in zip(jax.tree.leaves(whole), jax.tree.leaves(split), strict=True):
         np.testing.assert_allclose(a, b, atol=1e-6)
 
@@ -95,7 +95,7 @@ def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
     config = smoke_config(tfds_dir, "train.epochs=1")
     clip_config, init = train.init_clip(config, jax.random.fold_in(jax.random.key(config.seed), 1))
     train.train_and_evaluate(config, str(tmp_path / "ev"), progress=False)
-    _, _, params = train.load_params(str(tmp_path / "ev"))
+    _, _, params = checkpoints.load_params(str(tmp_path / "ev"))
     for key in ("text_model", "text_projection", "logit_scale"):
         for a, b in zip(
             jax.tree.leaves(init[key]), jax.tree.leaves(params["clip"][key]), strict=True
@@ -114,7 +114,7 @@ def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
     # E_V frozen (cached image embeddings): the whole CLIP stays put.
     frozen = smoke_config(tfds_dir, "train.epochs=1", "model.train_vision=false")
     train.train_and_evaluate(frozen, str(tmp_path / "frozen"), progress=False)
-    _, _, params = train.load_params(str(tmp_path / "frozen"))
+    _, _, params = checkpoints.load_params(str(tmp_path / "frozen"))
     for a, b in zip(jax.tree.leaves(init), jax.tree.leaves(params["clip"]), strict=True):
         np.testing.assert_array_equal(a, b)
 
@@ -145,9 +145,11 @@ def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
     real = clip_lib.encode_text
     monkeypatch.setattr(clip_lib, "encode_text", lambda *a, **k: calls.append(1) or real(*a, **k))
     head = model.head_from_config(config)
-    # Positive control: building the cache does run the text tower.
+    # Positive control: building the cache does run the text tower (a fresh one: the
+    # jitted tower is cached per CLIP config, and an earlier test may have traced it).
     from slapjax import text_cache
 
+    text_cache.text_tower.cache_clear()
     cache = text_cache.build(
         clip_params, clip_config, [{"description": "wash", "rephrasings": []}], progress=False
     )
@@ -248,7 +250,7 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
     clip_lib.save_hf(clip_config, clip_params, tmp_path / "clip")
     config = smoke_config(tfds_dir, "train.epochs=1", f"clip.init={tmp_path / 'clip'}")
     train.train_and_evaluate(config, str(tmp_path / "base"), progress=False)
-    _, _, base = train.load_params(str(tmp_path / "base"))
+    _, _, base = checkpoints.load_params(str(tmp_path / "base"))
     for a, b in zip(
         jax.tree.leaves(clip_params["text_model"]),
         jax.tree.leaves(base["clip"]["text_model"]),
@@ -263,7 +265,7 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
         [f"data.dir={tfds_dir}", "train.epochs=2", "train.batch_size=4"],
     )
     train.train_and_evaluate(ft, str(tmp_path / "ft"), progress=False)
-    _, _, tuned = train.load_params(str(tmp_path / "ft"))
+    _, _, tuned = checkpoints.load_params(str(tmp_path / "ft"))
     for a, b in zip(jax.tree.leaves(base["clip"]), jax.tree.leaves(tuned["clip"]), strict=True):
         np.testing.assert_array_equal(a, b)
     assert (

@@ -25,18 +25,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from slapjax import checkpoints
 from slapjax import clip as clip_lib
 from slapjax import files as files_lib
 from slapjax import model as model_lib
-from slapjax import train
 from slapjax.clip import tokenizer as clip_tokenizer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.torch_predictor import ExportError
+from slapjax.run import Run, RunError
 
-# flax.linen.LayerNorm's default epsilon, which AffordanceHead uses (CLIP's own is 1e-5).
-HEAD_LAYER_NORM_EPS = 1e-6
-# model.normalize's epsilon: e / (|e| + eps).
-EMBEDDING_EPS = 1e-6
 VERIFY_TASKS = ("turn on the stove", "wash the dishes in the sink", "Open the fridge.")
 
 
@@ -94,7 +91,7 @@ def head_spec(config, clip_config, source: dict) -> dict:
         "activation": "gelu_tanh",
         "activation_note": "GELU, tanh approximation: torch.nn.functional.gelu(x, "
         "approximate='tanh') (flax.linen.gelu's default)",
-        "layer_norm_eps": HEAD_LAYER_NORM_EPS,
+        "layer_norm_eps": model_lib.HEAD_LAYER_NORM_EPS,
         "layers": layers,
         "weight_layout": "torch: Linear weight [out_features, in_features], bias [out]; "
         "LayerNorm weight (scale) and bias [features]",
@@ -144,7 +141,7 @@ def preprocess_spec(clip_config) -> dict:
         },
         "embeddings": {
             "l2_normalize": True,
-            "eps": EMBEDDING_EPS,
+            "eps": model_lib.EMBEDDING_EPS,
             "formula": "e / (||e||_2 + eps), for get_image_features and get_text_features",
         },
     }
@@ -253,7 +250,7 @@ def verify(folder: Path, params, clip_config, head, atol: float = 1e-4) -> dict[
 
 
 def checkpoint_steps(workdir: Path) -> list[int]:
-    folder = workdir / "checkpoints"
+    folder = workdir / checkpoints.CHECKPOINTS
     if not folder.is_dir():
         return []
     return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
@@ -272,22 +269,21 @@ def export_run(
 ) -> dict:
     """Writes the export of `workdir` (latest step by default) to `out`; returns a summary."""
     workdir, out = Path(workdir).absolute(), Path(out).absolute()
-    if not (workdir / "config.json").is_file():
-        raise ExportError(f"{workdir}: not a training run (no config.json)")
+    if not (workdir / checkpoints.CONFIG).is_file():
+        raise ExportError(f"{workdir}: not a training run (no {checkpoints.CONFIG})")
     steps = checkpoint_steps(workdir)
     if not steps:
-        raise ExportError(f"{workdir / 'checkpoints'}: holds no checkpoint")
+        raise ExportError(f"{workdir / checkpoints.CHECKPOINTS}: holds no checkpoint")
     if step is not None and step not in steps:
-        raise ExportError(
-            f"{workdir / 'checkpoints'}: no step {step} (have {', '.join(map(str, steps))})"
-        )
+        have = ", ".join(map(str, steps))
+        raise ExportError(f"{workdir / checkpoints.CHECKPOINTS}: no step {step} (have {have})")
     _check_target(out)
     try:
-        config, clip_config, params = train.load_params(str(workdir), step)
-    except train.TrainingError as e:
+        run = Run.from_workdir(str(workdir), step)
+    except RunError as e:
         raise ExportError(str(e)) from None
-    step = steps[-1] if step is None else step
-    head = model_lib.head_from_config(config)
+    config, clip_config, params = run.config, run.clip_config, run.params
+    head, step = run.head, run.step
     source = {
         "workdir": str(workdir),
         "step": int(step),
