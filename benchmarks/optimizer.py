@@ -6,7 +6,7 @@ One update (global-norm clipping, AdamW with per-group learning rates and weight
 matrices) over the recipe's trainable parameters (88.9M for ViT-B/32 with its head), with
 the same random gradients, timed round-robin, fastest of `--repeats`:
 
-- `slapjax.optim.fused_adamw` as the trainer builds it (`train.make_optimizer`), jitted with
+- `slapjax.optim.fused_adamw` as the trainer builds it (`train_step.make_optimizer`), jitted with
   parameters and state donated;
 - the optax chain it replaced, `chain(clip_by_global_norm, multi_transform({label:
   adamw(...)}))`, jitted and donated the same way;
@@ -28,7 +28,7 @@ import numpy as np
 import optax
 
 from benchmarks import train_step as ts
-from slapjax import train
+from slapjax import train_step
 
 
 def optax_chain(config, params):
@@ -52,8 +52,8 @@ def run(recipe: str = "vit_b32", *, repeats: int = 9) -> dict:
     torch.set_num_threads(os.cpu_count())
     setup = ts.make_setup(recipe)
     config = setup.config
-    mask = train.trainable_mask(setup.params, train.effective_rules(config))
-    trainable, _ = train.split_params(setup.params, mask)
+    mask = train_step.trainable_mask(setup.params, train_step.effective_rules(config))
+    trainable, _ = train_step.split_params(setup.params, mask)
     params = jax.tree.map(jnp.asarray, trainable)
     rng = np.random.default_rng(0)
     grads = jax.tree.map(
@@ -96,7 +96,9 @@ def run(recipe: str = "vit_b32", *, repeats: int = 9) -> dict:
         return call
 
     fns = {
-        "fused (slapjax.optim)": jax_runner(train.make_optimizer(config, 1000, mask, setup.params)),
+        "fused (slapjax.optim)": jax_runner(
+            train_step.make_optimizer(config, 1000, mask, setup.params)
+        ),
         "optax chain": jax_runner(optax_chain(config, params)),
         "PyTorch AdamW foreach": torch_runner(False),
         "PyTorch AdamW fused": torch_runner(True),

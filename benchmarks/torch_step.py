@@ -184,7 +184,7 @@ def run(
     """
     import torch
 
-    from slapjax import train
+    from slapjax import train_step
 
     threads = os.cpu_count()
     torch.set_num_threads(threads)
@@ -207,7 +207,7 @@ def run(
         "torch_fused": lambda: fused_step(tb),
     }
     if phases:
-        loss_fn = train.make_loss(
+        loss_fn = train_step.make_loss(
             setup.clip_config, setup.head, rephrase=False, cached_images=False
         )
         state = ts.StepFn(setup, rephrase=False).state

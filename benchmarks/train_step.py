@@ -43,7 +43,7 @@ from jax.sharding import PartitionSpec as P
 
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
-from slapjax import model, train
+from slapjax import model, train_step
 
 RECIPES = ("vit_b32", "synthetic")
 # Task slots per image (T) and default images per step, per recipe. Ego-Exo4D cooking takes
@@ -102,7 +102,7 @@ class Setup:
     clip_source: str
     head: model.AffordanceHead
     params: dict  # {"clip": ..., "head": ...}, numpy
-    text: train.TextTables
+    text: train_step.TextTables
     task_slots: int
 
 
@@ -123,7 +123,7 @@ def make_setup(recipe: str, *, seed: int = 0, overrides=(), dtype: str | None = 
     return Setup(recipe, config, clip_config, source, head, params, text, TASK_SLOTS[recipe])
 
 
-def random_text_tables(dim: int, seed: int = 0) -> train.TextTables:
+def random_text_tables(dim: int, seed: int = 0) -> train_step.TextTables:
     """A text cache of random unit vectors: NUM_TASKS tasks with 1..NUM_REPHRASINGS strings."""
     r = np.random.default_rng(seed)
     emb = r.normal(size=(NUM_TASKS * NUM_REPHRASINGS, dim)).astype(np.float32)
@@ -131,7 +131,7 @@ def random_text_tables(dim: int, seed: int = 0) -> train.TextTables:
     strings = np.arange(NUM_TASKS * NUM_REPHRASINGS, dtype=np.int32).reshape(NUM_TASKS, -1)
     num = r.integers(1, NUM_REPHRASINGS + 1, size=NUM_TASKS).astype(np.int32)
     # numpy, so that each step donating its state gets its own device copy.
-    return train.TextTables(emb, strings, num)
+    return train_step.TextTables(emb, strings, num)
 
 
 def make_batches(setup: Setup, batch_size: int, seed: int = 0) -> tuple[dict, dict]:
@@ -174,11 +174,11 @@ class StepFn:
     ):
         config = setup.config.copy_and_resolve_references()
         config.model.train_vision = train_vision
-        mask = train.trainable_mask(setup.params, train.effective_rules(config))
-        train_params, frozen = train.split_params(setup.params, mask)
-        optimizer = train.make_optimizer(config, 1000, mask, setup.params)
+        mask = train_step.trainable_mask(setup.params, train_step.effective_rules(config))
+        train_params, frozen = train_step.split_params(setup.params, mask)
+        optimizer = train_step.make_optimizer(config, 1000, mask, setup.params)
         self.mask = mask
-        self.state = train.TrainState(
+        self.state = train_step.TrainState(
             step=jnp.zeros((), jnp.int32),
             params=train_params,
             frozen=frozen,
@@ -186,7 +186,7 @@ class StepFn:
             text=setup.text,
         )
         rephrase = config.data.rephrase if rephrase is None else rephrase
-        update = train.make_update(
+        update = train_step.make_update(
             setup.clip_config,
             setup.head,
             optimizer,

@@ -7,7 +7,7 @@ import optax
 import pytest
 
 from slapjax import config as config_lib
-from slapjax import optim, train
+from slapjax import optim, train_step
 
 
 def _params(rng):
@@ -50,8 +50,8 @@ def test_trainer_optimizer_matches_optax_chain(grad_scale):
     )
     rng = np.random.default_rng(0)
     params = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), _params(rng))
-    mask = {k: True for k in train.flatten(params)}
-    ours, ref = train.make_optimizer(config, 20, mask, params), _reference(config, 20, params)
+    mask = {k: True for k in train_step.flatten(params)}
+    ours, ref = train_step.make_optimizer(config, 20, mask, params), _reference(config, 20, params)
     p_ours, p_ref = params, params
     s_ours, s_ref = ours.init(params), ref.init(params)
     moved = 0.0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import builder
-from slapjax import checkpoints, model, train
+from slapjax import checkpoints, model, train, train_step
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 
@@ -61,8 +61,8 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     with open(os.path.join(tmp_path, "metrics.jsonl")) as f:
         last = [json.loads(line) for line in f if '"loss"' in line][-1]
     _, _, params = checkpoints.load_params(str(tmp_path))
-    mask = train.trainable_mask(params, train.effective_rules(config))
-    trained = [v for k, v in train.flatten(params).items() if mask[k]]
+    mask = train_step.trainable_mask(params, train_step.effective_rules(config))
+    trained = [v for k, v in train_step.flatten(params).items() if mask[k]]
     assert last["grad_norm"] > 0
     expected = np.sqrt(sum(float(np.sum(np.square(np.asarray(v, np.float64)))) for v in trained))
     np.testing.assert_allclose(last["param_norm"], expected, rtol=1e-5)
@@ -93,7 +93,9 @@ def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path):
 
 def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
     config = smoke_config(tfds_dir, "train.epochs=1")
-    clip_config, init = train.init_clip(config, jax.random.fold_in(jax.random.key(config.seed), 1))
+    clip_config, init = train_step.init_clip(
+        config, jax.random.fold_in(jax.random.key(config.seed), 1)
+    )
     train.train_and_evaluate(config, str(tmp_path / "ev"), progress=False)
     _, _, params = checkpoints.load_params(str(tmp_path / "ev"))
     for key in ("text_model", "text_projection", "logit_scale"):
@@ -124,8 +126,8 @@ def test_every_parameter_needs_a_rule():
     with pytest.raises(
         train.TrainingError, match="1 parameters match no freeze rule.*clip/extra/w"
     ):
-        train.trainable_mask(params, (("clip/vision_model/.*", "train"),))
-    mask = train.trainable_mask(params, (("clip/extra/.*", "frozen"), ("clip/.*", "train")))
+        train_step.trainable_mask(params, (("clip/vision_model/.*", "train"),))
+    mask = train_step.trainable_mask(params, (("clip/extra/.*", "frozen"), ("clip/.*", "train")))
     assert mask == {"clip/vision_model/w": True, "clip/extra/w": False}
 
 
@@ -140,7 +142,7 @@ def test_base_head_has_about_a_million_parameters():
 
 def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
     config = smoke_config(tfds_dir)
-    clip_config, clip_params = train.init_clip(config, jax.random.key(0))
+    clip_config, clip_params = train_step.init_clip(config, jax.random.key(0))
     calls = []
     real = clip_lib.encode_text
     monkeypatch.setattr(clip_lib, "encode_text", lambda *a, **k: calls.append(1) or real(*a, **k))
@@ -157,11 +159,11 @@ def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
     calls.clear()
     x = np.zeros((1, clip_config.projection_dim), np.float32)
     params = {"clip": clip_params, "head": head.init(jax.random.key(1), x, x[:, None])["params"]}
-    mask = train.trainable_mask(params, train.effective_rules(config))
-    tp, fp = train.split_params(params, mask)
-    opt = train.make_optimizer(config, 10, mask, params)
-    tables = train.TextTables(cache.embeddings, cache.task_strings, cache.task_num_strings)
-    state = train.TrainState(np.zeros((), np.int32), tp, fp, opt.init(tp), tables)
+    mask = train_step.trainable_mask(params, train_step.effective_rules(config))
+    tp, fp = train_step.split_params(params, mask)
+    opt = train_step.make_optimizer(config, 10, mask, params)
+    tables = train_step.TextTables(cache.embeddings, cache.task_strings, cache.task_num_strings)
+    state = train_step.TrainState(np.zeros((), np.int32), tp, fp, opt.init(tp), tables)
     size = clip_config.vision.image_size
     batch = {
         "image": np.zeros((2, size, size, 3), np.uint8),
@@ -170,7 +172,9 @@ def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
         "task_index": np.zeros((2, 1), np.int32),
         "pair_mask": np.ones((2, 1), bool),
     }
-    update = jax.jit(train.make_update(clip_config, head, opt, rephrase=True, cached_images=False))
+    update = jax.jit(
+        train_step.make_update(clip_config, head, opt, rephrase=True, cached_images=False)
+    )
     hlo = update.lower(state, batch, jax.random.key(0)).as_text()
     assert not calls
     # The text tower's weights pass through the step (they sit in the frozen
@@ -182,7 +186,7 @@ def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
 
 
 def test_non_finite_loss_names_the_step(tfds_dir, tmp_path, monkeypatch):
-    real = train.device_batch
+    real = train_step.device_batch
     count = {"n": 0}
 
     def poisoned(batch, **kw):

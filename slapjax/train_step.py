@@ -1,0 +1,291 @@
+"""The training step: which parameters train, the optimizer, the loss, the update.
+
+Pure functions over parameter pytrees, jitted by the loop in `slapjax.train`:
+
+* `trainable_mask` / `effective_rules`: `config.freeze_rules` (regexes over
+  "clip/vision_model/..." paths, first match wins, every parameter must match)
+  decide what trains; `split_params` separates the trained from the frozen.
+* `make_optimizer`: the fused AdamW of `slapjax.optim` with the head and E_V
+  learning rates, warm-up and schedule from `config.optim`.
+* `pair_loss` / `make_loss` / `make_update`: the Fréchet distance between each
+  predicted region and its rectified target, averaged over the real pairs of a
+  batch; `update(state, batch, rng) -> (state, metrics)`.
+* `make_predict` / `evaluate_batches`: the held-out d_F by pair kind.
+
+The text tower never runs here: its embeddings are cached (`TextTables`,
+built from `slapjax.text_cache`) and gathered by task index.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+import flax
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import traverse_util
+
+from slapjax import clip as clip_lib
+from slapjax import model, optim, regions
+from slapjax.checkpoints import merge_params
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, bad inputs, missing files)."""
+
+
+def flatten(tree) -> dict[str, Any]:
+    return traverse_util.flatten_dict(tree, sep="/")
+
+
+def unflatten(flat: dict[str, Any]):
+    return traverse_util.unflatten_dict(flat, sep="/")
+
+
+def trainable_mask(params, rules) -> dict[str, bool]:
+    """{path: trains?} for every leaf; raises if a leaf matches no rule."""
+    compiled = [(re.compile(pattern), action) for pattern, action in rules]
+    for pattern, action in rules:
+        if action not in ("train", "frozen"):
+            raise TrainingError(
+                f"freeze rule {pattern!r}: action must be 'train' or 'frozen', got {action!r}"
+            )
+    mask, uncovered = {}, []
+    for path in flatten(params):
+        for regex, action in compiled:
+            if regex.fullmatch(path):
+                mask[path] = action == "train"
+                break
+        else:
+            uncovered.append(path)
+    if uncovered:
+        raise TrainingError(
+            f"{len(uncovered)} parameters match no freeze rule, e.g. "
+            f"{', '.join(uncovered[:5])}; add a rule to config.freeze_rules"
+        )
+    return mask
+
+
+def effective_rules(config) -> tuple:
+    """The config's rules, with E_V forced frozen when `model.train_vision` is off."""
+    rules = tuple(tuple(r) for r in config.freeze_rules)
+    if not config.model.train_vision:
+        rules = (("clip/.*", "frozen"),) + rules
+    return rules
+
+
+PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
+
+
+def pair_mask(batch: dict, eval_pairs: str | None = None, use_heldout: bool = False) -> np.ndarray:
+    """bool [B, T]: which (image, task) pairs count.
+
+    Training pairs (`eval_pairs` None): real targets of seen tasks on images
+    outside the held-out block (inside it too with `use_heldout`). Evaluation:
+    `eval_pairs` = "unseen" | "seen" | "all" selects by task.
+    """
+    mask = np.asarray(batch["task_mask"], bool)
+    seen = np.asarray(batch["task_seen"], bool)
+    if eval_pairs is None:
+        mask = mask & seen
+        if not use_heldout:
+            mask &= ~np.asarray(batch["heldout"], bool)[:, None]
+    elif eval_pairs == "unseen":
+        mask = mask & ~seen
+    elif eval_pairs == "seen":
+        mask = mask & seen
+    return mask
+
+
+def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: bool = False) -> dict:
+    """The arrays the step needs, with the pair mask (`pair_mask`) computed on the host."""
+    mask = pair_mask(batch, eval_pairs, use_heldout)
+    out = {k: np.asarray(batch[k]) for k in PAIR_FIELDS}
+    out["pair_mask"] = mask
+    for key in ("image", "image_emb"):
+        if key in batch:
+            out[key] = np.asarray(batch[key])
+    return out
+
+
+# =============================================================================
+# Model and optimizer
+# =============================================================================
+
+
+@flax.struct.dataclass
+class TextTables:
+    """The cached text side, replicated on every device."""
+
+    embeddings: jax.Array  # [S, D]
+    task_strings: jax.Array  # [num_tasks, R]
+    task_num: jax.Array  # [num_tasks]
+
+
+@flax.struct.dataclass
+class TrainState:
+    step: jax.Array
+    params: Any  # trainable leaves (nested dict)
+    frozen: Any  # frozen leaves (nested dict); never updated
+    opt_state: Any
+    text: TextTables
+
+
+def init_clip(config, rng) -> tuple[clip_lib.ClipConfig, dict]:
+    """CLIP config and params from `config.clip.init`, or random (`config.clip.preset`)."""
+    if config.clip.init:
+        clip_config, params = clip_lib.load(config.clip.init)
+    else:
+        clip_config = clip_lib.preset(config.clip.preset)
+        params = clip_lib.init_params(clip_config, rng)
+    clip_config = clip_config.replace(dtype=config.model.dtype)
+    return clip_config, jax.tree.map(np.asarray, params)
+
+
+def make_optimizer(
+    config, total_steps: int, mask: dict[str, bool], params
+) -> optax.GradientTransformation:
+    """AdamW over the trainable parameters; CLIP learns at `vision_lr_mult` x the head's rate."""
+    o = config.optim
+    warmup = int(o.warmup_fraction * total_steps)
+
+    if o.schedule == "constant":
+        schedule = optax.linear_schedule(0.0, o.lr, max(warmup, 1)) if warmup else o.lr
+    elif o.schedule == "cosine":
+        schedule = optax.warmup_cosine_decay_schedule(
+            0.0, o.lr, warmup, max(total_steps, warmup + 1)
+        )
+    else:
+        raise TrainingError(f"optim.schedule: unknown schedule {o.schedule!r} (cosine, constant)")
+    if o.name != "adamw":
+        raise TrainingError(f"optim.name: unknown optimizer {o.name!r} (adamw)")
+    trainable = {k: v for k, v in flatten(params).items() if mask[k]}
+    # CLIP at vision_lr_mult x the head's rate (both schedules are linear in their peak).
+    lr_mult = unflatten(
+        {k: (o.vision_lr_mult if k.startswith("clip/") else 1.0) for k in trainable}
+    )
+    # Decay matrices only, not biases, LayerNorm scales or embeddings of rank < 2.
+    decay = unflatten({k: bool(np.ndim(v) >= 2) for k, v in trainable.items()})
+    # One expression per parameter (`slapjax.optim`): the same arithmetic as
+    # optax.chain(clip_by_global_norm, multi_transform(adamw per label)), about 2x faster.
+    return optim.fused_adamw(
+        schedule,
+        lr_mult=lr_mult,
+        weight_decay=o.weight_decay,
+        decay=decay,
+        b1=o.b1,
+        b2=o.b2,
+        grad_clip=o.grad_clip,
+    )
+
+
+def split_params(params, mask):
+    flat = flatten(params)
+    train = unflatten({k: v for k, v in flat.items() if mask[k]}) if any(mask.values()) else {}
+    frozen = (
+        unflatten({k: v for k, v in flat.items() if not mask[k]}) if not all(mask.values()) else {}
+    )
+    return train, frozen
+
+
+# =============================================================================
+# Update step
+# =============================================================================
+
+
+def lookup_text(text: TextTables, task_index, rng, rephrase: bool):
+    """Text embeddings [B, T, D] per pair: a random rephrasing, or the description."""
+    if rephrase:
+        n = text.task_num[task_index]
+        choice = jax.random.randint(rng, task_index.shape, 0, jnp.iinfo(jnp.int32).max) % n
+    else:
+        choice = jnp.zeros_like(task_index)
+    string = text.task_strings[task_index, choice]
+    return text.embeddings[string]
+
+
+def pair_loss(mu, sigma, batch):
+    """Mean Fréchet distance over the valid pairs, and the number of pairs."""
+    d = regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+    m = batch["pair_mask"].astype(jnp.float32)
+    count = jnp.sum(m)
+    return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
+
+
+def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
+    """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count)."""
+
+    def loss_fn(train_params, state: TrainState, batch, rng):
+        params = merge_params(train_params, state.frozen)
+        if cached_images:
+            e_v = batch["image_emb"]
+        else:
+            e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
+        e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
+        mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
+        return pair_loss(mu, sigma, batch)
+
+    return loss_fn
+
+
+def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: bool):
+    loss_fn = make_loss(clip_config, head, rephrase=rephrase, cached_images=cached_images)
+
+    def update(state: TrainState, batch, rng):
+        rng = jax.random.fold_in(rng, state.step)
+        (loss, pairs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, state, batch, rng
+        )
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics = {
+            "loss": loss,
+            "pairs": pairs,
+            # The clipping computes the same norm: XLA reads the gradients once for both.
+            "grad_norm": optax.global_norm(grads),
+        }
+        return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+    return update
+
+
+# =============================================================================
+# Evaluation
+# =============================================================================
+
+
+def make_predict(clip_config, head, *, cached_images: bool):
+    """Jitted (params, text tables, batch) -> (mu, sigma), with the description text."""
+
+    def predict(params, text: TextTables, batch):
+        if cached_images:
+            e_v = batch["image_emb"]
+        else:
+            e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
+        e_l = lookup_text(text, batch["task_index"], None, rephrase=False)
+        return head.apply({"params": params["head"]}, e_v, e_l)
+
+    return jax.jit(predict)
+
+
+def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen")) -> dict:
+    """Mean d_F (metres) and pair counts over `batches`, for each kind of pairs."""
+    total = dict.fromkeys(pair_kinds, 0.0)
+    count = dict.fromkeys(pair_kinds, 0)
+    for batch in batches:
+        b = device_batch(batch, eval_pairs="all")
+        mu, sigma = predict(params, text, b)
+        d = np.asarray(regions.frechet_distance(mu, sigma, b["target_mean"], b["target_sigma"]))
+        for kind in pair_kinds:
+            m = pair_mask(batch, kind)
+            total[kind] += float((d * m).sum())
+            count[kind] += int(m.sum())
+    out = {}
+    for kind in pair_kinds:
+        out[f"eval/{kind}_dF"] = total[kind] / max(count[kind], 1)
+        out[f"eval/{kind}_pairs"] = count[kind]
+    return out
