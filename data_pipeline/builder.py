@@ -1,16 +1,17 @@
 """TFDS dataset of pre-rectified SLAP examples, built from prepared scenes.
 
     python -m data_pipeline build --data DATA_DIR [--seed 0] [--out TFDS_DIR]
+    build(data_dir, out=None, seed=0, ...) -> the dataset folder
 
 reads `DATA_DIR/scenes/<take_name>/scene.json` (+ `frames/`, see
-`data_pipeline.prepare`) and writes an `array_record` TFDS dataset to
+`data_pipeline.scene`) and writes an `array_record` TFDS dataset to
 `TFDS_DIR/slap_scenes/<config>/<version>/` (default TFDS_DIR: DATA_DIR/tfds),
 with no TensorFlow involved: images go in as the prepared JPEG bytes, and
 reading is through `tfds.builder_from_directory(...).as_data_source()` (see
 `slapjax.input_pipeline`).
 
 One example per kept image, holding every task of its take as a target already
-moved into that image's egocentric frame (../shared/DESIGN.md, "Pairs"):
+moved into that image's egocentric frame (docs/conventions.md, "Pairs"):
 
   image          uint8 [S, S, 3]  JPEG as prepared (S = the scenes' image_size)
   kitchen        str              "<university>/<physical_setting_uid>"
@@ -31,26 +32,13 @@ moved into that image's egocentric frame (../shared/DESIGN.md, "Pairs"):
 
 T is the largest number of tasks of any take; padded slots have mean 0,
 sigma 1 (a harmless finite value), task_index -1 and both flags False. The
-one split, `train`, holds every example; the trainer selects by the flags.
+one split, `train`, holds every example; the trainer selects by the flags,
+whose seeded draw `data_pipeline.splits` describes.
 
-Splits are deterministic given the seed and independent between takes (each
-take draws from its own stream keyed by its name), so adding a take leaves
-the others' splits unchanged:
-  * tasks: round(seen_fraction * n) of a take's n tasks are seen, chosen at
-    random; the rest are unseen.
-  * images: the take's kept images, ordered by frame index, lose one
-    consecutive block of round(heldout_fraction * n) images (at least one when
-    the fraction is positive and the take has two or more), starting at a
-    random position.
-
-`tasks.json`, written inside the dataset folder (so it appears with the
-dataset, atomically), is the side table of task texts: {"kitchens": [...],
-"takes": [{index, take_name, take_uid, kitchen, kitchen_index, scenario,
-pose_source, num_images, heldout_frames: [first, last] frame indices or null,
-tasks: [global task indices]}], "tasks": [{index, take_name, take_index,
-kitchen, task_id, description, rephrasings, seen, mean (world), sigma}],
-plus the split parameters and T ("num_targets"). The split parameters are
-also in the dataset's metadata (metadata.json).
+`tasks.json` (`slapjax.input_pipeline.TASK_TABLE`), written inside the dataset
+folder (so it appears with the dataset, atomically), is the side table of task
+texts (its fields: `data_pipeline.splits`). The split parameters are also in
+the dataset's metadata (metadata.json).
 """
 
 from __future__ import annotations
@@ -59,13 +47,11 @@ import argparse
 import dataclasses
 import io
 import json
-import math
 import os
 import pathlib
 import shutil
 import sys
 import tempfile
-import zlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -74,298 +60,19 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
+from data_pipeline.scene import SceneError, load_scenes
+from data_pipeline.splits import (
+    DEFAULT_HELDOUT_FRACTION,
+    DEFAULT_SEEN_FRACTION,
+    config_name,
+    make_plan,
+)
 from slapjax import regions
-
-DATASET_NAME = "slap_scenes"
-TASK_TABLE = "tasks.json"
-SCENE_FILE = "scene.json"
+from slapjax.input_pipeline import TASK_TABLE
 
 # Values of a padded target slot: finite, so that a masked loss can never
 # produce NaN through 0 * inf.
 _PAD_SIGMA = 1.0
-
-
-class SceneError(ValueError):
-    """A prepared scene is missing, unreadable or malformed (one line per problem)."""
-
-    def __init__(self, problems: Sequence[str]):
-        self.problems = list(problems)
-        super().__init__("\n".join(self.problems))
-
-
-# ----------------------------------------------------------------------------
-# Reading and checking prepared scenes.
-# ----------------------------------------------------------------------------
-
-
-def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _check_scene(scene, path: pathlib.Path) -> list[str]:
-    """Problems with one scene.json dict, each naming the file and field."""
-    if not isinstance(scene, dict):
-        return [f"{path}: expected a JSON object, got {type(scene).__name__}"]
-    problems = []
-    for key in ("take_name", "take_uid", "kitchen", "image_size", "frames", "tasks"):
-        if key not in scene:
-            problems.append(f"{path}: missing field {key!r}")
-    if problems:
-        return problems
-    for key in ("take_name", "kitchen"):
-        if not isinstance(scene[key], str) or not scene[key]:
-            problems.append(f"{path}: field {key!r} must be a non-empty string, got {scene[key]!r}")
-    if scene["take_name"] != path.parent.name:
-        problems.append(
-            f"{path}: take_name {scene['take_name']!r} differs from its folder {path.parent.name!r}"
-        )
-    size = scene["image_size"]
-    if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
-        problems.append(f"{path}: field 'image_size' must be a positive integer, got {size!r}")
-
-    def check_vec(where, v):
-        if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
-            problems.append(f"{path}: {where} must be 3 finite numbers, got {v!r}")
-
-    frames = scene["frames"]
-    if not isinstance(frames, list):
-        problems.append(f"{path}: field 'frames' must be a list")
-        frames = []
-    seen_index = set()
-    for i, f in enumerate(frames):
-        where = f"frames[{i}]"
-        if not isinstance(f, dict):
-            problems.append(f"{path}: {where} must be an object")
-            continue
-        missing = [k for k in ("index", "file", "position", "yaw") if k not in f]
-        if missing:
-            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
-            continue
-        if not isinstance(f["index"], int) or isinstance(f["index"], bool) or f["index"] < 0:
-            problems.append(
-                f"{path}: {where}.index must be a non-negative integer, got {f['index']!r}"
-            )
-        elif f["index"] in seen_index:
-            problems.append(f"{path}: {where}.index {f['index']} appears twice")
-        else:
-            seen_index.add(f["index"])
-        if not isinstance(f["file"], str) or not f["file"]:
-            problems.append(f"{path}: {where}.file must be a relative path, got {f['file']!r}")
-        check_vec(f"{where}.position", f["position"])
-        if not _is_number(f["yaw"]):
-            problems.append(f"{path}: {where}.yaw must be a finite number, got {f['yaw']!r}")
-        if f.get("task") is not None and not isinstance(f["task"], str):
-            problems.append(
-                f"{path}: {where}.task must be a task id string or null, got {f['task']!r}"
-            )
-
-    tasks = scene["tasks"]
-    if not isinstance(tasks, list):
-        problems.append(f"{path}: field 'tasks' must be a list")
-        tasks = []
-    ids = set()
-    for k, t in enumerate(tasks):
-        where = f"tasks[{k}]"
-        if not isinstance(t, dict):
-            problems.append(f"{path}: {where} must be an object")
-            continue
-        missing = [key for key in ("id", "description", "mean", "sigma") if key not in t]
-        if missing:
-            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
-            continue
-        if not isinstance(t["id"], str) or not t["id"]:
-            problems.append(f"{path}: {where}.id must be a non-empty string, got {t['id']!r}")
-        elif t["id"] in ids:
-            problems.append(f"{path}: {where}.id {t['id']!r} appears twice")
-        ids.add(t["id"])
-        if not isinstance(t["description"], str):
-            problems.append(f"{path}: {where}.description must be a string")
-        reph = t.get("rephrasings", [])
-        if not (isinstance(reph, list) and all(isinstance(r, str) for r in reph)):
-            problems.append(f"{path}: {where}.rephrasings must be a list of strings")
-        check_vec(f"{where}.mean", t["mean"])
-        if not (_is_number(t["sigma"]) and t["sigma"] > 0):
-            problems.append(
-                f"{path}: {where}.sigma must be a positive finite number, got {t['sigma']!r}"
-            )
-    return problems
-
-
-def load_scenes(data_dir) -> list[dict]:
-    """All scenes under `data_dir/scenes/`, checked, sorted by take name.
-
-    Raises SceneError listing every problem found (all scenes are checked before
-    failing, so one run reports them all).
-    """
-    root = pathlib.Path(data_dir) / "scenes"
-    if not root.is_dir():
-        raise SceneError(
-            [
-                f"{root}: no such folder (expected prepared scenes from "
-                "`python -m data_pipeline prepare`)"
-            ]
-        )
-    scenes, problems = [], []
-    # Dot-folders are prepare's temporaries (".<take>.*.tmp", ".<take>.old-*").
-    for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
-        path = folder / SCENE_FILE
-        if not path.is_file():
-            # A folder left without scene.json is prepare's temporary; skip it quietly.
-            logging.warning("%s: no %s, skipped", folder, SCENE_FILE)
-            continue
-        try:
-            scene = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            problems.append(f"{path}: unreadable: {e}")
-            continue
-        found = _check_scene(scene, path)
-        if found:
-            problems.extend(found)
-            continue
-        missing = [f["file"] for f in scene["frames"] if not (folder / f["file"]).is_file()]
-        if missing:
-            problems.append(
-                f"{path}: {len(missing)} frame file(s) missing, e.g. {folder / missing[0]}"
-            )
-            continue
-        scene = dict(scene, frames=sorted(scene["frames"], key=lambda f: f["index"]))
-        scene["_dir"] = folder
-        scenes.append(scene)
-    sizes = {s["image_size"] for s in scenes}
-    if len(sizes) > 1:
-        by_size = {
-            size: [s["take_name"] for s in scenes if s["image_size"] == size] for size in sizes
-        }
-        problems.append(
-            f"{root}: scenes have different image_size values {by_size}; "
-            "prepare them all at one size"
-        )
-    if problems:
-        raise SceneError(problems)
-    if not scenes:
-        raise SceneError([f"{root}: no prepared scenes found"])
-    return scenes
-
-
-# ----------------------------------------------------------------------------
-# Seeded splits.
-# ----------------------------------------------------------------------------
-
-
-def _take_rng(seed: int, take_name: str, stream: int) -> np.random.Generator:
-    # crc32 rather than hash(): str hashes are salted per process.
-    return np.random.default_rng([seed, zlib.crc32(take_name.encode()), stream])
-
-
-def seen_tasks(num_tasks: int, take_name: str, seed: int, seen_fraction: float) -> np.ndarray:
-    """bool [num_tasks]: which of a take's tasks are seen (round(f * n) of them)."""
-    num_seen = int(round(seen_fraction * num_tasks))
-    order = _take_rng(seed, take_name, 0).permutation(num_tasks)
-    seen = np.zeros(num_tasks, bool)
-    seen[order[:num_seen]] = True
-    return seen
-
-
-def heldout_block(
-    num_images: int, take_name: str, seed: int, heldout_fraction: float
-) -> tuple[int, int]:
-    """[start, stop) positions of a take's held-out images in frame order."""
-    size = int(round(heldout_fraction * num_images))
-    if heldout_fraction > 0 and num_images >= 2:
-        size = max(size, 1)
-    size = min(size, num_images)
-    start = int(_take_rng(seed, take_name, 1).integers(0, num_images - size + 1))
-    return start, start + size
-
-
-@dataclasses.dataclass(frozen=True)
-class Plan:
-    """Everything decided before writing: indices, splits and the task table."""
-
-    scenes: list
-    kitchens: list[str]
-    num_targets: int
-    image_size: int
-    table: dict
-    # Per take (aligned with `scenes`): global task indices, seen flags, block.
-    task_indices: list
-    seen: list
-    blocks: list
-
-
-def make_plan(
-    scenes: list[dict], *, seed: int, seen_fraction: float, heldout_fraction: float
-) -> Plan:
-    kept = []
-    for s in scenes:
-        if not s["tasks"] or not s["frames"]:
-            # An image with no targets, or a take with no images, trains nothing.
-            logging.warning(
-                "take %s has %d tasks and %d frames: left out",
-                s["take_name"],
-                len(s["tasks"]),
-                len(s["frames"]),
-            )
-            continue
-        kept.append(s)
-    if not kept:
-        raise SceneError(["no prepared scene has both frames and tasks"])
-    kitchens = sorted({s["kitchen"] for s in kept})
-    takes, tasks, task_indices, seen_all, blocks = [], [], [], [], []
-    for take_index, s in enumerate(kept):
-        seen = seen_tasks(len(s["tasks"]), s["take_name"], seed, seen_fraction)
-        start, stop = heldout_block(len(s["frames"]), s["take_name"], seed, heldout_fraction)
-        indices = list(range(len(tasks), len(tasks) + len(s["tasks"])))
-        for k, t in enumerate(s["tasks"]):
-            tasks.append(
-                {
-                    "index": indices[k],
-                    "take_name": s["take_name"],
-                    "take_index": take_index,
-                    "kitchen": s["kitchen"],
-                    "task_id": t["id"],
-                    "description": t["description"],
-                    "rephrasings": list(t.get("rephrasings", [])),
-                    "seen": bool(seen[k]),
-                    "mean": [float(v) for v in t["mean"]],
-                    "sigma": float(t["sigma"]),
-                }
-            )
-        frames = s["frames"]
-        takes.append(
-            {
-                "index": take_index,
-                "take_name": s["take_name"],
-                "take_uid": s["take_uid"],
-                "kitchen": s["kitchen"],
-                "kitchen_index": kitchens.index(s["kitchen"]),
-                "scenario": s.get("scenario"),
-                "pose_source": s.get("pose_source"),
-                "num_images": len(frames),
-                "heldout_frames": (
-                    [frames[start]["index"], frames[stop - 1]["index"]] if stop > start else None
-                ),
-                "tasks": indices,
-            }
-        )
-        task_indices.append(indices)
-        seen_all.append(seen)
-        blocks.append((start, stop))
-    num_targets = max(len(s["tasks"]) for s in kept)
-    table = {
-        "dataset": DATASET_NAME,
-        "seed": seed,
-        "seen_fraction": seen_fraction,
-        "heldout_fraction": heldout_fraction,
-        "num_targets": num_targets,
-        "image_size": kept[0]["image_size"],
-        "kitchens": kitchens,
-        "takes": takes,
-        "tasks": tasks,
-    }
-    return Plan(
-        kept, kitchens, num_targets, kept[0]["image_size"], table, task_indices, seen_all, blocks
-    )
 
 
 def _read_jpeg(path: pathlib.Path, size: int) -> bytes:
@@ -387,17 +94,6 @@ def _read_jpeg(path: pathlib.Path, size: int) -> bytes:
     return data
 
 
-def _config_name(seed: int, seen_fraction: float, heldout_fraction: float) -> str:
-    name = f"seed{seed}"
-    if (seen_fraction, heldout_fraction) != (0.8, 0.1):
-
-        def pct(x):
-            return f"{100 * x:g}".replace(".", "p")
-
-        name += f"_seen{pct(seen_fraction)}_heldout{pct(heldout_fraction)}"
-    return name
-
-
 # ----------------------------------------------------------------------------
 # The builder.
 # ----------------------------------------------------------------------------
@@ -408,8 +104,8 @@ class SlapConfig(tfds.core.BuilderConfig):
     """Split parameters; they are part of the config name, so builds don't collide."""
 
     seed: int = 0
-    seen_fraction: float = 0.8
-    heldout_fraction: float = 0.1
+    seen_fraction: float = DEFAULT_SEEN_FRACTION
+    heldout_fraction: float = DEFAULT_HELDOUT_FRACTION
 
 
 class SlapScenes(tfds.core.GeneratorBasedBuilder):
@@ -428,10 +124,10 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
     def __init__(
         self,
         *,
-        scenes_dir,
+        scenes_dir,  # DATA_DIR, holding scenes/ (TFDS's own `data_dir` is where it writes)
         seed: int = 0,
-        seen_fraction: float = 0.8,
-        heldout_fraction: float = 0.1,
+        seen_fraction: float = DEFAULT_SEEN_FRACTION,
+        heldout_fraction: float = DEFAULT_HELDOUT_FRACTION,
         **kwargs,
     ):
         if not 0.0 <= seen_fraction <= 1.0:
@@ -450,7 +146,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             heldout_fraction=heldout_fraction,
         )
         config = SlapConfig(
-            name=_config_name(seed, seen_fraction, heldout_fraction),
+            name=config_name(seed, seen_fraction, heldout_fraction),
             description=(
                 f"seed={seed}, seen_fraction={seen_fraction}, heldout_fraction={heldout_fraction}"
             ),
@@ -581,24 +277,26 @@ def _prepare(b: SlapScenes) -> None:
 
 
 def build(
-    scenes_dir,
-    out_dir=None,
+    data_dir,
+    out=None,
     *,
     seed: int = 0,
-    seen_fraction: float = 0.8,
-    heldout_fraction: float = 0.1,
+    seen_fraction: float = DEFAULT_SEEN_FRACTION,
+    heldout_fraction: float = DEFAULT_HELDOUT_FRACTION,
     overwrite: bool = False,
 ) -> pathlib.Path:
-    """Builds the dataset; returns its folder (`out_dir/slap_scenes/<config>/<version>`).
+    """Builds the dataset of `data_dir/scenes/`; returns its folder.
 
-    `out_dir` defaults to `scenes_dir/tfds`. An existing dataset with the same
-    config is an error unless `overwrite`; then the new one is built beside it
-    and swapped in, so a failed rebuild leaves the old one intact (TFDS itself
-    would delete it first).
+    The folder is `out/slap_scenes/<config>/<version>`; `out` defaults to
+    `data_dir/tfds`. An existing dataset with the same config is an error
+    unless `overwrite`; then the new one is built beside it and swapped in, so
+    a failed rebuild leaves the old one intact (TFDS itself would delete it
+    first). Raises SceneError for bad scenes (nothing is written),
+    FileExistsError, or ValueError for bad split parameters.
     """
-    out_dir = pathlib.Path(out_dir) if out_dir is not None else pathlib.Path(scenes_dir) / "tfds"
+    out_dir = pathlib.Path(out) if out is not None else pathlib.Path(data_dir) / "tfds"
     kwargs = dict(
-        scenes_dir=scenes_dir,
+        scenes_dir=data_dir,
         seed=seed,
         seen_fraction=seen_fraction,
         heldout_fraction=heldout_fraction,
@@ -627,6 +325,20 @@ def build(
     return path
 
 
+def summary_line(path) -> str:
+    """What `build` wrote into the dataset folder `path`, in one line (the command prints it)."""
+    path = pathlib.Path(path)
+    table = json.loads((path / TASK_TABLE).read_text())
+    info = json.loads((path / "dataset_info.json").read_text())
+    num = sum(int(sum(int(n) for n in s.get("shardLengths", []))) for s in info.get("splits", []))
+    heldout = sum(0 if t["heldout_frames"] is None else 1 for t in table["takes"])
+    return (
+        f"wrote {path}: {num} examples, {len(table['kitchens'])} kitchens, "
+        f"{len(table['takes'])} takes ({heldout} with a held-out block), "
+        f"{len(table['tasks'])} tasks, T={table['num_targets']}"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """`build` subcommand; argv excludes the program name (a leading 'build' is allowed)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -639,8 +351,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--data", required=True, help="DATA_DIR holding scenes/ from prepare")
     parser.add_argument("--out", default=None, help="TFDS data dir (default: DATA_DIR/tfds)")
     parser.add_argument("--seed", type=int, default=0, help="split seed")
-    parser.add_argument("--seen-fraction", type=float, default=0.8)
-    parser.add_argument("--heldout-fraction", type=float, default=0.1)
+    parser.add_argument("--seen-fraction", type=float, default=DEFAULT_SEEN_FRACTION)
+    parser.add_argument("--heldout-fraction", type=float, default=DEFAULT_HELDOUT_FRACTION)
     parser.add_argument("--overwrite", action="store_true", help="rebuild an existing dataset")
     args = parser.parse_args(argv)
     try:
@@ -660,15 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    table = json.loads((path / TASK_TABLE).read_text())
-    info = json.loads((path / "dataset_info.json").read_text())
-    num = sum(int(sum(int(n) for n in s.get("shardLengths", []))) for s in info.get("splits", []))
-    heldout = sum(0 if t["heldout_frames"] is None else 1 for t in table["takes"])
-    print(
-        f"wrote {path}: {num} examples, {len(table['kitchens'])} kitchens, "
-        f"{len(table['takes'])} takes ({heldout} with a held-out block), "
-        f"{len(table['tasks'])} tasks, T={table['num_targets']}"
-    )
+    print(summary_line(path))
     return 0
 
 

@@ -1,8 +1,9 @@
 """Reading Ego-Exo4D takes: metadata, keysteps, time alignment, poses and video.
 
-The on-disk facts are in ../shared/specs/egoexo4d-format.md; the shared
-constants (file names, trajectory columns) are in `data_pipeline.egoexo_layout`,
-whose writer produces the same layout for the tests and the synthetic kitchens.
+The on-disk facts are in docs/egoexo4d-format.md; the shared constants (file
+names, trajectory columns) are in `data_pipeline.egoexo_layout`, and
+`data_pipeline.egoexo_writer` writes the same layout for the tests and the
+synthetic kitchens.
 
 Time alignment. Video frame i of a take is row `timesync_start_idx + 1 + i` of
 its capture's timesync.csv, whose `<aria>_214-1_capture_timestamp_ns` column is

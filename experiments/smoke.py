@@ -39,9 +39,9 @@ def get_config(arg=None):
 
 def prepare(config):
     """Makes the tiny synthetic dataset when it is missing."""
-    from slapjax import synthetic
+    from experiments.orchestrate import synthetic_data
 
-    synthetic.ensure_data(
+    synthetic_data.ensure_data(
         config.smoke.root,
         kitchens=config.smoke.kitchens,
         takes_per_kitchen=config.smoke.takes_per_kitchen,

@@ -47,13 +47,13 @@ def get_config(arg=None):
 
 def prepare(config):
     """Makes the synthetic kitchens and pretrains their CLIP when missing."""
-    from slapjax import synthetic
+    from experiments.orchestrate import synthetic_data
 
-    synthetic.ensure_data(
+    synthetic_data.ensure_data(
         config.synthetic.root,
         kitchens=config.synthetic.kitchens,
         takes_per_kitchen=config.synthetic.takes_per_kitchen,
         image_size=config.data.image_size,
         seed=config.seed,
     )
-    synthetic.ensure_clip(config.synthetic.root, config.synthetic.clip_run)
+    synthetic_data.ensure_clip(config.synthetic.root, config.synthetic.clip_run)

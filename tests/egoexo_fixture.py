@@ -1,7 +1,7 @@
 """A small generated Ego-Exo4D dataset with known ground truth, for the reader tests.
 
 `build(root)` writes two takes of one capture in the real layout (through
-`data_pipeline.egoexo_layout.write_dataset`) and returns their `TruthTake`s.
+`data_pipeline.egoexo_writer.write_dataset`) and returns their `TruthTake`s.
 The ground truth is defined directly on the *RGB camera*: a head that stands
 at stations (small sway, head pitched down 30-40 degrees and rolling +-8
 degrees, yaw swinging +-0.3 rad) and walks between them at about 1 m/s. The
@@ -32,6 +32,7 @@ import dataclasses
 import numpy as np
 
 from data_pipeline import egoexo_layout as layout
+from data_pipeline import egoexo_writer as writer
 from slapjax import regions
 
 HEAD_HEIGHT = 1.55
@@ -81,7 +82,7 @@ class Phase:
 
 @dataclasses.dataclass
 class TruthTake:
-    spec: layout.TakeSpec
+    spec: writer.TakeSpec
     phases: list[Phase]
     bounds: np.ndarray  # device-time (s) phase boundaries [len(phases) + 1]
     frame_time_s: np.ndarray  # device time of each video frame
@@ -155,7 +156,7 @@ def _make_take(name, uid, fps, phases, segments, t0, *, gap_after=None, **spec_k
     for k in range(n):  # a colour per phase, a bar moving with the frame index
         frames[k] = (40 * truth.phase_at(t[k]) + 30) % 255
         frames[k, :, k % 32] = 255
-    truth.spec = layout.TakeSpec(
+    truth.spec = writer.TakeSpec(
         take_name=name,
         take_uid=uid,
         university_name="fixtureuni",
@@ -167,7 +168,7 @@ def _make_take(name, uid, fps, phases, segments, t0, *, gap_after=None, **spec_k
         traj_time_us=traj_us,
         T_world_device=T,
         velocity_device=v,
-        segments=[layout.Segment(*s) for s in segments],
+        segments=[writer.Segment(*s) for s in segments],
         T_device_rgb=T_DEVICE_RGB,
         aria_id="aria02",
         **spec_kw,
@@ -244,7 +245,7 @@ def build(root) -> list[TruthTake]:
         for i, t in enumerate(truth.frame_time_s):
             speed = np.linalg.norm(truth.device_velocity(t))
             assert (speed < STAND_SPEED_LIMIT) == truth.still(i), (truth.spec.take_name, i, speed)
-    layout.write_dataset(root, [t.spec for t in truths], rephrasings=REPHRASINGS)
+    writer.write_dataset(root, [t.spec for t in truths], rephrasings=REPHRASINGS)
     return truths
 
 

@@ -7,8 +7,10 @@ import pytest
 import scene_fixture
 import tensorflow_datasets as tfds
 
-from data_pipeline import builder
+from data_pipeline import builder, splits
+from data_pipeline.scene import load_scenes
 from slapjax import regions
+from slapjax.input_pipeline import TASK_TABLE
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +28,7 @@ def read_all(path):
 
 def test_round_trip_targets_are_regions_in_each_image_frame(built):
     scenes, path = built
-    table = json.loads((path / builder.TASK_TABLE).read_text())
+    table = json.loads((path / TASK_TABLE).read_text())
     examples = read_all(path)
     assert len(examples) == sum(len(s["frames"]) for s in scenes.values())
     T = max(len(s["tasks"]) for s in scenes.values())
@@ -69,7 +71,7 @@ def test_round_trip_targets_are_regions_in_each_image_frame(built):
 
 def test_splits_and_side_table(built):
     scenes, path = built
-    table = json.loads((path / builder.TASK_TABLE).read_text())
+    table = json.loads((path / TASK_TABLE).read_text())
     examples = read_all(path)
     for take in table["takes"]:
         scene = scenes[take["take_name"]]
@@ -102,11 +104,11 @@ def test_splits_deterministic_and_independent_between_takes(tmp_path):
     # prepare's temporaries (dot-folders) are not scenes.
     (data / "scenes" / ".half.123.tmp").mkdir()
     (data / "scenes" / ".half.123.tmp" / "scene.json").write_text("{")
-    scenes = builder.load_scenes(data)
+    scenes = load_scenes(data)
     assert len(scenes) == len(scene_fixture.DEFAULT_TAKES)
 
     def plan(s, seed):
-        p = builder.make_plan(s, seed=seed, seen_fraction=0.8, heldout_fraction=0.1)
+        p = splits.make_plan(s, seed=seed, seen_fraction=0.8, heldout_fraction=0.1)
         return {
             sc["take_name"]: (list(seen), block)
             for sc, seen, block in zip(p.scenes, p.seen, p.blocks, strict=True)
@@ -182,7 +184,7 @@ def test_main_builds_once_then_needs_overwrite(tmp_path, capsys):
     assert "--overwrite" in capsys.readouterr().err
     assert builder.main(["--data", str(data), "--out", str(out), "--seed", "1", "--overwrite"]) == 0
     path = out / "slap_scenes" / "seed1" / "1.0.0"
-    assert (path / builder.TASK_TABLE).is_file()
+    assert (path / TASK_TABLE).is_file()
     assert sorted(p.name for p in out.iterdir()) == ["slap_scenes"]  # no staging left
     # A rebuild that fails part-way keeps the old dataset.
     from PIL import Image

@@ -1,4 +1,4 @@
-"""A short contrastive pretraining run on two synthetic kitchens lowers the loss and saves a CLIP."""
+"""A short contrastive pretraining run on two synthetic kitchens lowers the loss, saves a CLIP."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import json
 import numpy as np
 
 from data_pipeline.synth import dataset
-from slapjax.sim import views, world
 from slapjax import clip, clip_pretrain
 from slapjax import config as config_lib
+from slapjax.sim import views, world
 
 
 def _ground_truth_only(root, n=2, image_size=32):

@@ -19,8 +19,10 @@ import pytest
 from PIL import Image
 
 from data_pipeline import __main__ as dp_main
-from data_pipeline import egoexo, prepare
+from data_pipeline import egoexo, prepare, take_to_scene
 from data_pipeline import egoexo_layout as layout
+from data_pipeline import egoexo_writer as writer
+from data_pipeline.scene import POSE_DEVICE, POSE_RGB
 from slapjax import geometry
 
 STRIDE, MIN_STILL = 2, 5
@@ -59,7 +61,7 @@ def test_scene_fields_and_counts(dataset):
     assert take1["take_uid"] == truths[0].spec.take_uid
     assert take1["scenario"] == "Cooking Noodles"
     assert (take1["fps"], take2["fps"]) == (10.0, 8.0)
-    assert take1["pose_source"] == take2["pose_source"] == prepare.POSE_RGB
+    assert take1["pose_source"] == take2["pose_source"] == POSE_RGB
     assert take1["aria_id"] == "aria02"
     # Still frames: the standing phases (30+25+25+28 and 20+28+12 frames).
     assert (take1["stats"]["still_frames"], take2["stats"]["still_frames"]) == (108, 60)
@@ -177,7 +179,7 @@ def _writer_ignores_calibration(monkeypatch, root, truths):
     for truth in truths:
         spec = dataclasses.replace(truth.spec, T_device_rgb=layout.upright_rgb_in_device())
         path = root / "takes" / spec.take_name / layout.ONLINE_CALIBRATION
-        layout._write_online_calibration(path, spec)
+        writer._write_online_calibration(path, spec)
 
 
 def _assume_30_fps(monkeypatch, root, truths):
@@ -210,7 +212,7 @@ def test_without_calibration_the_device_pose_is_used(dataset, tmp_path):
     (copy / "takes/fixt_k1_1" / layout.ONLINE_CALIBRATION).unlink()
     assert _prepare(copy, tmp_path / "out", "--takes", "fixt_k1_1") == 0
     scene = _scene(tmp_path / "out", "fixt_k1_1")
-    assert scene["pose_source"] == prepare.POSE_DEVICE and scene["source"]["calibration"] is None
+    assert scene["pose_source"] == POSE_DEVICE and scene["source"]["calibration"] is None
     truth = truths[0]
     for f in scene["frames"][::5]:
         T = truth.device_pose(truth.frame_time_s[f["index"]])
@@ -263,7 +265,7 @@ def test_the_448_copy_is_decoded_when_present(dataset, tmp_path):
 def test_clip_resize_crops_the_centre():
     image = Image.new("RGB", (64, 32), (0, 0, 0))
     image.paste((255, 255, 255), (16, 0, 48, 32))  # the centre square is white
-    out = prepare.clip_resize(image, 16)
+    out = take_to_scene.clip_resize(image, 16)
     assert out.size == (16, 16) and min(out.getdata())[0] > 200
 
 

@@ -10,7 +10,7 @@ import egoexo_fixture as fx
 import pytest
 
 from data_pipeline import egoexo_layout as layout
-from data_pipeline import prepare
+from data_pipeline import prepare, take_to_scene
 
 TAKE1, TAKE2 = "fixt_k1_1", "fixt_k1_2"
 
@@ -197,7 +197,7 @@ def test_a_failure_while_writing_leaves_no_partial_scene(root, tmp_path, capsys,
     frames_before = sorted((out / "scenes" / TAKE1 / "frames").iterdir())
 
     # Re-run, crashing after a few frames of take 1 have been written.
-    real, calls = prepare.clip_resize, []
+    real, calls = take_to_scene.clip_resize, []
 
     def flaky(image, size):
         calls.append(1)
@@ -205,7 +205,7 @@ def test_a_failure_while_writing_leaves_no_partial_scene(root, tmp_path, capsys,
             raise OSError("disk full")
         return real(image, size)
 
-    monkeypatch.setattr(prepare, "clip_resize", flaky)
+    monkeypatch.setattr(take_to_scene, "clip_resize", flaky)
     rc, out_text, err = _run(root, out, capsys, "--takes", TAKE1, "--image-size", "32")
     [line] = _error_lines(err)
     assert rc == 1 and TAKE1 in line and "disk full" in line
@@ -219,6 +219,6 @@ def test_a_failed_first_run_leaves_nothing(root, tmp_path, capsys, monkeypatch):
     def crash(image, size):
         raise OSError("disk full")
 
-    monkeypatch.setattr(prepare, "clip_resize", crash)
+    monkeypatch.setattr(take_to_scene, "clip_resize", crash)
     rc, _, _ = _run(root, tmp_path / "out", capsys)
     assert rc == 1 and _scenes(tmp_path / "out") == []

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from data_pipeline import prepare
+from data_pipeline.scene import POSE_RGB
 from data_pipeline.synth import dataset
 from slapjax.sim import ground_truth, language, motion, world
 from slapjax.sim.render import render_view
@@ -79,7 +80,7 @@ def test_reader_reads_it_without_errors(prepared, capsys):
     assert len(scenes) == 2
     for path in scenes:
         scene = json.loads(path.read_text())
-        assert scene["pose_source"] == prepare.POSE_RGB
+        assert scene["pose_source"] == POSE_RGB
         assert scene["stats"]["frames_without_pose"] == 0
         assert scene["tasks"] and not scene["dropped_tasks"]
 

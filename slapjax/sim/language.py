@@ -52,10 +52,18 @@ KIND_NOUNS = {
 
 # Phrases of use ("..., for frying and boiling in pans").
 KIND_USES = {
-    "stove": ("for heating pans and pots", "for frying and boiling", "where food is cooked in a skillet"),
+    "stove": (
+        "for heating pans and pots",
+        "for frying and boiling",
+        "where food is cooked in a skillet",
+    ),
     "sink": ("for washing and rinsing", "with a tap for water", "where dishes are washed"),
     "fridge": ("where cold food is kept", "for milk, eggs and vegetables", "for chilled food"),
-    "counter": ("for chopping and slicing", "for cutting vegetables with a knife", "for preparing food"),
+    "counter": (
+        "for chopping and slicing",
+        "for cutting vegetables with a knife",
+        "for preparing food",
+    ),
     "cabinet": ("for bowls, plates and spices", "where dishes are stored", "for storing dry food"),
     "table": ("for serving and eating", "where meals are served", "for setting plates"),
     "microwave": ("for reheating food", "for warming things up quickly", "for defrosting"),
@@ -82,6 +90,7 @@ _LOC = {
 
 # (kind, step_name, verbs, objects, locations or None for the kind's default,
 #  activities that use it). The description is verbs[0] objects[0] locations[0].
+# fmt: off
 _STEPS = [
     # --- stove ---
     ("stove", "Heat the skillet", ("heat", "warm up", "preheat"),
@@ -97,26 +106,26 @@ _STEPS = [
      ("soy sauce to the noodles in the skillet", "soy sauce over the noodles in the pan",
       "some soy sauce into the frying pan"), None, ("noodles",)),
     ("stove", "Stir-fry the vegetables", ("stir-fry", "fry", "saute"),
-     ("the vegetables in the hot pan", "the veggies in the skillet", "the chopped vegetables in the wok"),
-     None, ("noodles", "asian_salad")),
+     ("the vegetables in the hot pan", "the veggies in the skillet",
+      "the chopped vegetables in the wok"), None, ("noodles", "asian_salad")),
     ("stove", "Pour the eggs into the pan", ("pour", "tip", "add"),
      ("the beaten eggs into the hot skillet", "the egg mixture into the frying pan",
       "the whisked eggs into the pan"), None, ("omelette", "scrambled", "tomato_eggs")),
     ("stove", "Flip the omelette", ("flip", "turn over", "fold"),
-     ("the omelette in the pan", "the omelette in the skillet with a spatula", "the eggs in the frying pan"),
-     None, ("omelette",)),
+     ("the omelette in the pan", "the omelette in the skillet with a spatula",
+      "the eggs in the frying pan"), None, ("omelette",)),
     ("stove", "Stir the eggs", ("stir", "scramble", "keep stirring"),
-     ("the eggs in the skillet", "the eggs in the pan with a spatula", "the egg mixture in the frying pan"),
-     None, ("scrambled", "tomato_eggs")),
+     ("the eggs in the skillet", "the eggs in the pan with a spatula",
+      "the egg mixture in the frying pan"), None, ("scrambled", "tomato_eggs")),
     ("stove", "Turn off the stove", ("turn off", "switch off", "shut off"),
      ("the burner under the pan", "the heat under the skillet", "the flame under the pot"), ("",),
      ("noodles", "omelette", "scrambled", "pasta", "tomato_eggs", "chai")),
     ("stove", "Simmer the chai", ("simmer", "gently boil", "heat"),
-     ("the tea leaves and milk in a saucepan", "the chai in the pot", "the spiced milk tea in the saucepan"),
-     None, ("chai",)),
+     ("the tea leaves and milk in a saucepan", "the chai in the pot",
+      "the spiced milk tea in the saucepan"), None, ("chai",)),
     ("stove", "Toast the sesame seeds", ("toast", "dry-fry", "roast"),
-     ("the sesame seeds in a dry pan", "the sesame seeds in the skillet", "sesame seeds in the frying pan"),
-     None, ("asian_salad",)),
+     ("the sesame seeds in a dry pan", "the sesame seeds in the skillet",
+      "sesame seeds in the frying pan"), None, ("asian_salad",)),
     ("stove", "Fry the tomatoes", ("fry", "saute", "cook"),
      ("the chopped tomatoes in the skillet", "the tomato pieces in the hot pan",
       "the tomatoes in the frying pan"), None, ("tomato_eggs",)),
@@ -147,8 +156,8 @@ _STEPS = [
      ("the dirty pan", "the used skillet", "the frying pan with water"), None,
      ("omelette", "scrambled", "tomato_eggs")),
     ("sink", "Wash the cutting board", ("wash", "rinse", "scrub"),
-     ("the knife and the cutting board", "the chopping board and knife", "the cutting board with soap"),
-     ("under running water", "in the sink", "under the tap"),
+     ("the knife and the cutting board", "the chopping board and knife",
+      "the cutting board with soap"), ("under running water", "in the sink", "under the tap"),
      ("tomato_salad", "asian_salad", "greek_salad")),
     ("sink", "Fill the kettle", ("fill", "top up", "run water into"),
      ("the kettle with water", "the kettle", "the water kettle"), ("at the sink", "from the tap"),
@@ -165,8 +174,8 @@ _STEPS = [
      ("the eggs", "a carton of eggs", "two eggs"), ("out of the fridge", "from the refrigerator"),
      ("omelette", "scrambled", "tomato_eggs")),
     ("fridge", "Get the milk", ("take", "get", "grab"),
-     ("the milk", "a bottle of cold milk", "the milk carton"), ("out of the fridge", "from the refrigerator"),
-     ("latte", "chai", "scrambled")),
+     ("the milk", "a bottle of cold milk", "the milk carton"),
+     ("out of the fridge", "from the refrigerator"), ("latte", "chai", "scrambled")),
     ("fridge", "Get vegetables from the fridge", ("take", "get", "grab"),
      ("the vegetables", "the chilled vegetables", "the salad vegetables"), None,
      ("noodles", "tomato_salad", "asian_salad", "greek_salad")),
@@ -210,25 +219,26 @@ _STEPS = [
      ("the salad dressing in a small bowl", "the dressing", "oil and vinegar for the dressing"),
      ("on the counter", "on the worktop"), ("tomato_salad", "asian_salad", "greek_salad")),
     ("counter", "Toss the salad", ("toss", "mix", "combine"),
-     ("the salad in the big bowl", "the salad with the dressing", "the chopped vegetables in the salad bowl"),
-     ("on the counter", "on the worktop"), ("tomato_salad", "asian_salad", "greek_salad")),
+     ("the salad in the big bowl", "the salad with the dressing",
+      "the chopped vegetables in the salad bowl"), ("on the counter", "on the worktop"),
+     ("tomato_salad", "asian_salad", "greek_salad")),
     ("counter", "Grate the ginger", ("grate", "shred", "mince"),
      ("the ginger", "a piece of fresh ginger", "the ginger root"), None, ("asian_salad", "chai")),
     ("counter", "Slice the spring onions", ("slice", "chop", "cut"),
      ("the spring onions", "the green onions with the knife", "the scallions"), None,
      ("noodles", "asian_salad", "omelette")),
     ("counter", "Peel the carrot", ("peel", "scrape", "skin"),
-     ("the carrot", "the carrot with a peeler", "a carrot"), ("over the cutting board", "on the counter"),
-     ("asian_salad", "noodles")),
+     ("the carrot", "the carrot with a peeler", "a carrot"),
+     ("over the cutting board", "on the counter"), ("asian_salad", "noodles")),
     # --- cabinet ---
-    ("cabinet", "Get a bowl", ("get", "take", "grab"),
-     ("a mixing bowl", "a bowl", "a large bowl"), None,
-     ("omelette", "scrambled", "tomato_salad", "asian_salad", "greek_salad")),
+    ("cabinet", "Get a bowl", ("get", "take", "grab"), ("a mixing bowl", "a bowl", "a large bowl"),
+     None, ("omelette", "scrambled", "tomato_salad", "asian_salad", "greek_salad")),
     ("cabinet", "Get the plates", ("get", "take", "grab"),
      ("two plates", "the dinner plates", "a plate"), ("out of the cupboard", "from the cabinet"),
      ("noodles", "omelette", "scrambled", "pasta", "tomato_eggs")),
     ("cabinet", "Get the spices", ("get", "take", "grab"),
-     ("the salt and pepper", "the spice jars", "the seasoning"), ("from the spice cabinet", "from the cupboard"),
+     ("the salt and pepper", "the spice jars", "the seasoning"),
+     ("from the spice cabinet", "from the cupboard"),
      ("noodles", "omelette", "scrambled", "pasta", "tomato_eggs")),
     ("cabinet", "Get the noodles", ("get", "take", "grab"),
      ("the packet of noodles", "the dry noodles", "a pack of noodles"),
@@ -236,8 +246,8 @@ _STEPS = [
     ("cabinet", "Get the pasta", ("get", "take", "grab"),
      ("the packet of pasta", "the dry spaghetti", "a box of pasta"),
      ("from the pantry cupboard", "from the cabinet"), ("pasta",)),
-    ("cabinet", "Get a mug", ("get", "take", "grab"),
-     ("a mug", "a coffee cup", "a tea cup"), ("out of the cupboard", "from the cabinet"), ("latte", "chai")),
+    ("cabinet", "Get a mug", ("get", "take", "grab"), ("a mug", "a coffee cup", "a tea cup"),
+     ("out of the cupboard", "from the cabinet"), ("latte", "chai")),
     ("cabinet", "Get the olive oil", ("get", "take", "grab"),
      ("the olive oil", "the bottle of olive oil", "the cooking oil"), None,
      ("greek_salad", "tomato_salad", "pasta", "omelette")),
@@ -253,10 +263,11 @@ _STEPS = [
     ("table", "Serve the noodles", ("serve", "put", "bring"),
      ("the noodles on a plate", "the bowl of noodles", "the finished noodles"), None, ("noodles",)),
     ("table", "Set the table", ("set", "lay out", "arrange"),
-     ("the plates and forks", "the cutlery and plates", "the table settings"), ("on the table", "at the table"),
-     ("noodles", "omelette", "scrambled", "pasta")),
+     ("the plates and forks", "the cutlery and plates", "the table settings"),
+     ("on the table", "at the table"), ("noodles", "omelette", "scrambled", "pasta")),
     ("table", "Serve the omelette", ("serve", "put", "bring"),
-     ("the omelette on a plate", "the folded omelette", "the finished omelette"), None, ("omelette",)),
+     ("the omelette on a plate", "the folded omelette", "the finished omelette"), None,
+     ("omelette",)),
     ("table", "Serve the salad", ("serve", "bring", "put"),
      ("the salad bowl", "the salad", "the finished salad"), None,
      ("tomato_salad", "asian_salad", "greek_salad")),
@@ -266,7 +277,8 @@ _STEPS = [
     ("table", "Serve the latte", ("serve", "put", "bring"),
      ("the cup of latte", "the latte", "the coffee"), None, ("latte",)),
     ("table", "Serve the scrambled eggs", ("serve", "put", "bring"),
-     ("the scrambled eggs", "the plate of scrambled eggs", "the eggs"), None, ("scrambled", "tomato_eggs")),
+     ("the scrambled eggs", "the plate of scrambled eggs", "the eggs"), None,
+     ("scrambled", "tomato_eggs")),
     ("table", "Serve the pasta", ("serve", "put", "bring"),
      ("the pasta", "the plate of spaghetti", "the bowl of pasta"), None, ("pasta",)),
     ("table", "Serve the chai", ("serve", "put", "bring"),
@@ -277,7 +289,8 @@ _STEPS = [
     ("microwave", "Reheat the leftovers", ("reheat", "warm up", "heat"),
      ("the leftovers", "yesterday's food", "the leftover rice"), None, ("noodles", "pasta")),
     ("microwave", "Melt the butter", ("melt", "soften", "warm"),
-     ("the butter", "a knob of butter", "the butter in a small dish"), None, ("omelette", "scrambled")),
+     ("the butter", "a knob of butter", "the butter in a small dish"), None,
+     ("omelette", "scrambled")),
     ("microwave", "Defrost the vegetables", ("defrost", "thaw", "unfreeze"),
      ("the frozen vegetables", "the frozen peas", "the frozen veggies"), None,
      ("noodles", "pasta", "tomato_eggs")),
@@ -291,16 +304,16 @@ _STEPS = [
     ("coffee_machine", "Steam the milk", ("steam", "froth", "foam"),
      ("the milk", "the milk with the steam wand", "milk in the jug"), None, ("latte",)),
     ("coffee_machine", "Grind the coffee beans", ("grind", "mill", "crush"),
-     ("the coffee beans", "fresh coffee beans", "the beans"), ("in the coffee machine", "with the grinder"),
-     ("latte",)),
+     ("the coffee beans", "fresh coffee beans", "the beans"),
+     ("in the coffee machine", "with the grinder"), ("latte",)),
     ("coffee_machine", "Pour the latte", ("pour", "top up", "add"),
-     ("the steamed milk over the espresso", "the foamed milk into the coffee", "the milk into the cup"),
-     None, ("latte",)),
+     ("the steamed milk over the espresso", "the foamed milk into the coffee",
+      "the milk into the cup"), None, ("latte",)),
     ("coffee_machine", "Clean the steam wand", ("clean", "wipe", "purge"),
      ("the steam wand", "the milk wand of the coffee machine", "the frother"), ("",), ("latte",)),
     ("coffee_machine", "Fill the coffee machine with water", ("fill", "top up", "refill"),
-     ("the water tank of the coffee machine", "the coffee machine's tank", "the espresso machine with water"),
-     ("",), ("latte",)),
+     ("the water tank of the coffee machine", "the coffee machine's tank",
+      "the espresso machine with water"), ("",), ("latte",)),
     ("coffee_machine", "Brew hot water for tea", ("brew", "run", "dispense"),
      ("hot water for the tea", "hot water into the mug", "boiling water for tea"), None, ("chai",)),
     # --- trash ---
@@ -311,13 +324,15 @@ _STEPS = [
      ("the vegetable peels", "the vegetable scraps", "the peelings"), None,
      ("noodles", "tomato_salad", "asian_salad", "greek_salad", "tomato_eggs")),
     ("trash", "Throw away the packaging", ("throw away", "toss", "discard"),
-     ("the noodle packaging", "the empty wrapper", "the plastic packaging"), None, ("noodles", "pasta")),
+     ("the noodle packaging", "the empty wrapper", "the plastic packaging"), None,
+     ("noodles", "pasta")),
     ("trash", "Empty the coffee grounds", ("empty", "knock out", "dump"),
      ("the used coffee grounds", "the coffee puck", "the old grounds"), None, ("latte",)),
     ("trash", "Throw away the paper towel", ("throw away", "toss", "discard"),
      ("the used paper towel", "the paper towel", "the dirty napkin"), None,
      ("omelette", "chai", "latte", "greek_salad")),
 ]
+# fmt: on
 
 # Sentence frames for rephrasings: {v} verb, {o} object, {l} location.
 _FRAMES = (
@@ -359,19 +374,24 @@ def _build_keysteps(n_rephrasings: int = 6) -> tuple[Keystep, ...]:
         locs = locs if locs is not None else _LOC[kind]
         description = _sentence(f"{verbs[0]} {objects[0]} {locs[0]}")
         rng = _stable_rng("keystep", name)
-        seen, reph = {description.lower()}, []
+        seen, drawn = {description.lower()}, []
         # Draw combinations until there are enough distinct ones; the grammar
         # always has many more than needed (>= 3 x 3 x 1 x 8).
         for _ in range(500):
             frame = _FRAMES[rng.integers(len(_FRAMES))]
-            s = _sentence(frame.format(v=verbs[rng.integers(len(verbs))], o=objects[rng.integers(len(objects))],
-                                       l=locs[rng.integers(len(locs))]))
-            if s.lower() not in seen:
-                seen.add(s.lower())
-                reph.append(s)
-            if len(reph) == n_rephrasings:
+            sentence = _sentence(
+                frame.format(
+                    v=verbs[rng.integers(len(verbs))],
+                    o=objects[rng.integers(len(objects))],
+                    l=locs[rng.integers(len(locs))],
+                )
+            )
+            if sentence.lower() not in seen:
+                seen.add(sentence.lower())
+                drawn.append(sentence)
+            if len(drawn) == n_rephrasings:
                 break
-        out.append(Keystep(10000 + i, kind, name, description, tuple(reph), tuple(activities)))
+        out.append(Keystep(10000 + i, kind, name, description, tuple(drawn), tuple(activities)))
     return tuple(out)
 
 
@@ -385,53 +405,62 @@ assert len(KEYSTEP_BY_NAME) == len(KEYSTEPS), "keystep names must be unique"
 
 # key -> (scenario name, recipe in order). A take draws an ordered subset of its
 # activity's recipe, then repeats one or two steps.
+# fmt: off
 ACTIVITIES = {
     "noodles": ("Cooking Noodles", [
-        "Wash hands", "Get the noodles", "Fill the pot with water", "Boil water", "Get vegetables from the fridge",
-        "Rinse the vegetables", "Chop the onion", "Mince the garlic", "Slice the spring onions",
-        "Throw away the vegetable scraps", "Cook the noodles", "Drain the noodles", "Heat the skillet",
-        "Stir-fry the vegetables", "Add soy sauce", "Turn off the stove", "Get the plates", "Serve the noodles",
+        "Wash hands", "Get the noodles", "Fill the pot with water", "Boil water",
+        "Get vegetables from the fridge", "Rinse the vegetables", "Chop the onion",
+        "Mince the garlic", "Slice the spring onions", "Throw away the vegetable scraps",
+        "Cook the noodles", "Drain the noodles", "Heat the skillet", "Stir-fry the vegetables",
+        "Add soy sauce", "Turn off the stove", "Get the plates", "Serve the noodles",
         "Wipe hands with a kitchen towel", "Put away the leftovers"]),
     "omelette": ("Cooking an Omelet", [
-        "Wash hands", "Get the eggs", "Get a bowl", "Crack the eggs", "Throw away the eggshells", "Whisk the eggs",
-        "Get the cheese", "Chop the onion", "Melt the butter", "Heat the skillet", "Pour the eggs into the pan",
-        "Flip the omelette", "Turn off the stove", "Get the plates", "Serve the omelette", "Rinse the pan"]),
+        "Wash hands", "Get the eggs", "Get a bowl", "Crack the eggs", "Throw away the eggshells",
+        "Whisk the eggs", "Get the cheese", "Chop the onion", "Melt the butter", "Heat the skillet",
+        "Pour the eggs into the pan", "Flip the omelette", "Turn off the stove", "Get the plates",
+        "Serve the omelette", "Rinse the pan"]),
     "scrambled": ("Cooking Scrambled Eggs", [
-        "Wash hands", "Get the eggs", "Get the butter", "Get a bowl", "Crack the eggs", "Throw away the eggshells",
-        "Whisk the eggs", "Get the milk", "Heat the skillet", "Pour the eggs into the pan", "Stir the eggs",
-        "Get the spices", "Turn off the stove", "Get the plates", "Serve the scrambled eggs", "Rinse the pan"]),
+        "Wash hands", "Get the eggs", "Get the butter", "Get a bowl", "Crack the eggs",
+        "Throw away the eggshells", "Whisk the eggs", "Get the milk", "Heat the skillet",
+        "Pour the eggs into the pan", "Stir the eggs", "Get the spices", "Turn off the stove",
+        "Get the plates", "Serve the scrambled eggs", "Rinse the pan"]),
     "tomato_eggs": ("Cooking Tomato & Eggs", [
-        "Wash hands", "Get the eggs", "Wash the tomatoes", "Slice the tomatoes", "Crack the eggs", "Whisk the eggs",
-        "Heat the skillet", "Pour the eggs into the pan", "Stir the eggs", "Fry the tomatoes", "Get the spices",
-        "Turn off the stove", "Serve the scrambled eggs", "Throw away the eggshells", "Rinse the pan"]),
+        "Wash hands", "Get the eggs", "Wash the tomatoes", "Slice the tomatoes", "Crack the eggs",
+        "Whisk the eggs", "Heat the skillet", "Pour the eggs into the pan", "Stir the eggs",
+        "Fry the tomatoes", "Get the spices", "Turn off the stove", "Serve the scrambled eggs",
+        "Throw away the eggshells", "Rinse the pan"]),
     "tomato_salad": ("Making Cucumber & Tomato Salad", [
-        "Wash hands", "Get vegetables from the fridge", "Get the cucumber", "Wash the tomatoes", "Get a bowl",
-        "Slice the tomatoes", "Dice the cucumber", "Throw away the vegetable scraps", "Get the olive oil",
-        "Mix the dressing", "Toss the salad", "Serve the salad", "Wash the cutting board", "Wipe the table",
-        "Put away the leftovers"]),
+        "Wash hands", "Get vegetables from the fridge", "Get the cucumber", "Wash the tomatoes",
+        "Get a bowl", "Slice the tomatoes", "Dice the cucumber", "Throw away the vegetable scraps",
+        "Get the olive oil", "Mix the dressing", "Toss the salad", "Serve the salad",
+        "Wash the cutting board", "Wipe the table", "Put away the leftovers"]),
     "asian_salad": ("Making Sesame-Ginger Asian Salad", [
         "Wash hands", "Get vegetables from the fridge", "Rinse the lettuce", "Rinse the vegetables",
-        "Shred the lettuce", "Peel the carrot", "Grate the ginger", "Mince the garlic", "Toast the sesame seeds",
-        "Get a bowl", "Mix the dressing", "Toss the salad", "Serve the salad", "Wash the cutting board",
-        "Throw away the vegetable scraps"]),
+        "Shred the lettuce", "Peel the carrot", "Grate the ginger", "Mince the garlic",
+        "Toast the sesame seeds", "Get a bowl", "Mix the dressing", "Toss the salad",
+        "Serve the salad", "Wash the cutting board", "Throw away the vegetable scraps"]),
     "greek_salad": ("Making Greek Salad", [
-        "Wash hands", "Get the cucumber", "Get the cheese", "Rinse the lettuce", "Wash the tomatoes",
-        "Slice the tomatoes", "Dice the cucumber", "Shred the lettuce", "Get the olive oil", "Get a bowl",
-        "Mix the dressing", "Toss the salad", "Serve the salad", "Throw away the paper towel",
-        "Put away the leftovers"]),
+        "Wash hands", "Get the cucumber", "Get the cheese", "Rinse the lettuce",
+        "Wash the tomatoes", "Slice the tomatoes", "Dice the cucumber", "Shred the lettuce",
+        "Get the olive oil", "Get a bowl", "Mix the dressing", "Toss the salad", "Serve the salad",
+        "Throw away the paper towel", "Put away the leftovers"]),
     "latte": ("Making Coffee latte", [
-        "Wash hands", "Fill the coffee machine with water", "Get a mug", "Grind the coffee beans", "Brew espresso",
-        "Empty the coffee grounds", "Get the milk", "Warm the milk", "Steam the milk", "Put the milk back",
-        "Pour the latte", "Clean the steam wand", "Get the sugar", "Serve the latte", "Wipe the table"]),
+        "Wash hands", "Fill the coffee machine with water", "Get a mug", "Grind the coffee beans",
+        "Brew espresso", "Empty the coffee grounds", "Get the milk", "Warm the milk",
+        "Steam the milk", "Put the milk back", "Pour the latte", "Clean the steam wand",
+        "Get the sugar", "Serve the latte", "Wipe the table"]),
     "chai": ("Making Chai Tea", [
-        "Wash hands", "Fill the kettle", "Get the tea leaves", "Grate the ginger", "Fill the pot with water",
-        "Boil water", "Get the milk", "Simmer the chai", "Heat water in the microwave", "Brew hot water for tea",
-        "Get the sugar", "Get a mug", "Turn off the stove", "Put the milk back", "Serve the chai"]),
+        "Wash hands", "Fill the kettle", "Get the tea leaves", "Grate the ginger",
+        "Fill the pot with water", "Boil water", "Get the milk", "Simmer the chai",
+        "Heat water in the microwave", "Brew hot water for tea", "Get the sugar", "Get a mug",
+        "Turn off the stove", "Put the milk back", "Serve the chai"]),
     "pasta": ("Cooking Pasta", [
-        "Wash hands", "Get the pasta", "Fill the pot with water", "Boil water", "Chop the onion", "Mince the garlic",
-        "Defrost the vegetables", "Cook the pasta", "Drain the pasta", "Get the olive oil", "Get the spices",
-        "Turn off the stove", "Warm the plate", "Serve the pasta", "Put away the leftovers"]),
+        "Wash hands", "Get the pasta", "Fill the pot with water", "Boil water", "Chop the onion",
+        "Mince the garlic", "Defrost the vegetables", "Cook the pasta", "Drain the pasta",
+        "Get the olive oil", "Get the spices", "Turn off the stove", "Warm the plate",
+        "Serve the pasta", "Put away the leftovers"]),
 }
+# fmt: on
 
 
 def _check_activities() -> None:
@@ -453,12 +482,23 @@ def rephrasings() -> dict[str, list[str]]:
 # Captions.
 # ---------------------------------------------------------------------------
 
-_WHERE = {"left": ("on the left", "to the left"), "centre": ("ahead", "in front"), "right": ("on the right", "to the right")}
+_WHERE = {
+    "left": ("on the left", "to the left"),
+    "centre": ("ahead", "in front"),
+    "right": ("on the right", "to the right"),
+}
 
-_OPENERS = ("A kitchen view:", "In this kitchen:", "Looking around the kitchen:", "A first-person view of a kitchen:")
+_OPENERS = (
+    "A kitchen view:",
+    "In this kitchen:",
+    "Looking around the kitchen:",
+    "A first-person view of a kitchen:",
+)
 
 
-def caption(stations_in_view, wall_colour: str, floor_desc: str, rng: np.random.Generator | None = None) -> str:
+def caption(
+    stations_in_view, wall_colour: str, floor_desc: str, rng: np.random.Generator | None = None
+) -> str:
     """A caption for a frame.
 
     `stations_in_view` lists (kind, colour_name, where) by decreasing image area,
@@ -472,7 +512,9 @@ def caption(stations_in_view, wall_colour: str, floor_desc: str, rng: np.random.
 
     parts = []
     for kind, colour, where in stations_in_view[:3]:
-        parts.append(f"a {colour} {pick(KIND_NOUNS[kind])} {pick(KIND_USES[kind])} {pick(_WHERE[where])}")
+        parts.append(
+            f"a {colour} {pick(KIND_NOUNS[kind])} {pick(KIND_USES[kind])} {pick(_WHERE[where])}"
+        )
     room = f"{wall_colour} walls and a {floor_desc} floor"
     if not parts:
         return _sentence(f"{pick(_OPENERS)} {room}, no appliances in view.")

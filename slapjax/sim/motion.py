@@ -22,14 +22,23 @@ import heapq
 import numpy as np
 from scipy import ndimage
 
-from slapjax.sim import language, world
+from slapjax.sim import furniture, language, world
 
 RATE = 200.0  # Hz, the internal clock
 SEGMENT_MARGIN = 0.25  # s trimmed from each end of a stand to make its segments
 
 # Head pitch (radians, down) while working at each kind of station.
-_PITCH = {"stove": 0.85, "sink": 0.85, "counter": 0.9, "fridge": 0.3, "cabinet": 0.25, "table": 0.8,
-          "microwave": 0.5, "coffee_machine": 0.6, "trash": 1.0}
+_PITCH = {
+    "stove": 0.85,
+    "sink": 0.85,
+    "counter": 0.9,
+    "fridge": 0.3,
+    "cabinet": 0.25,
+    "table": 0.8,
+    "microwave": 0.5,
+    "coffee_machine": 0.6,
+    "trash": 1.0,
+}
 
 
 def camera_rotation(yaw, pitch, roll) -> np.ndarray:
@@ -40,13 +49,14 @@ def camera_rotation(yaw, pitch, roll) -> np.ndarray:
     """
     yaw, pitch, roll = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (yaw, pitch, roll)))
     cp, sp, cy, sy = np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
-    f = np.stack([cp * cy, cp * sy, -sp], -1)
-    r = np.stack([sy, -cy, np.zeros_like(yaw)], -1)
-    d = np.cross(f, r)
+    forward = np.stack([cp * cy, cp * sy, -sp], -1)
+    right = np.stack([sy, -cy, np.zeros_like(yaw)], -1)
+    down = np.cross(forward, right)
+    # Roll turns the image's right and down axes about the optical axis.
     cr, sr = np.cos(roll)[..., None], np.sin(roll)[..., None]
-    r2 = cr * r + sr * d
-    d2 = -sr * r + cr * d
-    return np.stack([r2, d2, f], -1)
+    rolled_right = cr * right + sr * down
+    rolled_down = -sr * right + cr * down
+    return np.stack([rolled_right, rolled_down, forward], -1)
 
 
 @dataclasses.dataclass
@@ -75,17 +85,21 @@ class Plan:
         """(position [N, 3], yaw, pitch, roll [N]) at `times` (clamped to the plan)."""
         times = np.clip(np.asarray(times, np.float64), self.t[0], self.t[-1])
         pos = np.stack([np.interp(times, self.t, self.pos[:, i]) for i in range(3)], -1)
-        return pos, np.interp(times, self.t, self.yaw), np.interp(times, self.t, self.pitch), np.interp(
-            times, self.t, self.roll)
+        return (
+            pos,
+            np.interp(times, self.t, self.yaw),
+            np.interp(times, self.t, self.pitch),
+            np.interp(times, self.t, self.roll),
+        )
 
     def camera_poses(self, times) -> np.ndarray:
         """T_world_rgb [N, 4, 4] at `times`."""
         pos, yaw, pitch, roll = self.sample(times)
-        T = np.zeros((len(pos), 4, 4))
-        T[:, :3, :3] = camera_rotation(yaw, pitch, roll)
-        T[:, :3, 3] = pos
-        T[:, 3, 3] = 1.0
-        return T
+        T_world_rgb = np.zeros((len(pos), 4, 4))
+        T_world_rgb[:, :3, :3] = camera_rotation(yaw, pitch, roll)
+        T_world_rgb[:, :3, 3] = pos
+        T_world_rgb[:, 3, 3] = 1.0
+        return T_world_rgb
 
 
 # ---------------------------------------------------------------------------
@@ -104,45 +118,55 @@ def _nearest_walkable(walk, cell):
     return int(iy[cell]), int(ix[cell])
 
 
-def _astar(walk, a, b):
-    """8-connected A* on a boolean grid; returns the list of cells from a to b."""
+def _astar(walk, start, goal):
+    """8-connected A* on a boolean grid; returns the list of cells from start to goal."""
     ny, nx = walk.shape
-    steps = [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0), (-1, -1, 1.4142), (-1, 1, 1.4142),
-             (1, -1, 1.4142), (1, 1, 1.4142)]
-    h = lambda c: np.hypot(c[0] - b[0], c[1] - b[1])
-    best = {a: 0.0}
-    parent = {a: None}
-    heap = [(h(a), 0.0, a)]
+    steps = [
+        (-1, 0, 1.0),
+        (1, 0, 1.0),
+        (0, -1, 1.0),
+        (0, 1, 1.0),
+        (-1, -1, 1.4142),
+        (-1, 1, 1.4142),
+        (1, -1, 1.4142),
+        (1, 1, 1.4142),
+    ]
+    # A*'s h (straight-line distance to the goal) and g (cost so far).
+    h = lambda cell: np.hypot(cell[0] - goal[0], cell[1] - goal[1])
+    best = {start: 0.0}
+    parent = {start: None}
+    heap = [(h(start), 0.0, start)]
     while heap:
-        _, g, c = heapq.heappop(heap)
-        if c == b:
+        _, g, cell = heapq.heappop(heap)
+        if cell == goal:
             break
-        if g > best[c]:
+        if g > best[cell]:
             continue
-        for dy, dx, w in steps:
-            n = (c[0] + dy, c[1] + dx)
-            if not (0 <= n[0] < ny and 0 <= n[1] < nx) or not walk[n]:
+        for dy, dx, step_cost in steps:
+            neighbour = (cell[0] + dy, cell[1] + dx)
+            if not (0 <= neighbour[0] < ny and 0 <= neighbour[1] < nx) or not walk[neighbour]:
                 continue
-            if dy and dx and not (walk[c[0] + dy, c[1]] and walk[c[0], c[1] + dx]):
+            if dy and dx and not (walk[cell[0] + dy, cell[1]] and walk[cell[0], cell[1] + dx]):
                 continue  # no corner cutting
-            ng = g + w
-            if ng < best.get(n, np.inf):
-                best[n] = ng
-                parent[n] = c
-                heapq.heappush(heap, (ng + h(n), ng, n))
-    if b not in parent:
-        raise RuntimeError(f"no walkable path between cells {a} and {b}")
-    out, c = [], b
-    while c is not None:
-        out.append(c)
-        c = parent[c]
+            new_g = g + step_cost
+            if new_g < best.get(neighbour, np.inf):
+                best[neighbour] = new_g
+                parent[neighbour] = cell
+                heapq.heappush(heap, (new_g + h(neighbour), new_g, neighbour))
+    if goal not in parent:
+        raise RuntimeError(f"no walkable path between cells {start} and {goal}")
+    out, cell = [], goal
+    while cell is not None:
+        out.append(cell)
+        cell = parent[cell]
     return out[::-1]
 
 
 def _line_free(walk, p, q, res):
-    n = int(np.ceil(np.hypot(*(q - p)) / (res * 0.5))) + 1
-    for s in np.linspace(0, 1, n):
-        x = p + s * (q - p)
+    """Whether the segment p-q stays on walkable cells (tested every half cell)."""
+    num_tests = int(np.ceil(np.hypot(*(q - p)) / (res * 0.5))) + 1
+    for frac in np.linspace(0, 1, num_tests):
+        x = p + frac * (q - p)
         j, i = int(x[1] // res), int(x[0] // res)
         if not (0 <= j < walk.shape[0] and 0 <= i < walk.shape[1]) or not walk[j, i]:
             return False
@@ -151,18 +175,21 @@ def _line_free(walk, p, q, res):
 
 def plan_path(walk, p, q, res=world.GRID_RESOLUTION) -> np.ndarray:
     """A smooth walkable polyline [K, 2] from p to q (both exact endpoints)."""
-    a = _nearest_walkable(walk, _cell(p, res))
-    b = _nearest_walkable(walk, _cell(q, res))
-    cells = _astar(walk, a, b)
-    pts = [np.asarray(p, np.float64)] + [(np.array([c[1], c[0]]) + 0.5) * res for c in cells] + [
-        np.asarray(q, np.float64)]
+    start = _nearest_walkable(walk, _cell(p, res))
+    goal = _nearest_walkable(walk, _cell(q, res))
+    cells = _astar(walk, start, goal)
+    points = (
+        [np.asarray(p, np.float64)]
+        + [(np.array([col, row]) + 0.5) * res for row, col in cells]
+        + [np.asarray(q, np.float64)]
+    )
     # String pulling: keep only the points needed for lines of sight.
-    out, i = [pts[0]], 0
-    while i < len(pts) - 1:
-        j = len(pts) - 1
-        while j > i + 1 and not _line_free(walk, pts[i], pts[j], res):
+    out, i = [points[0]], 0
+    while i < len(points) - 1:
+        j = len(points) - 1
+        while j > i + 1 and not _line_free(walk, points[i], points[j], res):
             j -= 1
-        out.append(pts[j])
+        out.append(points[j])
         i = j
     path = np.array(out)
     # Chaikin corner cutting rounds the turns; endpoints stay put.
@@ -203,103 +230,131 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
 
     # Group consecutive steps at one station into one stand.
     visits = []
-    for s in steps:
-        if visits and visits[-1][0] == s.station:
-            visits[-1][1].append(s)
+    for step in steps:
+        if visits and visits[-1][0] == step.station:
+            visits[-1][1].append(step)
         else:
-            visits.append((s.station, [s]))
+            visits.append((step.station, [step]))
 
     pos = np.asarray(kitchen.start, np.float64)
     yaw = float(np.arctan2(*(kitchen.stations[visits[0][0]].stand - pos)[::-1]))
     # A short still start, then the visits.
-    n0 = int(1.5 * RATE)
-    for _ in range(n0):
+    num_start = int(1.5 * RATE)
+    for _ in range(num_start):
         emit(pos.copy(), yaw, 0.35, head)
-    t_now = n0 * dt
+    t_now = num_start * dt
 
     for station_name, group in visits:
-        st = kitchen.stations[station_name]
-        facing = st.facing_yaw()
-        n = np.array(world.FRONTS[st.front], np.float64)
-        lateral = np.array([-n[1], n[0]])
+        station = kitchen.stations[station_name]
+        facing = station.facing_yaw()
+        normal = np.array(furniture.FRONTS[station.front], np.float64)
+        lateral = np.array([-normal[1], normal[0]])
         # Where the person stands this visit: near the spot, never exactly on it.
-        spot = st.stand + lateral * rng.uniform(-0.04, 0.04) + n * rng.uniform(-0.03, 0.03)
+        spot = (
+            station.stand + lateral * rng.uniform(-0.04, 0.04) + normal * rng.uniform(-0.03, 0.03)
+        )
         # --- the stand to come (drawn first: the walk ends where it starts) ---
         durations = [float(rng.uniform(3.5, 7.0)) for _ in group]
         total = sum(durations) + 0.4
-        m = int(total * RATE)
-        tt = np.arange(m) * dt
-        ph = rng.uniform(0, 2 * np.pi, 6)
-        wobble = 0.16 * np.sin(2 * np.pi * 0.09 * tt + ph[0]) + 0.07 * np.sin(2 * np.pi * 0.23 * tt + ph[1])
-        pitch = _PITCH[st.kind] + float(rng.uniform(-0.08, 0.08)) + 0.07 * np.sin(2 * np.pi * 0.17 * tt + ph[2])
+        num_stand = int(total * RATE)
+        t_stand = np.arange(num_stand) * dt
+        phases = rng.uniform(0, 2 * np.pi, 6)
+        wobble = 0.16 * np.sin(2 * np.pi * 0.09 * t_stand + phases[0]) + 0.07 * np.sin(
+            2 * np.pi * 0.23 * t_stand + phases[1]
+        )
+        pitch = (
+            _PITCH[station.kind]
+            + float(rng.uniform(-0.08, 0.08))
+            + 0.07 * np.sin(2 * np.pi * 0.17 * t_stand + phases[2])
+        )
         # Sway, plus a slow shuffle along the station's front (about 0.03 m/s at most).
         # Both centred on the spot, so a task's mean position stays within a few cm of it.
-        sway = 0.01 * np.sin(2 * np.pi * 0.21 * tt + ph[3])
-        drift = 0.05 * np.sin(2 * np.pi * 0.06 * tt + ph[4])
-        sx = sway * n[0] + drift * lateral[0]
-        sy = sway * n[1] + drift * lateral[1]
-        sz = 0.006 * np.sin(2 * np.pi * 0.13 * tt + ph[5])
+        sway = 0.01 * np.sin(2 * np.pi * 0.21 * t_stand + phases[3])
+        drift = 0.05 * np.sin(2 * np.pi * 0.06 * t_stand + phases[4])
+        sway_x = sway * normal[0] + drift * lateral[0]
+        sway_y = sway * normal[1] + drift * lateral[1]
+        sway_z = 0.006 * np.sin(2 * np.pi * 0.13 * t_stand + phases[5])
         # --- walk ---
-        path = plan_path(walk, pos, spot + np.array([sx[0], sy[0]]))
-        seg = np.diff(path, axis=0)
-        seglen = np.hypot(seg[:, 0], seg[:, 1])
-        L = float(seglen.sum())
-        if L > 0.05:
-            cum = np.concatenate([[0.0], np.cumsum(seglen)])
+        path = plan_path(walk, pos, spot + np.array([sway_x[0], sway_y[0]]))
+        legs = np.diff(path, axis=0)
+        leg_lengths = np.hypot(legs[:, 0], legs[:, 1])
+        length = float(leg_lengths.sum())
+        if length > 0.05:
+            cum_length = np.concatenate([[0.0], np.cumsum(leg_lengths)])
             # Trapezoidal speed profile (triangular when the walk is short).
-            ta = min(v_max / accel, np.sqrt(L / accel))
-            vpk = accel * ta
-            tc = max(0.0, (L - vpk * ta) / vpk)
-            T = 2 * ta + tc
-            tw = np.minimum(np.arange(1, int(np.ceil(T * RATE)) + 1) * dt, T)
-            s = np.where(tw < ta, 0.5 * accel * tw**2,
-                         np.where(tw < ta + tc, 0.5 * vpk * ta + vpk * (tw - ta),
-                                  L - 0.5 * accel * np.maximum(T - tw, 0) ** 2))
-            speed = np.where(tw < ta, accel * tw, np.where(tw < ta + tc, vpk, accel * np.maximum(T - tw, 0)))
-            px = np.interp(s, cum, path[:, 0])
-            py = np.interp(s, cum, path[:, 1])
+            t_accel = min(v_max / accel, np.sqrt(length / accel))
+            v_peak = accel * t_accel
+            t_cruise = max(0.0, (length - v_peak * t_accel) / v_peak)
+            t_total = 2 * t_accel + t_cruise
+            t_walk = np.minimum(np.arange(1, int(np.ceil(t_total * RATE)) + 1) * dt, t_total)
+            travelled = np.where(
+                t_walk < t_accel,
+                0.5 * accel * t_walk**2,
+                np.where(
+                    t_walk < t_accel + t_cruise,
+                    0.5 * v_peak * t_accel + v_peak * (t_walk - t_accel),
+                    length - 0.5 * accel * np.maximum(t_total - t_walk, 0) ** 2,
+                ),
+            )
+            speed = np.where(
+                t_walk < t_accel,
+                accel * t_walk,
+                np.where(
+                    t_walk < t_accel + t_cruise, v_peak, accel * np.maximum(t_total - t_walk, 0)
+                ),
+            )
+            px = np.interp(travelled, cum_length, path[:, 0])
+            py = np.interp(travelled, cum_length, path[:, 1])
             heading = np.arctan2(np.gradient(py), np.gradient(px))
             # Before moving, and in the last stretch, the head turns towards the goal's facing.
-            w_end = np.clip((s - (L - 0.6)) / 0.6, 0, 1)
+            w_end = np.clip((travelled - (length - 0.6)) / 0.6, 0, 1)
             heading = np.unwrap(np.concatenate([[yaw], heading]))[1:]
             target = facing + 2 * np.pi * np.round((heading[-1] - facing) / (2 * np.pi))
             heading = heading * (1 - w_end) + target * w_end
             # Step bob and sideways sway, phase-locked to distance walked.
-            phase = 2 * np.pi * s / 0.7
+            phase = 2 * np.pi * travelled / 0.7
             right = np.stack([np.sin(heading), -np.cos(heading)], -1)
             side = 0.012 * np.sin(phase / 2)[:, None] * right * np.clip(speed / 0.5, 0, 1)[:, None]
             bob = 0.015 * np.sin(phase) * np.clip(speed / 0.5, 0, 1)
-            for k in range(len(tw)):
+            for k in range(len(t_walk)):
                 emit(np.array([px[k], py[k]]) + side[k], float(heading[k]), 0.3, head + bob[k])
-            t_now += len(tw) * dt
+            t_now += len(t_walk) * dt
             pos = np.array([px[-1], py[-1]])
             yaw = float(heading[-1])
         # --- stand ---
         base_yaw = yaw + (facing - yaw + np.pi) % (2 * np.pi) - np.pi
-        for k in range(m):
-            emit(spot + np.array([sx[k], sy[k]]), float(base_yaw + wobble[k] - wobble[0]), float(pitch[k]),
-                 head + sz[k])
+        for k in range(num_stand):
+            emit(
+                spot + np.array([sway_x[k], sway_y[k]]),
+                float(base_yaw + wobble[k] - wobble[0]),
+                float(pitch[k]),
+                head + sway_z[k],
+            )
         t_start = t_now
-        stands.append((t_start, t_start + m * dt, station_name, st.stand.copy()))
+        stands.append((t_start, t_start + num_stand * dt, station_name, station.stand.copy()))
         t = t_start + 0.2
-        for step, d in zip(group, durations, strict=True):
-            segments.append((round(t + SEGMENT_MARGIN, 3), round(t + d - SEGMENT_MARGIN, 3), step))
-            t += d
-        t_now += m * dt
-        pos = spot + np.array([sx[-1], sy[-1]])
+        for step, duration in zip(group, durations, strict=True):
+            segments.append(
+                (round(t + SEGMENT_MARGIN, 3), round(t + duration - SEGMENT_MARGIN, 3), step)
+            )
+            t += duration
+        t_now += num_stand * dt
+        pos = spot + np.array([sway_x[-1], sway_y[-1]])
         yaw = float(base_yaw + wobble[-1] - wobble[0])
 
     # A last second standing still.
     for _ in range(int(RATE)):
         emit(pos.copy(), yaw, pitches[-1], zs[-1])
 
-    K = len(xs)
-    t = np.arange(K) * dt
+    num_samples = len(xs)
+    t = np.arange(num_samples) * dt
     xy = np.array(xs)
     yaw_s = _smooth(np.unwrap(np.array(yaws)), 0.12)
     pitch_s = _smooth(np.array(pitches), 0.25)
-    ph = rng.uniform(0, 2 * np.pi, 2)
-    roll = 0.03 * np.sin(2 * np.pi * 0.11 * t + ph[0]) + 0.015 * np.sin(2 * np.pi * 0.29 * t + ph[1])
+    phases = rng.uniform(0, 2 * np.pi, 2)
+    roll = 0.03 * np.sin(2 * np.pi * 0.11 * t + phases[0]) + 0.015 * np.sin(
+        2 * np.pi * 0.29 * t + phases[1]
+    )
     pos3 = np.concatenate([xy, np.array(zs)[:, None]], 1)
     return Plan(t, pos3, yaw_s, pitch_s, roll, segments, stands, head)
 
@@ -310,7 +365,9 @@ def draw_steps(activity: str, rng: np.random.Generator, n_range=(6, 12)) -> list
     The number of steps (repeats included) is drawn from `n_range` (inclusive).
     """
     if activity not in language.ACTIVITIES:
-        raise ValueError(f"unknown activity {activity!r}; choose from {sorted(language.ACTIVITIES)}")
+        raise ValueError(
+            f"unknown activity {activity!r}; choose from {sorted(language.ACTIVITIES)}"
+        )
     lo, hi = n_range
     if not 3 <= lo <= hi:
         raise ValueError(f"keystep range must satisfy 3 <= min <= max, got {n_range}")
@@ -325,6 +382,6 @@ def draw_steps(activity: str, rng: np.random.Generator, n_range=(6, 12)) -> list
         seq.insert(int(rng.integers(j + 2, len(seq) + 1)), seq[j])
     out = []
     for i in seq:
-        ks = language.KEYSTEP_BY_NAME[recipe[i]]
-        out.append(Step(ks, ks.kind, i + 1))
+        keystep = language.KEYSTEP_BY_NAME[recipe[i]]
+        out.append(Step(keystep, keystep.kind, i + 1))
     return out

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slapjax.sim import world
+from slapjax.sim import furniture, world
 
 FOV_DEG = 90.0
 # Material tables are padded to a multiple of this (at least one spare row) so
@@ -34,9 +34,9 @@ _BOX_PAD = 64
 _CULL_PAD = 8
 _IN_FLIGHT = 3
 _LIGHT = np.array([0.35, 0.55, 1.0]) / np.linalg.norm([0.35, 0.55, 1.0])
-_PATTERN = {n: i for i, n in enumerate(world.PATTERNS)}
-_TOP = {n: i for i, n in enumerate(world.TOP_DECALS)}
-_FRONT = {n: i for i, n in enumerate(world.FRONT_DECALS)}
+_PATTERN = {n: i for i, n in enumerate(furniture.PATTERNS)}
+_TOP = {n: i for i, n in enumerate(furniture.TOP_DECALS)}
+_FRONT = {n: i for i, n in enumerate(furniture.FRONT_DECALS)}
 
 
 def station_names(kitchen: world.Kitchen) -> list[str]:
@@ -61,34 +61,43 @@ def intrinsics(image_size: int) -> np.ndarray:
 
 def pack(kitchen: world.Kitchen) -> dict:
     """Arrays the jitted renderer reads. Materials: boxes, then floor, wall, ceiling."""
-    n = len(kitchen.boxes)
-    B = -(-(n + 1) // _BOX_PAD) * _BOX_PAD
+    num_boxes = len(kitchen.boxes)
+    B = -(-(num_boxes + 1) // _BOX_PAD) * _BOX_PAD
     lo = np.full((B, 3), 1e6, np.float32)  # padding boxes far away, never hit
     hi = np.full((B, 3), 1e6 + 1, np.float32)
     valid = np.zeros(B, bool)
     names = station_names(kitchen)
     sid = np.full(B, -1, np.int32)
-    mats = [b.material for b in kitchen.boxes] + [world.plain("white")] * (B - n)
-    mats += [kitchen.floor_material, kitchen.wall_material, kitchen.ceiling_material]
-    for i, b in enumerate(kitchen.boxes):
-        lo[i], hi[i], valid[i] = b.lo, b.hi, True
-        if b.station is not None:
-            sid[i] = names.index(b.station)
+    materials = [box.material for box in kitchen.boxes] + [furniture.plain("white")] * (
+        B - num_boxes
+    )
+    materials += [kitchen.floor_material, kitchen.wall_material, kitchen.ceiling_material]
+    for i, box in enumerate(kitchen.boxes):
+        lo[i], hi[i], valid[i] = box.lo, box.hi, True
+        if box.station is not None:
+            sid[i] = names.index(box.station)
     on_floor = np.flatnonzero(valid & (lo[:, 2] < 0.05))
-    nf = -(-(len(on_floor) + 1) // _CULL_PAD) * _CULL_PAD
-    floor_idx = np.concatenate([on_floor, np.full(nf - len(on_floor), n)])
+    num_floor = -(-(len(on_floor) + 1) // _CULL_PAD) * _CULL_PAD
+    floor_idx = np.concatenate([on_floor, np.full(num_floor - len(on_floor), num_boxes)])
     return {
-        "lo": lo, "hi": hi, "valid": valid, "sid": sid, "n_boxes": n,
-        "floor_lo": jnp.asarray(lo[floor_idx, :2]), "floor_hi": jnp.asarray(hi[floor_idx, :2]),
-        "rgb": jnp.asarray(np.array([m.rgb for m in mats], np.float32)),
-        "rgb2": jnp.asarray(np.array([m.rgb2 for m in mats], np.float32)),
-        "rgb_top": jnp.asarray(np.array([m.rgb_top for m in mats], np.float32)),
-        "accent": jnp.asarray(np.array([m.accent for m in mats], np.float32)),
-        "pattern": jnp.asarray(np.array([_PATTERN[m.pattern] for m in mats], np.int32)),
-        "scale": jnp.asarray(np.array([m.scale for m in mats], np.float32)),
-        "top_decal": jnp.asarray(np.array([_TOP[m.top_decal] for m in mats], np.int32)),
-        "front_decal": jnp.asarray(np.array([_FRONT[m.front_decal] for m in mats], np.int32)),
-        "front": jnp.asarray(np.array([m.front for m in mats], np.int32)),
+        "lo": lo,
+        "hi": hi,
+        "valid": valid,
+        "sid": sid,
+        "n_boxes": num_boxes,
+        "floor_lo": jnp.asarray(lo[floor_idx, :2]),
+        "floor_hi": jnp.asarray(hi[floor_idx, :2]),
+        "rgb": jnp.asarray(np.array([mat.rgb for mat in materials], np.float32)),
+        "rgb2": jnp.asarray(np.array([mat.rgb2 for mat in materials], np.float32)),
+        "rgb_top": jnp.asarray(np.array([mat.rgb_top for mat in materials], np.float32)),
+        "accent": jnp.asarray(np.array([mat.accent for mat in materials], np.float32)),
+        "pattern": jnp.asarray(np.array([_PATTERN[mat.pattern] for mat in materials], np.int32)),
+        "scale": jnp.asarray(np.array([mat.scale for mat in materials], np.float32)),
+        "top_decal": jnp.asarray(np.array([_TOP[mat.top_decal] for mat in materials], np.int32)),
+        "front_decal": jnp.asarray(
+            np.array([_FRONT[mat.front_decal] for mat in materials], np.int32)
+        ),
+        "front": jnp.asarray(np.array([mat.front for mat in materials], np.int32)),
         "room": jnp.asarray(np.asarray(kitchen.size, np.float32)),
     }
 
@@ -114,7 +123,11 @@ def _pattern(kind, u, v, s):
         ((fu - 0.5) ** 2 + (fv - 0.5) ** 2 < 0.09).astype(u.dtype),  # dots
         ((fu < 0.06) | (fv < 0.06)).astype(u.dtype),  # tiles (grout lines)
         # planks: seams across, staggered joints, and a per-plank tone
-        jnp.clip((fu < 0.05) + (_fract(v / (4 * s) + 0.37 * cu) < 0.015) + 0.35 * _fract(cu * 0.618), 0, 1),
+        jnp.clip(
+            (fu < 0.05) + (_fract(v / (4 * s) + 0.37 * cu) < 0.015) + 0.35 * _fract(cu * 0.618),
+            0,
+            1,
+        ),
         (_fract((u + v) / s) < 0.5).astype(u.dtype),  # diagonal
     ]
     return jnp.select([kind == i for i in range(len(options))], options, 0.0)
@@ -135,15 +148,19 @@ def _mix(col, mask, c):
 
 
 def _top_decals(col, kind, a, c, W, D, accent):
-    dark, black, white = jnp.array([0.22, 0.22, 0.24]), jnp.array([0.06, 0.06, 0.07]), jnp.array([0.95, 0.95, 0.95])
+    dark, black, white = (
+        jnp.array([0.22, 0.22, 0.24]),
+        jnp.array([0.06, 0.06, 0.07]),
+        jnp.array([0.95, 0.95, 0.95]),
+    )
     # burners: four rings
     burn = kind == _TOP["burners"]
-    r = jnp.full_like(a, 9.0)
+    ring = jnp.full_like(a, 9.0)
     for ac, cc in ((0.28, 0.3), (0.72, 0.3), (0.28, 0.7), (0.72, 0.7)):
-        r = jnp.minimum(r, jnp.hypot((a - ac) * W, (c - cc) * D))
-    col = _mix(col, burn & (r < 0.095), dark)
-    col = _mix(col, burn & (r < 0.075), black)
-    col = _mix(col, burn & (r > 0.035) & (r < 0.05), accent)
+        ring = jnp.minimum(ring, jnp.hypot((a - ac) * W, (c - cc) * D))
+    col = _mix(col, burn & (ring < 0.095), dark)
+    col = _mix(col, burn & (ring < 0.075), black)
+    col = _mix(col, burn & (ring > 0.035) & (ring < 0.05), accent)
     # basin: a darker rectangle with a rim and a drain
     basin = kind == _TOP["basin"]
     inside = _rect(a, c, 0.16, 0.74, 0.18, 0.82)
@@ -153,12 +170,16 @@ def _top_decals(col, kind, a, c, W, D, accent):
     # cutting board
     board = kind == _TOP["board"]
     col = _mix(col, board & _rect(a, c, 0.18, 0.75, 0.25, 0.88), accent)
-    col = _mix(col, board & _frame(a, c, 0.18, 0.75, 0.25, 0.88, 0.012 / W, 0.012 / D), accent * 0.7)
+    col = _mix(
+        col, board & _frame(a, c, 0.18, 0.75, 0.25, 0.88, 0.012 / W, 0.012 / D), accent * 0.7
+    )
     # plates on the table
     plates = kind == _TOP["plates"]
-    rp = jnp.minimum(jnp.hypot((a - 0.28) * W, (c - 0.5) * D), jnp.hypot((a - 0.72) * W, (c - 0.5) * D))
-    col = _mix(col, plates & (rp < 0.12), white * 0.85)
-    col = _mix(col, plates & (rp < 0.085), white)
+    plate = jnp.minimum(
+        jnp.hypot((a - 0.28) * W, (c - 0.5) * D), jnp.hypot((a - 0.72) * W, (c - 0.5) * D)
+    )
+    col = _mix(col, plates & (plate < 0.12), white * 0.85)
+    col = _mix(col, plates & (plate < 0.085), white)
     return col
 
 
@@ -167,59 +188,75 @@ def _front_decals(col, kind, a, b, W, Hz, accent):
     silver, glass = jnp.array([0.8, 0.8, 0.82]), jnp.array([0.1, 0.11, 0.14])
     lw, lh = 0.008 / W, 0.008 / Hz  # line widths in face units
     # stove: knobs, an oven window and a handle
-    st = kind == _FRONT["stove"]
+    stove = kind == _FRONT["stove"]
     knobs = (b > 0.86) & (b < 0.94)
-    kn = jnp.zeros_like(a, bool)
+    knob_cols = jnp.zeros_like(a, bool)
     for ai in (0.15, 0.32, 0.5, 0.68, 0.85):
-        kn = kn | (jnp.abs(a - ai) * W < 0.022)
-    col = _mix(col, st & knobs & kn, black)
-    col = _mix(col, st & _rect(a, b, 0.12, 0.88, 0.18, 0.64), dark)
-    col = _mix(col, st & _rect(a, b, 0.17, 0.83, 0.24, 0.58), glass)
-    col = _mix(col, st & _rect(a, b, 0.15, 0.85, 0.7, 0.74), silver)
+        knob_cols = knob_cols | (jnp.abs(a - ai) * W < 0.022)
+    col = _mix(col, stove & knobs & knob_cols, black)
+    col = _mix(col, stove & _rect(a, b, 0.12, 0.88, 0.18, 0.64), dark)
+    col = _mix(col, stove & _rect(a, b, 0.17, 0.83, 0.24, 0.58), glass)
+    col = _mix(col, stove & _rect(a, b, 0.15, 0.85, 0.7, 0.74), silver)
     # fridge: door split and two handles
-    fr = kind == _FRONT["fridge"]
-    col = _mix(col, fr & (jnp.abs(b - 0.62) < lh), dark)
-    handle = (jnp.abs(a - 0.88) * W < 0.016) & (((b > 0.66) & (b < 0.82)) | ((b > 0.36) & (b < 0.56)))
-    col = _mix(col, fr & handle, accent)
+    fridge = kind == _FRONT["fridge"]
+    col = _mix(col, fridge & (jnp.abs(b - 0.62) < lh), dark)
+    handle = (jnp.abs(a - 0.88) * W < 0.016) & (
+        ((b > 0.66) & (b < 0.82)) | ((b > 0.36) & (b < 0.56))
+    )
+    col = _mix(col, fridge & handle, accent)
     # microwave: window and control panel
-    mw = kind == _FRONT["microwave"]
-    col = _mix(col, mw & _rect(a, b, 0.06, 0.66, 0.12, 0.88), glass)
-    col = _mix(col, mw & _rect(a, b, 0.74, 0.92, 0.62, 0.84), jnp.array([0.35, 0.75, 0.5]))
-    col = _mix(col, mw & _rect(a, b, 0.74, 0.92, 0.15, 0.5) & (_fract(b * 6) < 0.4), dark)
+    microwave = kind == _FRONT["microwave"]
+    col = _mix(col, microwave & _rect(a, b, 0.06, 0.66, 0.12, 0.88), glass)
+    col = _mix(col, microwave & _rect(a, b, 0.74, 0.92, 0.62, 0.84), jnp.array([0.35, 0.75, 0.5]))
+    col = _mix(col, microwave & _rect(a, b, 0.74, 0.92, 0.15, 0.5) & (_fract(b * 6) < 0.4), dark)
     # cupboard doors: two panels, split line, knobs
-    cb = kind == _FRONT["cupboard"]
-    panels = _frame(a, b, 0.07, 0.43, 0.05, 0.95, 2 * lw, 2 * lh) | _frame(a, b, 0.57, 0.93, 0.05, 0.95, 2 * lw, 2 * lh)
-    col = _mix(col, cb & (panels | (jnp.abs(a - 0.5) < lw)), col * 0.7)
-    kr = jnp.minimum(jnp.hypot((a - 0.46) * W, (b - 0.5) * Hz), jnp.hypot((a - 0.54) * W, (b - 0.5) * Hz))
-    col = _mix(col, cb & (kr < 0.016), accent)
+    cupboard = kind == _FRONT["cupboard"]
+    panels = _frame(a, b, 0.07, 0.43, 0.05, 0.95, 2 * lw, 2 * lh) | _frame(
+        a, b, 0.57, 0.93, 0.05, 0.95, 2 * lw, 2 * lh
+    )
+    col = _mix(col, cupboard & (panels | (jnp.abs(a - 0.5) < lw)), col * 0.7)
+    knob = jnp.minimum(
+        jnp.hypot((a - 0.46) * W, (b - 0.5) * Hz), jnp.hypot((a - 0.54) * W, (b - 0.5) * Hz)
+    )
+    col = _mix(col, cupboard & (knob < 0.016), accent)
     # drawers: a drawer above two doors, handles, a dark toe kick
-    dr = kind == _FRONT["drawers"]
-    col = _mix(col, dr & ((jnp.abs(b - 0.78) < lh) | ((jnp.abs(a - 0.5) < lw) & (b < 0.78))), col * 0.6)
-    hd = _rect(a, b, 0.4, 0.6, 0.85, 0.88) | (_rect(a, b, 0.0, 1.0, 0.58, 0.7) & (
-        (jnp.abs(a - 0.44) * W < 0.01) | (jnp.abs(a - 0.56) * W < 0.01)))
-    col = _mix(col, dr & hd, silver)
-    col = _mix(col, dr & (b * Hz < 0.08), col * 0.45)
+    drawers = kind == _FRONT["drawers"]
+    col = _mix(
+        col,
+        drawers & ((jnp.abs(b - 0.78) < lh) | ((jnp.abs(a - 0.5) < lw) & (b < 0.78))),
+        col * 0.6,
+    )
+    handles = _rect(a, b, 0.4, 0.6, 0.85, 0.88) | (
+        _rect(a, b, 0.0, 1.0, 0.58, 0.7)
+        & ((jnp.abs(a - 0.44) * W < 0.01) | (jnp.abs(a - 0.56) * W < 0.01))
+    )
+    col = _mix(col, drawers & handles, silver)
+    col = _mix(col, drawers & (b * Hz < 0.08), col * 0.45)
     # coffee machine: dark recess, a lit display
-    cf = kind == _FRONT["coffee"]
-    col = _mix(col, cf & _rect(a, b, 0.22, 0.78, 0.06, 0.55), black)
-    col = _mix(col, cf & _rect(a, b, 0.3, 0.7, 0.72, 0.88), jnp.array([0.55, 0.85, 0.95]))
+    coffee = kind == _FRONT["coffee"]
+    col = _mix(col, coffee & _rect(a, b, 0.22, 0.78, 0.06, 0.55), black)
+    col = _mix(col, coffee & _rect(a, b, 0.3, 0.7, 0.72, 0.88), jnp.array([0.55, 0.85, 0.95]))
     # bin: lid band and pedal
-    bn = kind == _FRONT["bin"]
-    col = _mix(col, bn & (b > 0.88), col * 0.55)
-    col = _mix(col, bn & (b < 0.08) & (jnp.abs(a - 0.5) < 0.18), black)
+    rubbish_bin = kind == _FRONT["bin"]
+    col = _mix(col, rubbish_bin & (b > 0.88), col * 0.55)
+    col = _mix(col, rubbish_bin & (b < 0.08) & (jnp.abs(a - 0.5) < 0.18), black)
     # window: sky glass with a white frame and cross bars
-    wn = kind == _FRONT["window"]
-    glass_in = _rect(a, b, 0.05, 0.95, 0.06, 0.94) & (jnp.abs(a - 0.5) > 0.02) & (jnp.abs(b - 0.5) > 0.02)
+    window = kind == _FRONT["window"]
+    glass_in = (
+        _rect(a, b, 0.05, 0.95, 0.06, 0.94) & (jnp.abs(a - 0.5) > 0.02) & (jnp.abs(b - 0.5) > 0.02)
+    )
     sky = accent * (0.75 + 0.35 * b[..., None])
-    col = jnp.where((wn & glass_in)[..., None], sky, col)
+    col = jnp.where((window & glass_in)[..., None], sky, col)
     # door: two panels and a handle
-    do = kind == _FRONT["door"]
-    dpan = _frame(a, b, 0.12, 0.88, 0.08, 0.45, 2 * lw, 2 * lh) | _frame(a, b, 0.12, 0.88, 0.55, 0.92, 2 * lw, 2 * lh)
-    col = _mix(col, do & dpan, col * 0.7)
-    col = _mix(col, do & (jnp.hypot((a - 0.88) * W, (b - 0.48) * Hz) < 0.025), accent)
+    door = kind == _FRONT["door"]
+    door_panels = _frame(a, b, 0.12, 0.88, 0.08, 0.45, 2 * lw, 2 * lh) | _frame(
+        a, b, 0.12, 0.88, 0.55, 0.92, 2 * lw, 2 * lh
+    )
+    col = _mix(col, door & door_panels, col * 0.7)
+    col = _mix(col, door & (jnp.hypot((a - 0.88) * W, (b - 0.48) * Hz) < 0.025), accent)
     # hood: vent slits
-    hdv = kind == _FRONT["hood"]
-    col = _mix(col, hdv & _rect(a, b, 0.2, 0.8, 0.2, 0.7) & (_fract(b * Hz / 0.04) < 0.45), accent)
+    hood = kind == _FRONT["hood"]
+    col = _mix(col, hood & _rect(a, b, 0.2, 0.8, 0.2, 0.7) & (_fract(b * Hz / 0.04) < 0.45), accent)
     return col
 
 
@@ -263,7 +300,9 @@ def _shade(scene, boxes, o, d):
     p = o + t[:, None] * d
     floor = (~on_box) & (axis == 2) & (normal_sign > 0)
     ceiling = (~on_box) & (axis == 2) & (normal_sign < 0)
-    mat = jnp.where(on_box, boxes["index"][best], jnp.where(floor, B, jnp.where(ceiling, B + 2, B + 1)))
+    mat = jnp.where(
+        on_box, boxes["index"][best], jnp.where(floor, B, jnp.where(ceiling, B + 2, B + 1))
+    )
     blo = jnp.where(on_box[:, None], lo[best], 0.0)
     bhi = jnp.where(on_box[:, None], hi[best], room)
     size = bhi - blo
@@ -276,27 +315,38 @@ def _shade(scene, boxes, o, d):
     su = jnp.where(axis == 0, size[:, 1], size[:, 0])
     sv = jnp.where(axis == 2, size[:, 1], size[:, 2])
 
-    g = lambda k: scene[k][mat]
-    base = g("rgb") + (g("rgb2") - g("rgb")) * _pattern(g("pattern"), u, v, g("scale"))[:, None]
+    material_of = lambda name: scene[name][mat]
+    base = (
+        material_of("rgb")
+        + (material_of("rgb2") - material_of("rgb"))
+        * _pattern(material_of("pattern"), u, v, material_of("scale"))[:, None]
+    )
     is_top = on_box & (axis == 2) & (normal_sign > 0)
-    top_decal = g("top_decal")
-    top_col = jnp.where((top_decal == _TOP["plates"])[:, None], base, g("rgb_top"))
+    top_decal = material_of("top_decal")
+    top_col = jnp.where((top_decal == _TOP["plates"])[:, None], base, material_of("rgb_top"))
     col = jnp.where(is_top[:, None], top_col, base)
 
-    # Front-relative coordinates: a across (viewer's left to right), b up, c depth from the front edge.
-    front = g("front")
+    # Front-relative coordinates: a across (viewer's left to right), b up, c depth from the
+    # front edge.
+    front = material_of("front")
     f_axis = jnp.where(front < 2, 0, 1)
     f_pos = (front == 0) | (front == 2)
     sx, sy, sz = size[:, 0], size[:, 1], size[:, 2]
-    a = jnp.select([front == 0, front == 1, front == 2], [qy / sy, 1 - qy / sy, 1 - qx / sx], qx / sx)
-    c = jnp.select([front == 0, front == 1, front == 2], [1 - qx / sx, qx / sx, 1 - qy / sy], qy / sy)
+    a = jnp.select(
+        [front == 0, front == 1, front == 2], [qy / sy, 1 - qy / sy, 1 - qx / sx], qx / sx
+    )
+    c = jnp.select(
+        [front == 0, front == 1, front == 2], [1 - qx / sx, qx / sx, 1 - qy / sy], qy / sy
+    )
     W = jnp.where(f_axis == 0, sy, sx)
     D = jnp.where(f_axis == 0, sx, sy)
     b = qz / sz
     is_front = on_box & (axis == f_axis) & ((normal_sign > 0) == f_pos)
-    accent = g("accent")
+    accent = material_of("accent")
     col = jnp.where(is_top[:, None], _top_decals(col, top_decal, a, c, W, D, accent), col)
-    col = jnp.where(is_front[:, None], _front_decals(col, g("front_decal"), a, b, W, sz, accent), col)
+    col = jnp.where(
+        is_front[:, None], _front_decals(col, material_of("front_decal"), a, b, W, sz, accent), col
+    )
 
     # Lighting: diffuse from a fixed direction, brighter floor, dim ceiling.
     n = jax.nn.one_hot(axis, 3) * normal_sign[:, None]
@@ -310,7 +360,9 @@ def _shade(scene, boxes, o, d):
     flo, fhi = scene["floor_lo"], scene["floor_hi"]
     gap = jnp.maximum(jnp.maximum(flo[None] - p[:, None, :2], p[:, None, :2] - fhi[None]), 0.0)
     dbox = jnp.hypot(gap[..., 0], gap[..., 1]).min(-1)
-    dwall = jnp.minimum(jnp.minimum(p[:, 0], room[0] - p[:, 0]), jnp.minimum(p[:, 1], room[1] - p[:, 1]))
+    dwall = jnp.minimum(
+        jnp.minimum(p[:, 0], room[0] - p[:, 0]), jnp.minimum(p[:, 1], room[1] - p[:, 1])
+    )
     ao = 1.0 - 0.4 * jnp.exp(-jnp.minimum(dbox, dwall) / 0.12)
     light = light * jnp.where(floor, ao, 1.0)
     light = light * (0.8 + 0.2 * jnp.exp(-t / 5.0))
@@ -349,18 +401,27 @@ def _visible_boxes(scene, T_world_rgb) -> np.ndarray:
     cam = np.einsum("fji,fnkj->fnki", R, pts[None] - o[:, None, None])  # [F, n, 8, 3]
     x, y, z = cam[..., 0], cam[..., 1], cam[..., 2]
     slack = 0.02  # metres: keeps boxes grazing a frustum plane
-    outside = ((z < 0.01).all(-1) | (x > z + slack).all(-1) | (-x > z + slack).all(-1)
-               | (y > z + slack).all(-1) | (-y > z + slack).all(-1))
+    outside = (
+        (z < 0.01).all(-1)
+        | (x > z + slack).all(-1)
+        | (-x > z + slack).all(-1)
+        | (y > z + slack).all(-1)
+        | (-y > z + slack).all(-1)
+    )
     return np.flatnonzero(~outside.all(0))
 
 
 def _box_subset(scene, idx):
-    k = max(_CULL_PAD, -(-len(idx) // _CULL_PAD) * _CULL_PAD)
+    size = max(_CULL_PAD, -(-len(idx) // _CULL_PAD) * _CULL_PAD)
     # Padding rows point at the first padding box of the table: invalid, never hit.
-    full = np.concatenate([idx, np.full(k - len(idx), scene["n_boxes"])]).astype(np.int32)
-    return {"lo": jnp.asarray(scene["lo"][full]), "hi": jnp.asarray(scene["hi"][full]),
-            "valid": jnp.asarray(scene["valid"][full]), "sid": jnp.asarray(scene["sid"][full]),
-            "index": jnp.asarray(full)}
+    full = np.concatenate([idx, np.full(size - len(idx), scene["n_boxes"])]).astype(np.int32)
+    return {
+        "lo": jnp.asarray(scene["lo"][full]),
+        "hi": jnp.asarray(scene["hi"][full]),
+        "valid": jnp.asarray(scene["valid"][full]),
+        "sid": jnp.asarray(scene["sid"][full]),
+        "index": jnp.asarray(full),
+    }
 
 
 _SCENES: dict[int, tuple] = {}
@@ -376,33 +437,48 @@ def _scene(kitchen):
     return hit[1]
 
 
-def render_frames(kitchen: world.Kitchen, T_world_rgb, image_size: int, *, ss: int = 1, batch: int = 32,
-                  progress=None):
+def render_frames(
+    kitchen: world.Kitchen,
+    T_world_rgb,
+    image_size: int,
+    *,
+    ss: int = 1,
+    batch: int = 32,
+    progress=None,
+):
     """Renders poses [N, 4, 4]: (rgb uint8 [N, H, W, 3], station ids int16 [N, H, W]).
 
-    `progress` (e.g. a tqdm bar) gets `.update(k)` after each batch.
+    `progress` (e.g. a tqdm bar) gets `.update(count)` after each batch.
     """
-    T = np.asarray(T_world_rgb, np.float32)
-    if T.ndim != 3 or T.shape[1:] != (4, 4):
-        raise ValueError(f"render_frames wants poses [N, 4, 4], got {T.shape}")
+    poses = np.asarray(T_world_rgb, np.float32)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise ValueError(f"render_frames wants poses [N, 4, 4], got {poses.shape}")
     scene = _scene(kitchen)
-    tables = {k: v for k, v in scene.items() if k not in ("lo", "hi", "valid", "sid", "n_boxes")}
+    tables = {
+        name: v for name, v in scene.items() if name not in ("lo", "hi", "valid", "sid", "n_boxes")
+    }
     rgbs, sids, pending = [], [], []
 
     def collect():
-        rgb, sid, k = pending.pop(0)
-        rgbs.append(np.asarray(rgb)[:k])
-        sids.append(np.asarray(sid)[:k])
+        rgb, sid, count = pending.pop(0)
+        rgbs.append(np.asarray(rgb)[:count])
+        sids.append(np.asarray(sid)[:count])
         if progress is not None:
-            progress.update(k)
+            progress.update(count)
 
-    for i in range(0, len(T), batch):
-        chunk = T[i: i + batch]
-        k = len(chunk)
+    for i in range(0, len(poses), batch):
+        chunk = poses[i : i + batch]
+        count = len(chunk)
         # A fixed batch shape: one compilation per (number of boxes in view, image size).
-        chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - k, 0)]) if k < batch else chunk
+        chunk = (
+            np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, 0)])
+            if count < batch
+            else chunk
+        )
         boxes = _box_subset(scene, _visible_boxes(scene, chunk.astype(np.float64)))
-        pending.append((*_render_batch(tables, boxes, jnp.asarray(chunk), int(image_size), int(ss)), k))
+        pending.append(
+            (*_render_batch(tables, boxes, jnp.asarray(chunk), int(image_size), int(ss)), count)
+        )
         # Dispatch is asynchronous: keep a few batches in flight so the cores stay busy.
         if len(pending) > _IN_FLIGHT:
             collect()
@@ -419,8 +495,8 @@ def render_view(kitchen: world.Kitchen, T_world_rgb, image_size: int) -> np.ndar
     The camera has the upright image's axes (x right, y down, z forward) and a
     90 degree field of view; a robot's camera in navigation renders through this.
     """
-    T = np.asarray(T_world_rgb, np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"render_view wants one pose [4, 4], got {T.shape}")
-    rgb, _ = render_frames(kitchen, T[None], image_size, batch=1)
+    pose = np.asarray(T_world_rgb, np.float64)
+    if pose.shape != (4, 4):
+        raise ValueError(f"render_view wants one pose [4, 4], got {pose.shape}")
+    rgb, _ = render_frames(kitchen, pose[None], image_size, batch=1)
     return rgb[0]

@@ -13,12 +13,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from slapjax.sim import language, motion, render, world
+from slapjax.sim import furniture, language, motion, render, world
 
 MIN_FRACTION = 0.03
 
 
-def sample_poses(kitchen: world.Kitchen, n: int, rng: np.random.Generator, station_fraction: float = 0.6):
+def sample_poses(
+    kitchen: world.Kitchen, n: int, rng: np.random.Generator, station_fraction: float = 0.6
+):
     """T_world_rgb [n, 4, 4]."""
     walk = kitchen.walkable()
     free = np.argwhere(walk)
@@ -26,30 +28,34 @@ def sample_poses(kitchen: world.Kitchen, n: int, rng: np.random.Generator, stati
     pos, yaw, pitch = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
     for i in range(n):
         if rng.random() < station_fraction:
-            st = kitchen.stations[names[int(rng.integers(len(names)))]]
-            nrm = np.array(world.FRONTS[st.front], np.float64)
-            lateral = np.array([-nrm[1], nrm[0]])
-            pos[i, :2] = st.stand + lateral * rng.uniform(-0.15, 0.15) + nrm * rng.uniform(-0.05, 0.15)
-            yaw[i] = st.facing_yaw() + rng.normal(0, 0.35)
+            station = kitchen.stations[names[int(rng.integers(len(names)))]]
+            normal = np.array(furniture.FRONTS[station.front], np.float64)
+            lateral = np.array([-normal[1], normal[0]])
+            pos[i, :2] = (
+                station.stand
+                + lateral * rng.uniform(-0.15, 0.15)
+                + normal * rng.uniform(-0.05, 0.15)
+            )
+            yaw[i] = station.facing_yaw() + rng.normal(0, 0.35)
             pitch[i] = rng.uniform(0.2, 1.0)
         else:
-            j, k = free[int(rng.integers(len(free)))]
-            pos[i, :2] = (np.array([k, j]) + rng.uniform(0, 1, 2)) * world.GRID_RESOLUTION
+            row, col = free[int(rng.integers(len(free)))]
+            pos[i, :2] = (np.array([col, row]) + rng.uniform(0, 1, 2)) * world.GRID_RESOLUTION
             yaw[i] = rng.uniform(-np.pi, np.pi)
             pitch[i] = rng.uniform(0.1, 0.7)
         pos[i, 2] = rng.uniform(1.5, 1.75)
     roll = rng.normal(0, 0.03, n)
-    T = np.zeros((n, 4, 4))
-    T[:, :3, :3] = motion.camera_rotation(yaw, pitch, roll)
-    T[:, :3, 3] = pos
-    T[:, 3, 3] = 1
-    return T
+    T_world_rgb = np.zeros((n, 4, 4))
+    T_world_rgb[:, :3, :3] = motion.camera_rotation(yaw, pitch, roll)
+    T_world_rgb[:, :3, 3] = pos
+    T_world_rgb[:, 3, 3] = 1
+    return T_world_rgb
 
 
 def stations_in_view(kitchen: world.Kitchen, station_map: np.ndarray):
     """[(kind, colour, where)] for the stations filling >= MIN_FRACTION of a view, largest first."""
     names = render.station_names(kitchen)
-    h, w = station_map.shape
+    width = station_map.shape[1]
     out = []
     for idx in np.unique(station_map):
         if idx < 0:
@@ -58,29 +64,43 @@ def stations_in_view(kitchen: world.Kitchen, station_map: np.ndarray):
         frac = mask.mean()
         if frac < MIN_FRACTION:
             continue
-        cx = np.nonzero(mask)[1].mean() / w
-        where = "left" if cx < 1 / 3 else ("right" if cx > 2 / 3 else "centre")
-        st = kitchen.stations[names[int(idx)]]
-        out.append((frac, st.kind, st.colour, where))
-    out.sort(key=lambda x: -x[0])
+        centre_x = np.nonzero(mask)[1].mean() / width
+        where = "left" if centre_x < 1 / 3 else ("right" if centre_x > 2 / 3 else "centre")
+        station = kitchen.stations[names[int(idx)]]
+        out.append((frac, station.kind, station.colour, where))
+    out.sort(key=lambda seen: -seen[0])
     return [(kind, colour, where) for _, kind, colour, where in out]
 
 
-def describe(kitchen: world.Kitchen, station_map: np.ndarray, rng: np.random.Generator | None = None) -> str:
+def describe(
+    kitchen: world.Kitchen, station_map: np.ndarray, rng: np.random.Generator | None = None
+) -> str:
     """The caption of a view (canonical wording when `rng` is None)."""
-    return language.caption(stations_in_view(kitchen, station_map), kitchen.wall_colour, kitchen.floor_words(), rng)
+    return language.caption(
+        stations_in_view(kitchen, station_map), kitchen.wall_colour, kitchen.floor_words(), rng
+    )
 
 
-def captioned_views(kitchen: world.Kitchen, n: int, image_size: int, rng: np.random.Generator, *,
-                    variants: int = 0, station_fraction: float = 0.6):
+def captioned_views(
+    kitchen: world.Kitchen,
+    n: int,
+    image_size: int,
+    rng: np.random.Generator,
+    *,
+    variants: int = 0,
+    station_fraction: float = 0.6,
+):
     """(images uint8 [n, S, S, 3], canonical captions [n], training wordings [n][variants])."""
-    T = sample_poses(kitchen, n, rng, station_fraction)
+    T_world_rgb = sample_poses(kitchen, n, rng, station_fraction)
     # Render views that look the same way together: each batch then tests only the boxes in view.
-    heading = np.arctan2(T[:, 1, 2], T[:, 0, 2])
-    cell = np.floor(T[:, :2, 3] / 1.5) @ np.array([1.0, 100.0])
+    heading = np.arctan2(T_world_rgb[:, 1, 2], T_world_rgb[:, 0, 2])
+    cell = np.floor(T_world_rgb[:, :2, 3] / 1.5) @ np.array([1.0, 100.0])
     order = np.lexsort((cell, np.round(heading / (np.pi / 4))))
-    images, maps = np.empty((n, image_size, image_size, 3), np.uint8), np.empty((n, image_size, image_size), np.int16)
-    images[order], maps[order] = render.render_frames(kitchen, T[order], image_size)
-    canonical = [describe(kitchen, m) for m in maps]
-    wordings = [[describe(kitchen, m, rng) for _ in range(variants)] for m in maps]
+    images = np.empty((n, image_size, image_size, 3), np.uint8)
+    maps = np.empty((n, image_size, image_size), np.int16)
+    images[order], maps[order] = render.render_frames(kitchen, T_world_rgb[order], image_size)
+    canonical = [describe(kitchen, station_map) for station_map in maps]
+    wordings = [
+        [describe(kitchen, station_map, rng) for _ in range(variants)] for station_map in maps
+    ]
     return images, canonical, wordings

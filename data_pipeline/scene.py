@@ -1,0 +1,226 @@
+"""A prepared scene: `DATA_DIR/scenes/<take_name>/` = `scene.json` + `frames/`.
+
+`python -m data_pipeline prepare` writes scenes (`data_pipeline.prepare`) and
+`python -m data_pipeline build` reads them (`load_scenes`, here). One scene is
+one take; its frames are `frames/<index:06d>.jpg`, square JPEGs of side
+`image_size`.
+
+scene.json (every position in the world frame, metres, +z up):
+
+  take_name, take_uid      str
+  kitchen                  str "<university_name>/<physical_setting_uid>"
+  university, physical_setting_uid   str, the two parts of `kitchen`
+  scenario                 str, takes.json `task_name` (e.g. "Cooking Noodles")
+  fps                      float, the video container's frame rate
+  pose_source              "T_world_device@T_device_rgb" (RGB camera, from
+                           online_calibration.jsonl) or "T_world_device"
+                           (no calibration: the device frame is used)
+  image_size               int, side of the square JPEGs
+  aria_id                  str, the ego camera id (e.g. "aria01")
+  source                   {video, trajectory, calibration, timesync}: the
+                           input files, relative to --root (calibration may be null)
+  frames                   kept frames, by index:
+      index                int, video frame index
+      time_s               float, index / fps (the keystep time base)
+      file                 str, "frames/<index:06d>.jpg" relative to the scene
+      position             [x, y, z] camera centre
+      yaw                  float rad, the egocentric frame's heading
+                           (`slapjax.geometry.ego_frame`)
+      speed                float m/s, device speed
+      task                 str id of the task whose segment covers the frame
+                           (several: the segment that starts first), or null
+  tasks                    kept tasks, by first segment start:
+      id                   str(step_unique_id)
+      description          str, the keystep name
+      rephrasings          [str]
+      mean                 [x, y, z] region mean
+      sigma                float m, region sigma on the ground plane
+      frames               [int] video frame `index` values of the kept frames
+                           inside the task's segments (a frame may be in
+                           several tasks)
+      num_still_frames     int, still frames the region was fitted to
+      segments             [[start_s, end_s], ...] clipped to the video
+  dropped_tasks            [{id, description, reason, num_still_frames}]
+  stats                    counts: video_frames, timesync_frames, frames
+                           (= the smaller two), frames_without_pose,
+                           still_frames, kept_frames, frame_stride,
+                           velocity_threshold, min_still_frames
+
+What the builder needs is checked (`check_scene`): the fields take_name,
+take_uid, kitchen, image_size, frames and tasks; per frame index, file,
+position and yaw; per task id, description, mean and sigma (rephrasings
+optional). Every other field is informative.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from collections.abc import Sequence
+
+from absl import logging
+
+SCENES_DIR = "scenes"
+SCENE_FILE = "scene.json"
+# The two values of `pose_source`.
+POSE_RGB = "T_world_device@T_device_rgb"
+POSE_DEVICE = "T_world_device"
+
+
+class SceneError(ValueError):
+    """A prepared scene is missing, unreadable or malformed (one line per problem)."""
+
+    def __init__(self, problems: Sequence[str]):
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_scene(scene, path: pathlib.Path) -> list[str]:
+    """Problems with one scene.json dict, each naming the file and field."""
+    if not isinstance(scene, dict):
+        return [f"{path}: expected a JSON object, got {type(scene).__name__}"]
+    problems = []
+    for key in ("take_name", "take_uid", "kitchen", "image_size", "frames", "tasks"):
+        if key not in scene:
+            problems.append(f"{path}: missing field {key!r}")
+    if problems:
+        return problems
+    for key in ("take_name", "kitchen"):
+        if not isinstance(scene[key], str) or not scene[key]:
+            problems.append(f"{path}: field {key!r} must be a non-empty string, got {scene[key]!r}")
+    if scene["take_name"] != path.parent.name:
+        problems.append(
+            f"{path}: take_name {scene['take_name']!r} differs from its folder {path.parent.name!r}"
+        )
+    size = scene["image_size"]
+    if not isinstance(size, int) or isinstance(size, bool) or size <= 0:
+        problems.append(f"{path}: field 'image_size' must be a positive integer, got {size!r}")
+
+    def check_vec(where, v):
+        if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
+            problems.append(f"{path}: {where} must be 3 finite numbers, got {v!r}")
+
+    frames = scene["frames"]
+    if not isinstance(frames, list):
+        problems.append(f"{path}: field 'frames' must be a list")
+        frames = []
+    seen_index = set()
+    for i, f in enumerate(frames):
+        where = f"frames[{i}]"
+        if not isinstance(f, dict):
+            problems.append(f"{path}: {where} must be an object")
+            continue
+        missing = [k for k in ("index", "file", "position", "yaw") if k not in f]
+        if missing:
+            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
+            continue
+        if not isinstance(f["index"], int) or isinstance(f["index"], bool) or f["index"] < 0:
+            problems.append(
+                f"{path}: {where}.index must be a non-negative integer, got {f['index']!r}"
+            )
+        elif f["index"] in seen_index:
+            problems.append(f"{path}: {where}.index {f['index']} appears twice")
+        else:
+            seen_index.add(f["index"])
+        if not isinstance(f["file"], str) or not f["file"]:
+            problems.append(f"{path}: {where}.file must be a relative path, got {f['file']!r}")
+        check_vec(f"{where}.position", f["position"])
+        if not _is_number(f["yaw"]):
+            problems.append(f"{path}: {where}.yaw must be a finite number, got {f['yaw']!r}")
+        if f.get("task") is not None and not isinstance(f["task"], str):
+            problems.append(
+                f"{path}: {where}.task must be a task id string or null, got {f['task']!r}"
+            )
+
+    tasks = scene["tasks"]
+    if not isinstance(tasks, list):
+        problems.append(f"{path}: field 'tasks' must be a list")
+        tasks = []
+    ids = set()
+    for k, t in enumerate(tasks):
+        where = f"tasks[{k}]"
+        if not isinstance(t, dict):
+            problems.append(f"{path}: {where} must be an object")
+            continue
+        missing = [key for key in ("id", "description", "mean", "sigma") if key not in t]
+        if missing:
+            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
+            continue
+        if not isinstance(t["id"], str) or not t["id"]:
+            problems.append(f"{path}: {where}.id must be a non-empty string, got {t['id']!r}")
+        elif t["id"] in ids:
+            problems.append(f"{path}: {where}.id {t['id']!r} appears twice")
+        ids.add(t["id"])
+        if not isinstance(t["description"], str):
+            problems.append(f"{path}: {where}.description must be a string")
+        reph = t.get("rephrasings", [])
+        if not (isinstance(reph, list) and all(isinstance(r, str) for r in reph)):
+            problems.append(f"{path}: {where}.rephrasings must be a list of strings")
+        check_vec(f"{where}.mean", t["mean"])
+        if not (_is_number(t["sigma"]) and t["sigma"] > 0):
+            problems.append(
+                f"{path}: {where}.sigma must be a positive finite number, got {t['sigma']!r}"
+            )
+    return problems
+
+
+def load_scenes(data_dir) -> list[dict]:
+    """All scenes under `data_dir/scenes/`, checked, sorted by take name.
+
+    Each scene dict gets `_dir`, its folder. Raises SceneError listing every
+    problem found (all scenes are checked before failing, so one run reports
+    them all).
+    """
+    root = pathlib.Path(data_dir) / SCENES_DIR
+    if not root.is_dir():
+        raise SceneError(
+            [
+                f"{root}: no such folder (expected prepared scenes from "
+                "`python -m data_pipeline prepare`)"
+            ]
+        )
+    scenes, problems = [], []
+    # Dot-folders are prepare's temporaries (".<take>.*.tmp", ".<take>.old-*").
+    for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        path = folder / SCENE_FILE
+        if not path.is_file():
+            # A folder left without scene.json is prepare's temporary; skip it quietly.
+            logging.warning("%s: no %s, skipped", folder, SCENE_FILE)
+            continue
+        try:
+            scene = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            problems.append(f"{path}: unreadable: {e}")
+            continue
+        found = check_scene(scene, path)
+        if found:
+            problems.extend(found)
+            continue
+        missing = [f["file"] for f in scene["frames"] if not (folder / f["file"]).is_file()]
+        if missing:
+            problems.append(
+                f"{path}: {len(missing)} frame file(s) missing, e.g. {folder / missing[0]}"
+            )
+            continue
+        scene = dict(scene, frames=sorted(scene["frames"], key=lambda f: f["index"]))
+        scene["_dir"] = folder
+        scenes.append(scene)
+    sizes = {s["image_size"] for s in scenes}
+    if len(sizes) > 1:
+        by_size = {
+            size: [s["take_name"] for s in scenes if s["image_size"] == size] for size in sizes
+        }
+        problems.append(
+            f"{root}: scenes have different image_size values {by_size}; "
+            "prepare them all at one size"
+        )
+    if problems:
+        raise SceneError(problems)
+    if not scenes:
+        raise SceneError([f"{root}: no prepared scenes found"])
+    return scenes

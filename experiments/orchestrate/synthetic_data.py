@@ -1,0 +1,135 @@
+"""Making the synthetic kitchens' data and CLIP on demand, for experiments and the demo.
+
+Each step runs only when its output is missing, so a second `make demo` or
+`make train EXP=synthetic` reuses what the first one made:
+
+    ROOT/egoexo/      the kitchens in the Ego-Exo4D layout (`data_pipeline synth`)
+    ROOT/prepared/   prepared scenes (`data_pipeline prepare`, the real reader)
+    ROOT/tfds/       the TFDS dataset of rectified examples (`data_pipeline build`)
+
+The data steps call the functions behind those commands
+(`data_pipeline.synth.dataset.generate`, `data_pipeline.prepare.prepare`,
+`data_pipeline.builder.build`) and print what the commands print, each after a
+line with the flags of the equivalent command. The synthetic CLIP is
+pretrained through its command's entry point, `slapjax.clip_pretrain.main`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from data_pipeline import builder, egoexo
+from data_pipeline import egoexo_layout as layout
+from data_pipeline import prepare as prepare_lib
+from data_pipeline.scene import SCENES_DIR
+from data_pipeline.synth import dataset as synth
+from slapjax import clip_pretrain, input_pipeline
+from slapjax.train import TrainingError
+
+
+def _announce(what: str, flags: list[str]) -> None:
+    print(f"[synthetic] {what}: {' '.join(flags)}", flush=True)
+
+
+def _has_dataset(tfds_dir: str) -> bool:
+    """Whether `build` already wrote a complete dataset below `tfds_dir`."""
+    try:
+        return (input_pipeline.dataset_dir(tfds_dir) / input_pipeline.TASK_TABLE).exists()
+    except (FileNotFoundError, ValueError):
+        return False
+
+
+def make_kitchens(
+    raw: str, *, kitchens: int, takes_per_kitchen: int, image_size: int, seed: int
+) -> None:
+    """`python -m data_pipeline synth` into `raw`."""
+    what = "synthetic kitchens"
+    _announce(
+        what,
+        ["--out", raw, "--kitchens", str(kitchens), "--takes-per-kitchen", str(takes_per_kitchen)]
+        + ["--seed", str(seed), "--image-size", str(image_size)],
+    )
+    t0 = time.time()
+    try:
+        summary = synth.generate(
+            raw,
+            kitchens=kitchens,
+            takes_per_kitchen=takes_per_kitchen,
+            seed=seed,
+            image_size=image_size,
+        )
+    except ValueError as e:
+        raise TrainingError(f"{what} failed: {e}") from e
+    print(synth.summary_line(summary, raw, time.time() - t0))
+
+
+def prepare_scenes(raw: str, prepared: str, *, image_size: int) -> None:
+    """`python -m data_pipeline prepare` of `raw` (with its rephrasings) into `prepared`."""
+    what = "prepare scenes"
+    rephrasings = os.path.join(raw, layout.REPHRASINGS_JSON)
+    _announce(
+        what,
+        ["--root", raw, "--out", prepared, "--image-size", str(image_size)]
+        + ["--rephrasings", rephrasings],
+    )
+    options = prepare_lib.PrepareOptions(image_size=image_size, rephrasings=rephrasings)
+    try:
+        summary = prepare_lib.prepare(raw, prepared, options)
+    except (ValueError, egoexo.EgoExoError) as e:
+        raise TrainingError(f"{what} failed: {e}") from e
+    for line in summary.lines():
+        print(line)
+    if summary.exit_status:
+        raise TrainingError(
+            f"{what} failed: {len(summary.problems)} problem(s) (see the error lines above)"
+        )
+
+
+def build_dataset(prepared: str, tfds_dir: str, *, seed: int) -> None:
+    """`python -m data_pipeline build` of `prepared` into `tfds_dir`."""
+    what = "build TFDS dataset"
+    _announce(what, ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)])
+    try:
+        path = builder.build(prepared, tfds_dir, seed=seed)
+    except (FileExistsError, ValueError) as e:  # builder.SceneError is a ValueError
+        raise TrainingError(f"{what} failed: {e}") from e
+    print(builder.summary_line(path))
+
+
+def ensure_data(
+    root: str,
+    *,
+    kitchens: int,
+    takes_per_kitchen: int,
+    image_size: int,
+    seed: int = 0,
+) -> str:
+    """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir."""
+    raw, prepared, tfds_dir = (os.path.join(root, d) for d in ("egoexo", "prepared", "tfds"))
+    if not os.path.exists(os.path.join(raw, layout.TAKES_JSON)):
+        make_kitchens(
+            raw,
+            kitchens=kitchens,
+            takes_per_kitchen=takes_per_kitchen,
+            image_size=image_size,
+            seed=seed,
+        )
+    if not os.path.exists(os.path.join(prepared, SCENES_DIR)):
+        prepare_scenes(raw, prepared, image_size=image_size)
+    if not _has_dataset(tfds_dir):
+        build_dataset(prepared, tfds_dir, seed=seed)
+    return tfds_dir
+
+
+def ensure_clip(root: str, clip_run: str) -> str:
+    """Pretrains the synthetic CLIP into `clip_run/clip` when it is missing; returns that folder."""
+    folder = os.path.join(clip_run, "clip")
+    if not os.path.exists(os.path.join(folder, "config.json")):
+        what = "pretrain the synthetic CLIP"
+        argv = ["--data", os.path.join(root, "egoexo"), "--out", clip_run]
+        _announce(what, argv)
+        rc = clip_pretrain.main(argv)
+        if rc:
+            raise TrainingError(f"{what} failed (exit status {rc}); command: {' '.join(argv)}")
+    return folder
