@@ -22,7 +22,7 @@ COMMANDS = {
     "export": ("slapjax.export.cli", "export a run for the PyTorch service"),
     "predict": ("slapjax.export.predict_cli", "predict a task region from an image with an export"),
     "navigate": (
-        "slapjax.navigation",
+        "slapjax.navigation.cli",
         "task-directed navigation episodes in the synthetic kitchens",
     ),
     "demo": ("experiments.orchestrate.demo", "the whole method end to end on the synthetic kitchens"),

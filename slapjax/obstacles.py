@@ -6,7 +6,7 @@
     task_obstacle = convex_hull(points)
 
 A region's ground-plane footprint is the disc of radius sigma_bound * sigma
-around its mean (the regions are isotropic in the plane, see DESIGN.md). The
+around its mean (the regions are isotropic: one sigma in every direction). The
 hull covers the bounded regions and the floor a person walks over between
 them; `TaskObstacle.union` is the bounded regions alone, for callers that
 want to keep the in-between floor.
@@ -18,7 +18,7 @@ that would cut a sliver off every region. Hull and union are computed by
 scipy (ConvexHull) and shapely (buffer, unary_union), not by hand.
 
 Everything here takes (mu, sigma) arrays and is pure geometry; `from_image`
-wraps a `predictor.SlapModel` for the whole algorithm from one image. Polygons
+wraps a `slapjax.run.Run` for the whole algorithm from one image. Polygons
 are in the egocentric frame of the image (x forward, y left) unless a camera
 pose (origin, yaw) is given, then also in the world frame.
 """
@@ -182,7 +182,7 @@ def from_image(
 ) -> TaskObstacle:
     """Algorithm 1 end to end: one image [H, W, 3] and a task set -> TaskObstacle.
 
-    `model` is a `predictor.SlapModel` (anything with `predict(images, texts)`).
+    `model` is a `slapjax.run.Run` (anything with `predict(images, texts)`).
     """
     if not tasks:
         raise ValueError("from_image needs at least one task")

@@ -1,10 +1,14 @@
-"""Navigation: exact clearance, paths that keep out of inflated obstacles, clear failures, episodes."""
+"""Navigation: exact clearance, paths that keep out of inflated obstacles, clear failures, episodes,
+figures and the report."""
+
+import json
 
 import numpy as np
 import pytest
 import shapely
 
 from slapjax import geometry, navigation, obstacles
+from slapjax.navigation import cli
 
 RES = 0.1
 
@@ -106,6 +110,11 @@ def test_nearest_keysteps_for_the_papers_task_set():
         "Heat oil in the skillet on the stove",
         "Wash the tomatoes in the sink",
     ]
+    # The demo kitchen: the first one listed with a task of every kind of the task set.
+    sinkless = [{**t, "kitchen": "a"} for t in tasks if t["kind"] != "sink"]
+    key, nearest = navigation.demo_tasks(["a", "k"], sinkless + tasks, keysteps)
+    assert key == "k" and [t["index"] for t in nearest] == [t["index"] for t in got]
+    assert navigation.demo_tasks(["a"], sinkless, keysteps) is None
 
 
 class OracleModel:
@@ -136,7 +145,7 @@ def kitchen():
     return world.make_kitchen(0, np.random.default_rng(0))
 
 
-def test_episode_loop_with_an_oracle_predictor(kitchen):
+def test_episode_loop_with_an_oracle_predictor(kitchen, tmp_path):
     names = sorted(kitchen.stations)
     tasks = [
         {
@@ -150,7 +159,19 @@ def test_episode_loop_with_an_oracle_predictor(kitchen):
     ]
     model = OracleModel({t["description"]: (t["mean"], t["sigma"]) for t in tasks})
     for start_mode in navigation.START_MODES:
-        check_oracle_episodes(model, kitchen, tasks, start_mode)
+        episodes = check_oracle_episodes(model, kitchen, tasks, start_mode)
+    # A figure of the last batch's first episode and the report around it.
+    figure = str(tmp_path / "episode_00.png")
+    navigation.plot_episode(episodes[0], kitchen, navigation.grid_from_kitchen(kitchen), figure)
+    summary = navigation.summarize(episodes)
+    setup = dict(command="test", workdir="w", step=1, seed=0, start="free", kitchens=[kitchen.key])
+    setup.update(robot_radius=0.25, camera_pitch=0.35, image_size=8)
+    rows = [e.summary() for e in episodes]
+    navigation.write_report(str(tmp_path), summary, rows, setup, [figure])
+    report = json.loads((tmp_path / "navigation.json").read_text())
+    assert list(report) == ["setup", "summary", "episodes"] and report["episodes"] == rows
+    assert "![episode_00.png](episode_00.png)" in (tmp_path / "navigation.md").read_text()
+    assert (tmp_path / "episode_00.png").stat().st_size > 0
 
 
 def check_oracle_episodes(model, kitchen, tasks, start_mode):
@@ -184,8 +205,9 @@ def check_oracle_episodes(model, kitchen, tasks, start_mode):
     assert episodes[0].image.shape == (8, 8, 3)
     for e in episodes:
         assert np.linalg.norm(e.start - e.true_mean) >= navigation.MIN_START_DISTANCE
+    return episodes
 
 
 def test_navigate_names_a_missing_run(tmp_path, capsys):
-    assert navigation.main(["--workdir", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
+    assert cli.main(["--workdir", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "not a training run" in capsys.readouterr().err

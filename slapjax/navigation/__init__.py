@@ -1,0 +1,232 @@
+"""Task-directed navigation in the synthetic kitchens (the paper's section V).
+
+    make navigate EXP=synthetic
+    python -m slapjax navigate --exp synthetic [--workdir runs/synthetic] [--episodes 100] \
+        [--seed 0] [--out runs/synthetic/navigation]
+
+An episode: a robot stands where a person could work (by default another
+station's standing spot, facing it, like the demonstrations' still frames;
+`--start free`: any free pose and heading) in a held-in kitchen and is given
+an unseen task. It renders its own egocentric view (the kitchens'
+renderer, camera at head height with a slight downward pitch, as the training
+frames are), predicts the task's region with the trained model, picks as goal
+the reachable cell nearest the predicted mean, and plans a collision-free path
+to it on an occupancy grid. The kitchens' ground truth
+(`synth_ground_truth.json`, read by `slapjax.sim.ground_truth`) gives the
+boxes; the truth for a task is its region in the dataset's task table
+(`tasks.json`: the Gaussian fitted to where the person stood).
+
+The grid (`grid`) keeps the robot's centre `radius + margin` from every box
+below 1.2 m and the walls, measured exactly; the planner (`planner`) finds
+shortest 8-connected paths with Dijkstra and checks each path exactly against
+the boxes; a collision is clearance below the robot radius.
+
+Metrics (navigation.json, navigation.md):
+  * success: the path ends within max(sigma_true, 0.3 m) of the true region's
+    mean on the ground plane. The synthetic regions are tight (sigma of a few
+    centimetres), so 0.3 m, about a robot's radius, is what "at the task" means.
+  * SPL (success weighted by path length): mean of S * l / max(p, l), with p
+    the path's length and l the shortest path from the start to the success
+    disc (on the same grid, so the grid's metric cancels).
+  * path ratio p / l over successful episodes, final distance to the true mean,
+    the predicted region's error, and collisions (must be 0).
+
+A task obstacle (`slapjax.obstacles`, built by `task_obstacles`) can be passed
+as a region to avoid: the cells within the robot radius (plus margin) of it are
+blocked.
+
+The package: grid, planner, episodes (views, episodes, starts, summary),
+task_obstacles, plots, report (navigation.json and .md), cli (the command);
+`navigate(workdir, ...)` runs it all and returns the episodes and the summary.
+"""
+
+from __future__ import annotations
+
+import os
+
+from slapjax import input_pipeline
+from slapjax.navigation.episodes import (
+    CAMERA_HEIGHT,
+    CAMERA_PITCH,
+    MIN_START_DISTANCE,
+    START_MODES,
+    SUCCESS_RADIUS,
+    Episode,
+    robot_camera,
+    run_episode,
+    run_episodes,
+    sample_start,
+    sample_station_start,
+    spl_term,
+    success_radius,
+    summarize,
+)
+from slapjax.navigation.grid import (
+    ROBOT_RADIUS,
+    Grid,
+    NavigationError,
+    grid_from_boxes,
+    grid_from_kitchen,
+    grid_from_occupancy,
+)
+from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
+from slapjax.navigation.plots import plot_episode, plot_obstacle
+from slapjax.navigation.report import write_report
+from slapjax.navigation.task_obstacles import (
+    TASK_SET,
+    demo_summary,
+    demo_tasks,
+    nearest_keystep_tasks,
+    obstacle_demo,
+)
+from slapjax.run import Run
+from slapjax.selection import Selection
+from slapjax.sim import ground_truth
+
+__all__ = [
+    "CAMERA_HEIGHT",
+    "CAMERA_PITCH",
+    "MIN_START_DISTANCE",
+    "ROBOT_RADIUS",
+    "START_MODES",
+    "SUCCESS_RADIUS",
+    "TASK_SET",
+    "Episode",
+    "Grid",
+    "NavigationError",
+    "PlanResult",
+    "Planner",
+    "collides",
+    "demo_summary",
+    "demo_tasks",
+    "grid_from_boxes",
+    "grid_from_kitchen",
+    "grid_from_occupancy",
+    "navigate",
+    "nearest_keystep_tasks",
+    "obstacle_demo",
+    "path_clearance",
+    "plot_episode",
+    "plot_obstacle",
+    "robot_camera",
+    "run_episode",
+    "run_episodes",
+    "sample_start",
+    "sample_station_start",
+    "spl_term",
+    "success_radius",
+    "summarize",
+    "write_report",
+]
+
+
+def _synthetic_root(config) -> str:
+    for field in ("synthetic", "smoke"):
+        if field in config and "root" in config[field]:
+            return config[field].root
+    raise NavigationError(
+        "the experiment names no synthetic kitchens (config.synthetic.root); navigation runs "
+        "in the synthetic kitchens only; pass --root"
+    )
+
+
+def _command(workdir, episodes, seed, out, root, plots, radius, start) -> str:
+    """The command line that runs what a `navigate(...)` call ran (for the report)."""
+    flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
+    flags += [f"--out {out}"] + ([f"--root {root}"] if root else [])
+    flags += [f"--plots {plots}", f"--radius {radius:g}", f"--start {start}"]
+    return "python -m slapjax navigate " + " ".join(flags)
+
+
+def navigate(
+    workdir: str,
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    out: str | None = None,
+    root: str | None = None,
+    plots: int = 4,
+    radius: float = ROBOT_RADIUS,
+    start: str = "station",
+    command: str | None = None,
+    progress: bool = True,
+) -> tuple[list[Episode], dict]:
+    """Navigation episodes of the trained run in `workdir`: (episodes, summary).
+
+    The run's experiment names the synthetic kitchens (`root` overrides) and
+    the dataset whose task table gives the unseen tasks; episodes happen in its
+    held-in kitchens (`slapjax.selection`). With `out`, also writes
+    navigation.json and navigation.md there, with `plots` episode figures and
+    the task-obstacle figure; `command` is the command line the report names
+    (default: the flags equivalent to this call).
+    """
+    if episodes < 1:
+        raise NavigationError(f"--episodes must be >= 1, got {episodes}")
+    run = Run.from_workdir(workdir)
+    config = run.config
+    try:
+        truth = ground_truth.load(root or _synthetic_root(config))
+    except ground_truth.GroundTruthError as e:
+        raise NavigationError(f"{e}; navigation needs the synthetic kitchens") from e
+    table = input_pipeline.load_task_table(config.data.dir)
+    held_in = sorted(set(Selection.from_config(config).kitchens_of(table)))
+    tasks = [t for t in table["tasks"] if not t["seen"] and t["kitchen"] in held_in]
+    if not tasks:
+        raise NavigationError(f"{config.data.dir}: no unseen task in a held-in kitchen ({held_in})")
+    image_size = int(config.data.image_size)
+    if out is not None:
+        os.makedirs(out, exist_ok=True)
+    result = run_episodes(
+        run,
+        truth.kitchens,
+        truth.heights,
+        tasks,
+        episodes=episodes,
+        seed=seed,
+        image_size=image_size,
+        radius=radius,
+        keep_images=plots if out is not None else 0,
+        progress=progress,
+        start_mode=start,
+    )
+    summary = summarize(result)
+    if out is None:
+        return result, summary
+
+    figures = []
+    for i, e in enumerate(result[:plots]):
+        kitchen = truth.kitchens[e.kitchen]
+        p = os.path.join(out, f"episode_{i:02d}.png")
+        plot_episode(e, kitchen, grid_from_kitchen(kitchen, radius=radius), p)
+        figures.append(p)
+    # The task obstacle in the first held-in kitchen with a stove task and a sink task.
+    demo = None
+    found = demo_tasks([k for k in held_in if k in truth.kitchens], table["tasks"], truth.keysteps)
+    if found is not None:
+        key, nearest = found
+        demo = obstacle_demo(
+            run,
+            truth.kitchens[key],
+            nearest,
+            image_size=image_size,
+            height=truth.heights.get(key, CAMERA_HEIGHT),
+            radius=radius,
+        )
+        p = os.path.join(out, "task_obstacle.png")
+        plot_obstacle(demo, truth.kitchens[key], p, ", and ".join(t for t, _ in TASK_SET))
+        figures.append(p)
+    setup = {
+        "command": command or _command(workdir, episodes, seed, out, root, plots, radius, start),
+        "workdir": workdir,
+        "step": run.step,
+        "seed": seed,
+        "start": start,
+        "kitchens": held_in,
+        "robot_radius": radius,
+        "camera_pitch": CAMERA_PITCH,
+        "image_size": image_size,
+        "success_radius": SUCCESS_RADIUS,
+        "task_obstacle": None if demo is None else demo_summary(demo),
+    }
+    write_report(out, summary, [e.summary() for e in result], setup, figures)
+    return result, summary

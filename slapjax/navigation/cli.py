@@ -1,0 +1,65 @@
+"""`python -m slapjax navigate`: a flag parser over `slapjax.navigation.navigate`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from slapjax import checkpoints, navigation, train
+from slapjax import config as config_lib
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m slapjax navigate",
+        description=navigation.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    train.add_experiment_flags(parser)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="report folder (default: WORKDIR/navigation)")
+    parser.add_argument("--root", default=None, help="synthetic root (default: the experiment's)")
+    parser.add_argument("--plots", type=int, default=4, help="episodes to plot")
+    parser.add_argument(
+        "--radius", type=float, default=navigation.ROBOT_RADIUS, help="robot radius (m)"
+    )
+    parser.add_argument(
+        "--start",
+        choices=navigation.START_MODES,
+        default="station",
+        help="where episodes start: at another station's spot facing it, as "
+        "the demonstrations' still frames do (default), or anywhere on the "
+        "free floor with any heading",
+    )
+    args = parser.parse_args(argv)
+    # The run folder holds its experiment's config: --exp only names the default folder.
+    workdir = args.workdir or os.path.join("runs", args.exp)
+    out = args.out or os.path.join(workdir, "navigation")
+    command = "python -m slapjax navigate " + " ".join(argv if argv is not None else sys.argv[1:])
+    try:
+        _, summary = navigation.navigate(
+            workdir,
+            episodes=args.episodes,
+            seed=args.seed,
+            out=out,
+            root=args.root,
+            plots=args.plots,
+            radius=args.radius,
+            start=args.start,
+            command=command,
+        )
+    except (
+        navigation.NavigationError,
+        config_lib.ConfigError,
+        train.TrainingError,
+        checkpoints.RunError,
+        FileNotFoundError,
+    ) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    print(f"report: {os.path.join(out, 'navigation.md')}")
+    return 0

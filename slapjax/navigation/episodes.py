@@ -1,0 +1,315 @@
+"""Navigation episodes: the robot's view, one episode, where episodes start, their summary.
+
+An episode: the robot renders its egocentric view (camera at head height with
+a slight downward pitch, as the training frames are), the model predicts the
+task's region, the goal is the reachable cell nearest the predicted mean, and
+the planner finds a path to it. Success, SPL and the other metrics are
+defined in `slapjax.navigation`'s docstring; `summarize` computes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from tqdm import tqdm
+
+from slapjax import geometry, obstacles
+from slapjax.navigation.grid import ROBOT_RADIUS, NavigationError, grid_from_kitchen
+from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
+from slapjax.sim import ground_truth, motion
+from slapjax.sim.render import render_view
+
+CAMERA_HEIGHT = ground_truth.DEFAULT_HEAD_HEIGHT  # m; when the ground truth has no head height
+CAMERA_PITCH = 0.35  # rad down: what the synthetic person's head does while still between stations
+SUCCESS_RADIUS = 0.3  # m
+MIN_START_DISTANCE = 1.0  # m from the true region's mean, so no episode starts at the goal
+START_MODES = ("station", "free")
+
+
+def robot_camera(xy, yaw: float, height: float = CAMERA_HEIGHT, pitch: float = CAMERA_PITCH):
+    """T_world_rgb [4, 4] of the robot's upright camera (x right, y down, z forward)."""
+    T = np.eye(4)
+    T[:3, :3] = motion.camera_rotation(yaw, pitch, 0.0)
+    T[:3, 3] = [xy[0], xy[1], height]
+    return T
+
+
+@dataclasses.dataclass
+class Episode:
+    kitchen: str
+    task_index: int
+    task: str
+    start: np.ndarray  # [2]
+    start_yaw: float
+    true_mean: np.ndarray  # [2] world
+    true_sigma: float
+    pred_mean: np.ndarray  # [2] world
+    pred_sigma: float
+    goal_in_region: bool  # the goal cell lies within sigma_bound * sigma of the predicted mean
+    plan: PlanResult
+    shortest: float  # shortest path to the success disc
+    shortest_path: np.ndarray | None
+    final_distance: float
+    success: bool
+    collision: bool
+    clearance: float
+    image: np.ndarray | None = None
+
+    def summary(self) -> dict:
+        """The episode's row of navigation.json."""
+        p = self.plan.length if self.plan.reachable else None
+        return {
+            "kitchen": self.kitchen,
+            "task_index": self.task_index,
+            "task": self.task,
+            "start": np.round(self.start, 3).tolist(),
+            "start_yaw": round(self.start_yaw, 4),
+            "true_mean": np.round(self.true_mean, 3).tolist(),
+            "true_sigma": round(self.true_sigma, 4),
+            "pred_mean": np.round(self.pred_mean, 3).tolist(),
+            "pred_sigma": round(self.pred_sigma, 4),
+            "pred_error": round(float(np.linalg.norm(self.pred_mean - self.true_mean)), 4),
+            "goal_in_region": self.goal_in_region,
+            "reachable": self.plan.reachable,
+            "reason": self.plan.reason,
+            "path_length": None if p is None else round(p, 4),
+            "shortest_length": round(self.shortest, 4),
+            "final_distance": round(self.final_distance, 4),
+            "success": self.success,
+            "spl": round(spl_term(self.success, p, self.shortest), 4),
+            "collision": self.collision,
+            "clearance": round(self.clearance, 4),
+        }
+
+
+def spl_term(success: bool, path_length, shortest: float) -> float:
+    if not success or path_length is None:
+        return 0.0
+    return float(shortest / max(path_length, shortest, 1e-9))
+
+
+def success_radius(true_sigma: float) -> float:
+    return max(float(true_sigma), SUCCESS_RADIUS)
+
+
+def run_episode(
+    model,
+    kitchen,
+    planner: Planner,
+    *,
+    task: str,
+    task_index: int,
+    true_mean,
+    true_sigma: float,
+    start_xy,
+    start_yaw: float,
+    image_size: int,
+    camera_height: float = CAMERA_HEIGHT,
+    sigma_bound: float = obstacles.SIGMA_BOUND,
+    render=None,
+    keep_image: bool = False,
+) -> Episode:
+    """One episode: view -> predicted region -> goal -> path -> checks.
+
+    `render(kitchen, T_world_rgb, image_size) -> uint8 [S, S, 3]` defaults to the
+    synthetic renderer; `model` is anything with `predict(images, texts)`.
+    """
+    render = render_view if render is None else render
+    T = robot_camera(start_xy, start_yaw, camera_height)
+    image = render(kitchen, T, image_size)
+    origin, yaw = geometry.ego_frame(T)
+    mu, sigma = model.predict(np.asarray(image)[None], [task])
+    pred_mean = geometry.ego_to_world(np.asarray(mu[0, 0], np.float64), origin, yaw)[:2]
+    pred_sigma = float(sigma[0, 0])
+    true_mean = np.asarray(true_mean, np.float64)[:2]
+
+    # The goal: the reachable cell nearest the predicted mean (inside the region when one is).
+    found = planner.nearest_reachable(start_xy, pred_mean)
+    if found is None:
+        plan = PlanResult(False, planner.start_problem(start_xy) or "no reachable cell")
+        goal_in_region = False
+    else:
+        goal, d_goal = found
+        goal_in_region = d_goal <= sigma_bound * pred_sigma
+        plan = planner.plan(start_xy, goal)
+
+    r_succ = success_radius(true_sigma)
+    shortest = planner.shortest_to_disc(start_xy, true_mean, r_succ)
+    best = planner.nearest_reachable(start_xy, true_mean, within=r_succ)
+    shortest_path = None
+    if best is not None:
+        # The cell of the disc nearest in path length, not in straight line.
+        dist = planner.distances_from(start_xy)
+        d = np.linalg.norm(planner.grid.centres() - true_mean, axis=-1)
+        k = np.unravel_index(int(np.argmin(np.where(d <= r_succ, dist, np.inf))), d.shape)
+        shortest_path = planner.plan(start_xy, planner.grid.centre(k)).path
+
+    if plan.reachable:
+        final = float(np.linalg.norm(plan.path[-1] - true_mean))
+        collision = collides(plan.path, planner.grid)
+        clearance = path_clearance(plan.path, planner.grid)
+    else:
+        final, collision, clearance = float("inf"), False, float("nan")
+    return Episode(
+        kitchen=kitchen.key,
+        task_index=int(task_index),
+        task=task,
+        start=np.asarray(start_xy, np.float64)[:2],
+        start_yaw=float(start_yaw),
+        true_mean=true_mean,
+        true_sigma=float(true_sigma),
+        pred_mean=pred_mean,
+        pred_sigma=pred_sigma,
+        goal_in_region=bool(goal_in_region),
+        plan=plan,
+        shortest=shortest,
+        shortest_path=shortest_path,
+        final_distance=final,
+        success=bool(plan.reachable and final <= r_succ),
+        collision=bool(collision),
+        clearance=clearance,
+        image=np.asarray(image) if keep_image else None,
+    )
+
+
+def sample_start(planner: Planner, true_mean, r_succ: float, rng, tries: int = 200):
+    """A random passable cell centre connected to the true region and away from it, and a yaw."""
+    ok = np.argwhere(planner.grid.passable)
+    if len(ok) == 0:
+        return None
+    for _ in range(tries):
+        cell = tuple(ok[int(rng.integers(len(ok)))])
+        xy = planner.grid.centre(cell)
+        if np.linalg.norm(xy - np.asarray(true_mean)[:2]) < MIN_START_DISTANCE:
+            continue
+        if np.isfinite(planner.shortest_to_disc(xy, true_mean, r_succ)):
+            return xy, float(rng.uniform(-np.pi, np.pi))
+    return None
+
+
+def sample_station_start(
+    planner: Planner,
+    kitchen,
+    true_mean,
+    r_succ: float,
+    rng,
+    jitter: float = 0.1,
+    yaw_jitter: float = 0.3,
+):
+    """A start where a person would stand: another station's spot, facing that station.
+
+    The demonstrations only hold still frames of people working at stations, so
+    these are the views the model was trained on; a random pose on the open
+    floor (`sample_start`) shows the room from places no demonstration stood.
+    The spot and heading are jittered so that episodes do not repeat views.
+    """
+    names = list(kitchen.stations)
+    for i in rng.permutation(len(names)):
+        station = kitchen.stations[names[int(i)]]
+        xy = np.asarray(station.stand, np.float64)[:2] + rng.uniform(-jitter, jitter, 2)
+        if np.linalg.norm(xy - np.asarray(true_mean)[:2]) < MIN_START_DISTANCE:
+            continue
+        found = planner.nearest_reachable(xy, xy, within=0.2)
+        if found is None:
+            continue
+        xy = np.asarray(found[0], np.float64)
+        if np.isfinite(planner.shortest_to_disc(xy, true_mean, r_succ)):
+            return xy, station.facing_yaw() + float(rng.uniform(-yaw_jitter, yaw_jitter))
+    return None
+
+
+def run_episodes(
+    model,
+    kitchens: dict,
+    heights: dict,
+    tasks: list[dict],
+    *,
+    episodes: int,
+    seed: int,
+    image_size: int,
+    radius: float = ROBOT_RADIUS,
+    render=None,
+    keep_images: int = 0,
+    progress: bool = True,
+    start_mode: str = "station",
+) -> list[Episode]:
+    """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
+
+    `start_mode`: "station" starts at another station's standing spot facing it
+    (`sample_station_start`), "free" anywhere on the free floor with any heading.
+    """
+    if start_mode not in START_MODES:
+        raise NavigationError(f"start mode must be one of {START_MODES}, got {start_mode!r}")
+    tasks = [t for t in tasks if t["kitchen"] in kitchens]
+    if not tasks:
+        raise NavigationError("no task of the task table is in a kitchen of the ground truth")
+    rng = np.random.default_rng(seed)
+    planners: dict[str, Planner] = {}
+    out = []
+    bar = tqdm(total=episodes, desc="navigation episodes", disable=not progress)
+    attempts = 0
+    while len(out) < episodes:
+        attempts += 1
+        if attempts > 20 * episodes + 100:
+            raise NavigationError(
+                f"only {len(out)} of {episodes} episodes could be started (no free start "
+                "connected to the true regions)"
+            )
+        t = tasks[int(rng.integers(len(tasks)))]
+        kitchen = kitchens[t["kitchen"]]
+        if kitchen.key not in planners:
+            planners[kitchen.key] = Planner(grid_from_kitchen(kitchen, radius=radius))
+        planner = planners[kitchen.key]
+        r_succ = success_radius(t["sigma"])
+        if start_mode == "station":
+            start = sample_station_start(planner, kitchen, t["mean"], r_succ, rng)
+        else:
+            start = sample_start(planner, t["mean"], r_succ, rng)
+        if start is None:
+            continue
+        out.append(
+            run_episode(
+                model,
+                kitchen,
+                planner,
+                task=t["description"],
+                task_index=t["index"],
+                true_mean=t["mean"],
+                true_sigma=t["sigma"],
+                start_xy=start[0],
+                start_yaw=start[1],
+                image_size=image_size,
+                camera_height=heights.get(kitchen.key, CAMERA_HEIGHT),
+                render=render,
+                keep_image=len(out) < keep_images,
+            )
+        )
+        bar.update(1)
+    bar.close()
+    return out
+
+
+def summarize(episodes: list[Episode]) -> dict:
+    """The metrics of navigation.json's "summary" over the episodes."""
+    rows = [e.summary() for e in episodes]
+    n = len(rows)
+    ok = [r for r in rows if r["success"]]
+    ratios = [r["path_length"] / r["shortest_length"] for r in ok if r["shortest_length"] > 0]
+    finals = np.array([r["final_distance"] for r in rows if r["reachable"]])
+    errors = np.array([r["pred_error"] for r in rows])
+    return {
+        "episodes": n,
+        "success_rate": len(ok) / n if n else 0.0,
+        "spl": float(np.mean([r["spl"] for r in rows])) if n else 0.0,
+        "success_rate_0.5m": float(np.sum(finals <= 0.5) / n) if n else 0.0,
+        "reachable_rate": float(np.mean([r["reachable"] for r in rows])) if n else 0.0,
+        "goal_in_region_rate": float(np.mean([r["goal_in_region"] for r in rows])) if n else 0.0,
+        "path_ratio_mean": float(np.mean(ratios)) if ratios else None,
+        "path_ratio_median": float(np.median(ratios)) if ratios else None,
+        "final_distance_median": float(np.median(finals)) if finals.size else None,
+        "pred_error_median": float(np.median(errors)) if n else None,
+        "pred_error_mean": float(np.mean(errors)) if n else None,
+        "collisions": int(sum(r["collision"] for r in rows)),
+        "min_clearance": float(np.nanmin([r["clearance"] for r in rows])) if finals.size else None,
+    }
