@@ -8,21 +8,28 @@ none), never a truncated one.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
 import tempfile
 
 
-def atomic_write_text(path, text: str) -> None:
-    """Writes `text` to `path` through a temporary sibling and a rename."""
+@contextlib.contextmanager
+def _temporary_sibling(path, suffix: str = ""):
+    """Yields a temporary file name beside `path`; renames it over `path` if the block succeeds.
+
+    On any failure the temporary file is removed and `path` is left as it was.
+    """
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix="-" + os.path.basename(path))
+    fd, tmp = tempfile.mkstemp(
+        dir=folder, prefix=".tmp-", suffix=suffix or "-" + os.path.basename(path)
+    )
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        yield tmp
         # mkstemp makes the file 0600; give it the mode a plain open() would.
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
@@ -30,6 +37,12 @@ def atomic_write_text(path, text: str) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path, text: str) -> None:
+    """Writes `text` to `path` through a temporary sibling and a rename."""
+    with _temporary_sibling(path) as tmp, open(tmp, "w") as f:
+        f.write(text)
 
 
 def atomic_write_json(path, obj, *, indent: int | None = 2, sort_keys: bool = False) -> None:
@@ -60,20 +73,10 @@ def atomic_save_figure(fig, path, *, close: bool = True, **savefig_kwargs) -> No
     The format comes from `path`'s suffix (png when it has none); the figure is
     closed afterwards unless `close=False`.
     """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fmt = os.path.splitext(path)[1].lstrip(".") or "png"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix="." + fmt)
-    os.close(fd)
+    fmt = os.path.splitext(os.fspath(path))[1].lstrip(".") or "png"
     try:
-        fig.savefig(tmp, format=fmt, **savefig_kwargs)
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        with _temporary_sibling(path, suffix="." + fmt) as tmp:
+            fig.savefig(tmp, format=fmt, **savefig_kwargs)
     finally:
         if close:
             import matplotlib.pyplot as plt
