@@ -33,8 +33,12 @@ def layer_matmuls(recipe: str, batch: int) -> list[dict]:
     width, hidden = v.hidden_size, v.intermediate_size
     out = []
     # (name, k, n, how many per layer): q, k, v and out projections; the MLP's two.
-    for name, k, n, count in (("attention projection", width, width, 4),
-                              ("mlp fc1", width, hidden, 1), ("mlp fc2", hidden, width, 1)):  # fmt: skip
+    shapes = (
+        ("attention projection", width, width, 4),
+        ("mlp fc1", width, hidden, 1),
+        ("mlp fc2", hidden, width, 1),
+    )
+    for name, k, n, count in shapes:
         out += [
             {"name": name, "pass": "forward x @ W", "m": rows, "k": k, "n": n, "layout": "nn"},
             {"name": name, "pass": "data grad dy @ W^T", "m": rows, "k": n, "n": k, "layout": "nt"},

@@ -29,10 +29,10 @@ sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scen
 FINDINGS = """\
 Session 2 reran everything on a quiet machine (load about 1-2 on 2 cores: the benchmark alone)
 after the changes below; the table above is the second of two such runs, and ranges below are
-over both (plus one standalone `benchmarks.torch_step` run for figure 3). Since the machine's noise comes in
-bursts that only ever add time, every timing is now the fastest of its repeats rather than the
-median (across runs, medians of 3-5 repeats of the same ViT-B/32 step ranged 1.3-1.9 s, the
-fastest repeats 1.16-1.33 s).
+over both (plus one standalone `benchmarks.torch_step` run for figure 3). Since the machine's
+noise comes in bursts that only ever add time, every timing is now the fastest of its repeats
+rather than the median (across runs, medians of 3-5 repeats of the same ViT-B/32 step ranged
+1.3-1.9 s, the fastest repeats 1.16-1.33 s).
 
 **1. Grouped examples.** For ViT-B/32 the tower is ~99% of the step's FLOPs, so one image with
 all its tasks costs about what one image with one task costs: the grouped batch reaches
@@ -71,10 +71,11 @@ splitting both steps into forward, backward and optimizer (section 3a) found:
 
 Result (three runs): ViT-B/32 JAX/PyTorch 0.92-0.98 against PyTorch's default AdamW and
 1.05-1.14 against its fused AdamW (before this work: 1.06-1.11 against the default); the
-synthetic step 1.28-1.39 against the default and 1.44-1.49 against fused (its backward is
-2.1x PyTorch's: the small-matmul kernels). Target <= 1.0: met against default PyTorch for the paper's recipe, not against fused
-AdamW, not for the synthetic model. Not closable from the model code: none of the dot
-back-ends jaxlib 0.10.2 offers (`--xla_cpu_experimental_ynn_fusion_type=-dot` for Eigen,
+synthetic step 1.28-1.39 against the default and 1.44-1.49 against fused (its backward is 2.1x
+PyTorch's: the small-matmul kernels). Target <= 1.0: met against default PyTorch for the
+paper's recipe, not against fused AdamW, not for the synthetic model. Not closable from the
+model code: none of the dot back-ends jaxlib 0.10.2 offers
+(`--xla_cpu_experimental_ynn_fusion_type=-dot` for Eigen,
 `--xla_cpu_experimental_xnn_fusion_type=dot`, `--xla_cpu_experimental_onednn_fusion_type=dot`,
 `--xla_cpu_use_onednn=true`) matched MKL at these shapes, each measured on the step's matmul
 shapes and on the synthetic step in its own process, and neither did a fused QKV projection,
@@ -87,7 +88,8 @@ optimizer change). The small synthetic model reaches 27-30%: its matmuls are sma
 section 3b shows XLA's dot at 100-230 GFLOP/s there) and LayerNorm, activations and softmax
 are a larger share.
 
-**XLA CPU flags.** Besides the dot back-ends above, `--xla_cpu_enable_concurrency_optimized_scheduler=false`,
+**XLA CPU flags.** Besides the dot back-ends above,
+`--xla_cpu_enable_concurrency_optimized_scheduler=false`,
 `--xla_cpu_use_thunk_runtime=false`, `--xla_cpu_use_fusion_emitters=false`,
 `--xla_cpu_multi_thread_eigen=false`, `--xla_cpu_use_xnnpack=false` and
 `--xla_cpu_enable_fast_math=true` moved the synthetic step's ratio by less than the run-to-run

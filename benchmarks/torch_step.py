@@ -269,7 +269,8 @@ def report(r: dict) -> list[str]:
     if jax_split and torch_split:
         for k in jax_split:
             lines.append(
-                f"  {k:10s} JAX {jax_split[k] * 1e3:8.1f} ms  PyTorch {torch_split[k] * 1e3:8.1f} ms"
+                f"  {k:10s} JAX {jax_split[k] * 1e3:8.1f} ms  "
+                f"PyTorch {torch_split[k] * 1e3:8.1f} ms"
                 f"  ratio {jax_split[k] / max(torch_split[k], 1e-9):.2f}"
             )
     return lines

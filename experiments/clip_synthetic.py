@@ -1,6 +1,7 @@
 """Contrastive pretraining of a small CLIP (both towers) on the synthetic kitchens.
 
-    python -m slapjax.clip_pretrain --data data/synthetic/egoexo --out runs/clip_synthetic [--arg runlocal]
+    python -m slapjax.clip_pretrain --data data/synthetic/egoexo --out runs/clip_synthetic \
+        [--arg runlocal]
         [--set train.steps=600]
 
 Frames are rendered directly with the synthetic renderer (not decoded from

@@ -1,4 +1,6 @@
-"""The paper's recipe on the synthetic kitchens, sized for about 10 minutes on 2 CPU cores (7 minutes of training measured).
+"""The paper's recipe on the synthetic kitchens, sized for about 10 minutes on 2 CPU cores.
+
+(7 minutes of training measured.)
 
     make train EXP=synthetic
     python -m slapjax train --exp synthetic [--arg epochs=40]

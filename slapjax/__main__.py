@@ -18,14 +18,20 @@ COMMANDS = {
         "train an experiment: --exp NAME [--arg ...] [--set field=value ...]",
     ),
     "eval": ("slapjax.evaluate", "evaluate a trained run: report.md, report.json and plots"),
-    "sweep": ("experiments.orchestrate.sweep", "run the overrides listed in experiments/sweeps/<name>.py"),
+    "sweep": (
+        "experiments.orchestrate.sweep",
+        "run the overrides listed in experiments/sweeps/<name>.py",
+    ),
     "export": ("slapjax.export.cli", "export a run for the PyTorch service"),
     "predict": ("slapjax.export.predict_cli", "predict a task region from an image with an export"),
     "navigate": (
         "slapjax.navigation.cli",
         "task-directed navigation episodes in the synthetic kitchens",
     ),
-    "demo": ("experiments.orchestrate.demo", "the whole method end to end on the synthetic kitchens"),
+    "demo": (
+        "experiments.orchestrate.demo",
+        "the whole method end to end on the synthetic kitchens",
+    ),
 }
 
 

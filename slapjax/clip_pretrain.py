@@ -1,6 +1,7 @@
 """Pretrains a small CLIP contrastively on the synthetic kitchens' frames and captions.
 
-    python -m slapjax.clip_pretrain --data ROOT --out WORKDIR [--exp clip_synthetic] [--arg runlocal]
+    python -m slapjax.clip_pretrain --data ROOT --out WORKDIR [--exp clip_synthetic] \
+        [--arg runlocal]
         [--set train.steps=600 ...]
 
 ROOT is a synthetic dataset (`python -m data_pipeline synth --out ROOT`); the
@@ -157,7 +158,10 @@ def retrieval(params, cfg, images, captions, batch: int = 128) -> dict:
 
 
 def pretrain(config, data_root, workdir) -> dict:
-    """Renders views, trains, saves WORKDIR/clip and WORKDIR/retrieval.json; returns the retrieval dict."""
+    """Renders views, trains, saves WORKDIR/clip and WORKDIR/retrieval.json.
+
+    Returns the retrieval dict (what retrieval.json holds).
+    """
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "config.json").write_text(json.dumps(config_lib.to_dict(config), indent=1))
@@ -252,7 +256,8 @@ def main(argv=None) -> int:
         f"caption retrieval on {result['views']} held-out views ({result['captions']} captions): "
         f"top-1 {result['top1']:.3f} (chance {result['chance_top1']:.3f}), "
         f"top-5 {result['top5']:.3f} (chance {result['chance_top5']:.3f}); "
-        f"before training {result['before_training']['top1']:.3f} / {result['before_training']['top5']:.3f}"
+        f"before training {result['before_training']['top1']:.3f} / "
+        f"{result['before_training']['top5']:.3f}"
     )
     return 0
 

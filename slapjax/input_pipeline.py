@@ -28,11 +28,12 @@ batch_size // process_count examples per batch from its own shard, ready for
 Training iterators (`make_train_loader`) shuffle, repeat and drop the
 remainder; their state is a few bytes (`get_state`/`set_state`), which the
 trainer saves in every checkpoint step as a JSON item (`data`, through
-`ocp.args.JsonSave`) and sets back on resume. A state only restores into a loader with the same selection, seed and
-worker_count (each worker batches its own records, so the order depends on
-it). Evaluation (`make_eval_loader`) is one ordered pass over every selected
-example, in record order (TFDS's fixed order, not frame order; use
-`example_index`/`take_index`/`frame_index` to join results): the last batch is padded to full size with `valid=False` rows (zero
+`ocp.args.JsonSave`) and sets back on resume. A state only restores into a
+loader with the same selection, seed and worker_count (each worker batches its
+own records, so the order depends on it). Evaluation (`make_eval_loader`) is
+one ordered pass over every selected example, in record order (TFDS's fixed
+order, not frame order; use `example_index`/`take_index`/`frame_index` to join
+results): the last batch is padded to full size with `valid=False` rows (zero
 features, `task_mask` False), and every process yields the same number of
 batches, so a multi-host evaluation step never waits on a process that ran out.
 
@@ -226,7 +227,10 @@ class _Selection(grain.RandomAccessDataSource):
         return dict(self._source[j], example_index=j)
 
     def __repr__(self) -> str:
-        return f"_Selection({len(self._indices)} of {len(self._source)} records, length={self._length})"
+        return (
+            f"_Selection({len(self._indices)} of {len(self._source)} records, "
+            f"length={self._length})"
+        )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -52,7 +52,8 @@ def test_overrides_are_typed():
         (lambda: cfg.load_experiment("base", "data"), r"needs a value"),
         (
             lambda: cfg.load_experiment("base", None, ["train.bach_size=3"]),
-            r"unknown config field 'train.bach_size': train has no 'bach_size'; valid: .*batch_size",
+            r"unknown config field 'train.bach_size': train has no 'bach_size'; "
+            r"valid: .*batch_size",
         ),
         (
             lambda: cfg.load_experiment("base", None, ["trian.epochs=3"]),

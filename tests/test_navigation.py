@@ -118,7 +118,7 @@ def test_nearest_keysteps_for_the_papers_task_set():
 
 
 class OracleModel:
-    """A fake predictor that returns the true region in the view's frame (camera pose from render)."""
+    """A fake predictor: the true region in the view's frame (camera pose from render)."""
 
     def __init__(self, region_of):
         self.region_of = region_of

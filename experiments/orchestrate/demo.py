@@ -189,7 +189,8 @@ def headline(r: dict) -> str:
     test = r["localization"]["tests"].get("clip_nn_vs_slap")
     if test and test.get("t") is not None:
         lines.append(
-            f"  paired t-test CLIP-NN vs SLAP: t({test['dof']}) = {test['t']:.2f}, p = {test['p']:.3g}"
+            f"  paired t-test CLIP-NN vs SLAP: t({test['dof']}) = {test['t']:.2f}, "
+            f"p = {test['p']:.3g}"
         )
     g = r["grounding"]
     acc = ", ".join(

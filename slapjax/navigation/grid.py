@@ -31,7 +31,7 @@ class NavigationError(ValueError):
 
 @dataclasses.dataclass
 class Grid:
-    """Cells of a rectangular room [0, Lx] x [0, Ly]; cell (j, i) has centre ((i+.5) r, (j+.5) r)."""
+    """Cells of a rectangular room [0, Lx] x [0, Ly]; cell (j, i) has centre ((i+.5)r, (j+.5)r)."""
 
     size: np.ndarray  # [2] room extent (Lx, Ly), metres
     boxes: np.ndarray  # [N, 4] obstacle rectangles (x0, y0, x1, y1)
@@ -62,7 +62,7 @@ class Grid:
 
     @property
     def passable(self) -> np.ndarray:
-        """Cells a robot centre may occupy: obstacles inflated by radius + margin, minus `blocked`."""
+        """Cells a robot centre may occupy: obstacles grown by radius + margin, less `blocked`."""
         ok = self.clearance >= self.radius + self.margin
         return ok if self.blocked is None else ok & ~self.blocked
 
@@ -84,7 +84,7 @@ class Grid:
         return (np.array([cell[1], cell[0]], np.float64) + 0.5) * self.resolution
 
     def avoiding(self, region) -> Grid:
-        """This grid with every cell within `radius + margin` of `region` (shapely, world) blocked."""
+        """This grid with cells within `radius + margin` of `region` (shapely, world) blocked."""
         keep_out = shapely.buffer(region, self.radius + self.margin)
         pts = shapely.points(self.centres().reshape(-1, 2))
         inside = np.asarray(shapely.covers(keep_out, pts), bool).reshape(self.shape)
@@ -117,7 +117,7 @@ def grid_from_boxes(size, boxes, resolution: float = 0.05, radius: float = ROBOT
 
 
 def grid_from_occupancy(occupied, resolution: float, radius: float = ROBOT_RADIUS) -> Grid:
-    """A grid from a hand-made boolean occupancy [ny, nx]; each occupied cell is a square obstacle."""
+    """A grid from a hand-made bool occupancy [ny, nx]; each occupied cell is a square obstacle."""
     occ = np.asarray(occupied, bool)
     ny, nx = occ.shape
     j, i = np.nonzero(occ)

@@ -1,4 +1,4 @@
-"""navigation.json (setup, summary, one row per episode) and navigation.md (a table, the figures)."""
+"""navigation.json (setup, summary, a row per episode) and navigation.md (a table, the figures)."""
 
 from __future__ import annotations
 
@@ -33,8 +33,8 @@ def write_report(
         f"height, {setup['image_size']} px views.",
         "",
         f"Success: the path ends within max(σ_true, {SUCCESS_RADIUS} m) of the true region's mean "
-        "(ground plane). SPL: success weighted by shortest / max(path, shortest), with the shortest "
-        "path to that disc on the same grid.",
+        "(ground plane). SPL: success weighted by shortest / max(path, shortest), with the "
+        "shortest path to that disc on the same grid.",
         "",
         "| metric | value |",
         "|---|---|",

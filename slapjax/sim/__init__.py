@@ -1,6 +1,8 @@
 """The synthetic kitchens' world, simulated: rooms, a person, a renderer, words.
 
-Modules: `world` (rooms, stations, looks, free space), `motion` (the
+Modules: `world` (the kitchen: rooms, stations, free space), `furniture`
+(looks, materials, boxes and stations), `layout` (how units are placed along
+walls and islands), `motion` (the
 person's head motion and keystep segments), `render` (the jitted box ray
 caster), `language` (keysteps, rephrasings, activities, captions), `views`
 (captioned novel views for CLIP pretraining), `ground_truth` (the one loader
@@ -30,9 +32,10 @@ frame_aligned_videos}/):
       look: {wall: colour name, floor: [pattern, colour, colour2]}
       start: [x, y]                    where takes begin
       boxes: [{lo: [x, y, z], hi: [x, y, z], station: name | null,
-               role: "body" | "hood" | "faucet" | "food" | "cup" | "leg" | "door" | "window" | "decor",
+               role: "body" | "hood" | "faucet" | "food" | "cup" | "leg" | "door"
+                     | "window" | "decor",
                material: {rgb, rgb2, rgb_top, accent: [r, g, b] in 0..1, pattern, scale,
-                          top_decal, front_decal, front: index into world.FRONTS}}]
+                          top_decal, front_decal, front: index into furniture.FRONTS}}]
       stations: {name: {kind, colour (name), rgb, pattern,
                         footprint: {lo: [x, y], hi: [x, y]}, height (top, m),
                         front: [nx, ny] (outward normal of the working side),
@@ -47,7 +50,8 @@ frame_aligned_videos}/):
                   box reaching below 1.2 m (wall cabinets and hoods don't block)
       takes: {take_name: {take_uid, activity, scenario, head_height, duration_s,
                           keysteps: {str(step_unique_id): station name},
-                          segments: [{start, end (s from the first frame), step_unique_id, station}],
+                          segments: [{start, end (s from the first frame),
+                                      step_unique_id, station}],
                           stands: [{start, end, station, spot: [x, y]}]}}}}
 
 Python API:

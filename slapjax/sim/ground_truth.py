@@ -61,9 +61,7 @@ def read(location: str) -> tuple[str, dict]:
         raise GroundTruthError(f"{path}: unreadable ground truth ({e})") from e
     if not isinstance(raw, dict) or raw.get("schema_version") != SCHEMA_VERSION:
         version = raw.get("schema_version") if isinstance(raw, dict) else None
-        raise GroundTruthError(
-            f"{path}: schema_version {version!r}, expected {SCHEMA_VERSION}"
-        )
+        raise GroundTruthError(f"{path}: schema_version {version!r}, expected {SCHEMA_VERSION}")
     return path, raw
 
 
