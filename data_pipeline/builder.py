@@ -44,9 +44,11 @@ the dataset's metadata (metadata.json).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import io
 import json
+import logging as pylogging
 import os
 import pathlib
 import shutil
@@ -60,7 +62,7 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
-from data_pipeline.scene import SceneError, load_scenes
+from data_pipeline.scene import SceneError, load_scenes, missing_folders
 from data_pipeline.splits import (
     DEFAULT_HELDOUT_FRACTION,
     DEFAULT_SEEN_FRACTION,
@@ -82,7 +84,9 @@ def _read_jpeg(path: pathlib.Path, size: int) -> bytes:
         with Image.open(io.BytesIO(data)) as im:
             fmt, dims, mode = im.format, im.size, im.mode
             im.load()  # catches truncated files, which the header alone does not
-    except (OSError, Image.UnidentifiedImageError) as e:
+    except Image.UnidentifiedImageError as e:
+        raise SceneError([f"{path}: not a JPEG (no image format recognised)"]) from e
+    except OSError as e:
         raise SceneError([f"{path}: unreadable image: {e}"]) from e
     if fmt != "JPEG" or dims != (size, size) or mode != "RGB":
         raise SceneError(
@@ -155,7 +159,10 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             heldout_fraction=heldout_fraction,
         )
         kwargs.setdefault("file_format", "array_record")
-        super().__init__(config=config, **kwargs)
+        # Every config is made here from the arguments, so TFDS's warning that it
+        # is "custom" says nothing; it is filtered out.
+        with _without_absl_warning("Using custom data configuration"):
+            super().__init__(config=config, **kwargs)
 
     def _info(self) -> tfds.core.DatasetInfo:
         T, S = self._plan.num_targets, self._plan.image_size
@@ -270,6 +277,21 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
 # ----------------------------------------------------------------------------
 
 
+@contextlib.contextmanager
+def _without_absl_warning(prefix: str):
+    """Drops absl log records whose message starts with `prefix` (TFDS logs through absl)."""
+
+    def keep(record: pylogging.LogRecord) -> bool:
+        return not str(record.msg).startswith(prefix)
+
+    logger = logging.get_absl_logger()
+    logger.addFilter(keep)
+    try:
+        yield
+    finally:
+        logger.removeFilter(keep)
+
+
 def _prepare(b: SlapScenes) -> None:
     # Nothing is downloaded, but TFDS would leave an empty downloads/ folder.
     with tempfile.TemporaryDirectory(prefix="slap-tfds-downloads-") as downloads:
@@ -291,10 +313,13 @@ def build(
     `data_dir/tfds`. An existing dataset with the same config is an error
     unless `overwrite`; then the new one is built beside it and swapped in, so
     a failed rebuild leaves the old one intact (TFDS itself would delete it
-    first). Raises SceneError for bad scenes (nothing is written),
-    FileExistsError, or ValueError for bad split parameters.
+    first). A failed build leaves no new file or folder under `out`. Raises
+    SceneError for bad scenes, FileExistsError, NotADirectoryError for an
+    `out` that is a file, or ValueError for bad split parameters.
     """
     out_dir = pathlib.Path(out) if out is not None else pathlib.Path(data_dir) / "tfds"
+    if out_dir.exists() and not out_dir.is_dir():
+        raise NotADirectoryError(f"{out_dir}: not a folder (the TFDS output folder)")
     kwargs = dict(
         scenes_dir=data_dir,
         seed=seed,
@@ -304,7 +329,15 @@ def build(
     first = SlapScenes(data_dir=out_dir, **kwargs)
     path = pathlib.Path(os.fspath(first.data_path))
     if not (path / "dataset_info.json").exists():
-        _prepare(first)
+        # TFDS removes its own unfinished folder on failure but not the folders
+        # above it (slap_scenes/<config>/, maybe out itself): those go too.
+        created = missing_folders(path)
+        try:
+            _prepare(first)
+        except BaseException:
+            if created:
+                shutil.rmtree(created[-1], ignore_errors=True)
+            raise
         return path
     if not overwrite:
         raise FileExistsError(
@@ -355,6 +388,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--heldout-fraction", type=float, default=DEFAULT_HELDOUT_FRACTION)
     parser.add_argument("--overwrite", action="store_true", help="rebuild an existing dataset")
     args = parser.parse_args(argv)
+    # TFDS's progress bars only on a terminal: piped stderr keeps just the lines.
+    tfds.display_progress_bar(sys.stderr.isatty())
     try:
         path = build(
             args.data,
@@ -369,7 +404,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"error: {line}", file=sys.stderr)
         print(f"build failed: {len(e.problems)} problem(s); nothing written", file=sys.stderr)
         return 1
-    except (FileExistsError, ValueError) as e:
+    except (OSError, ValueError) as e:  # OSError names its file (permissions, disk full)
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(summary_line(path))

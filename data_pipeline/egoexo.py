@@ -1,3 +1,4 @@
+# Over 500 lines: one reader per Ego-Exo4D file, each checking every field it reads.
 """Reading Ego-Exo4D takes: metadata, keysteps, time alignment, poses and video.
 
 The on-disk facts are in docs/egoexo4d-format.md; the shared constants (file
@@ -29,7 +30,8 @@ the device pose is used; the Aria device frame (the left SLAM camera) is
 oriented like the raw RGB image, x ~ wearer-down, so its image-up axis is
 (-1, 0, 0) (`DEVICE_IMAGE_UP`).
 
-Every problem with an input raises `EgoExoError`, whose message names the file.
+Every problem with an input raises `EgoExoError`, whose message names the file
+and, where there is one, the record, row or field.
 """
 
 from __future__ import annotations
@@ -100,59 +102,101 @@ class Take:
 
 
 def read_takes_json(root) -> list[dict]:
-    """The raw records of `<root>/takes.json` (a JSON list of dicts)."""
+    """The raw records of `<root>/takes.json` (a JSON list of dicts with a string take_name)."""
     path = Path(root) / layout.TAKES_JSON
     records = _read_json(path)
     if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
         raise EgoExoError(path, "expected a JSON list of take records")
-    for r in records:
+    for k, r in enumerate(records):
         if "take_name" not in r or "take_uid" not in r:
             raise EgoExoError(path, f"a record has no take_name/take_uid: {sorted(r)[:8]}")
+        if not isinstance(r["take_name"], str) or not r["take_name"]:
+            raise EgoExoError(
+                path,
+                f"record {k}: field 'take_name' must be a non-empty string, got "
+                f"{_json_type(r['take_name'])}",
+            )
     return records
 
 
 def parse_take(root, record: dict) -> Take:
-    """A `Take` from one takes.json record; the ego camera comes from `capture.cameras`."""
+    """A `Take` from one takes.json record; the ego camera comes from `capture.cameras`.
+
+    A field of the wrong type is an `EgoExoError` naming takes.json, the take and the field.
+    """
     root = Path(root)
     path = root / layout.TAKES_JSON
     name = record["take_name"]
-    try:
-        capture = record.get("capture") or {}
-        aria = [
-            c["cam_id"]
-            for c in capture.get("cameras", [])
-            if c.get("is_ego") and str(c.get("cam_id", "")).startswith("aria")
-        ]
-        videos = record.get("frame_aligned_videos") or {}
-        # Several ego cameras are not expected; prefer one with an RGB video.
-        aria.sort(key=lambda a: "rgb" not in (videos.get(a) or {}))
-        if not aria:
-            raise EgoExoError(path, f"take {name}: capture.cameras lists no ego Aria camera")
-        aria_id = aria[0]
-        rgb = (videos.get(aria_id) or {}).get("rgb") or {}
-        video = rgb.get("relative_path") or (
-            f"frame_aligned_videos/{aria_id}_{layout.RGB_STREAM_ID}.mp4"
-        )
-        capture_root = capture.get("root_dir") or (f"captures/{layout.capture_name_of(name)}")
-        return Take(
-            take_name=name,
-            take_uid=str(record["take_uid"]),
-            take_dir=root / record.get("root_dir", f"takes/{name}"),
-            capture_dir=root / capture_root,
-            university_name=str(record.get("university_name") or capture["university_name"]),
-            physical_setting_uid=str(
-                record.get("physical_setting_uid", capture.get("physical_setting_uid"))
-            ),
-            task_name=str(record.get("task_name") or ""),
-            parent_task_name=str(record.get("parent_task_name") or ""),
-            is_dropped=bool(record.get("is_dropped", False)),
-            timesync_start_idx=int(record["timesync_start_idx"]),
-            timesync_end_idx=int(record["timesync_end_idx"]),
-            aria_id=aria_id,
-            video_relpath=video,
-        )
-    except (KeyError, TypeError, ValueError) as e:
-        raise EgoExoError(path, f"take {name}: malformed record ({type(e).__name__}: {e})") from e
+
+    def bad(message: str) -> EgoExoError:
+        return EgoExoError(path, f"take {name}: {message}")
+
+    def obj(value, field: str) -> dict:
+        # A missing or null object field reads as empty, as `or {}` always did.
+        if value is not None and not isinstance(value, dict):
+            raise bad(f"field {field!r} must be an object, got {_json_type(value)}")
+        return value or {}
+
+    def text(value, field: str) -> str:
+        if not isinstance(value, str):
+            raise bad(f"field {field!r} must be a string, got {_json_type(value)}")
+        return value
+
+    def index(field: str) -> int:
+        if field not in record:
+            raise bad(f"no field {field!r}")
+        value = record[field]
+        try:
+            whole = not isinstance(value, bool) and int(value) == float(value)
+        except (TypeError, ValueError, OverflowError):
+            whole = False
+        if not whole:
+            raise bad(f"field {field!r} must be an integer, got {value!r}")
+        return int(value)
+
+    # The take's folder is named after it: a name that is not a plain folder name
+    # would put its scene elsewhere.
+    if name in (".", "..") or "/" in name or "\\" in name:
+        raise bad("field 'take_name' must be a folder name (no '/', not '.' or '..')")
+    capture = obj(record.get("capture"), "capture")
+    cameras = capture.get("cameras", [])
+    if not isinstance(cameras, list) or not all(isinstance(c, dict) for c in cameras):
+        raise bad("field 'capture.cameras' must be a list of objects")
+    aria = [
+        c["cam_id"]
+        for c in cameras
+        if c.get("is_ego") and str(c.get("cam_id", "")).startswith("aria")
+    ]
+    videos = obj(record.get("frame_aligned_videos"), "frame_aligned_videos")
+    # Several ego cameras are not expected; prefer one with an RGB video.
+    aria.sort(key=lambda a: not (isinstance(videos.get(a), dict) and "rgb" in videos[a]))
+    if not aria:
+        raise bad("capture.cameras lists no ego Aria camera")
+    aria_id = aria[0]
+    field = f"frame_aligned_videos.{aria_id}"
+    rgb = obj(obj(videos.get(aria_id), field).get("rgb"), f"{field}.rgb")
+    video = rgb.get("relative_path") or f"frame_aligned_videos/{aria_id}_{layout.RGB_STREAM_ID}.mp4"
+    capture_root = capture.get("root_dir") or f"captures/{layout.capture_name_of(name)}"
+    university = record.get("university_name") or capture.get("university_name")
+    if university is None:
+        raise bad("no field 'university_name' (nor 'capture.university_name')")
+    return Take(
+        take_name=name,
+        take_uid=str(record["take_uid"]),
+        take_dir=root / text(record.get("root_dir", f"takes/{name}"), "root_dir"),
+        capture_dir=root / text(capture_root, "capture.root_dir"),
+        university_name=str(university),
+        physical_setting_uid=str(
+            record.get("physical_setting_uid", capture.get("physical_setting_uid"))
+        ),
+        task_name=str(record.get("task_name") or ""),
+        parent_task_name=str(record.get("parent_task_name") or ""),
+        is_dropped=bool(record.get("is_dropped", False)),
+        timesync_start_idx=index("timesync_start_idx"),
+        timesync_end_idx=index("timesync_end_idx"),
+        aria_id=aria_id,
+        video_relpath=text(video, f"{field}.rgb.relative_path"),
+    )
 
 
 # ---------------------------------------------------------------------------
@@ -189,36 +233,56 @@ def read_keysteps(path) -> dict[str, KeystepRecord]:
     for uid, rec in annotations.items():
         if not isinstance(rec, dict):
             raise EgoExoError(path, f"annotation {uid!r} is not an object")
+        segments = rec.get("segments") or []
+        if not isinstance(segments, list):
+            raise EgoExoError(
+                path,
+                f"annotation {uid!r}: field 'segments' must be a list, got {_json_type(segments)}",
+            )
         out[str(rec.get("take_uid", uid))] = KeystepRecord(
             take_uid=str(rec.get("take_uid", uid)),
             take_name=str(rec.get("take_name", "")),
             scenario=str(rec.get("scenario", "")),
-            segments=list(rec.get("segments") or []),
+            segments=list(segments),
             path=path,
         )
     return out
 
 
 def parse_segments(record: KeystepRecord) -> list[KeystepSegment]:
-    """Validated segments of a keystep record (finite times, end >= start)."""
+    """Validated segments of a keystep record (finite times, end >= start).
+
+    A bad segment is an `EgoExoError` naming the file, the take, the segment and its field.
+    """
     out = []
     for k, s in enumerate(record.segments):
-        try:
-            seg = KeystepSegment(
-                start_time=float(s["start_time"]),
-                end_time=float(s["end_time"]),
-                step_unique_id=int(s["step_unique_id"]),
-                step_name=str(s["step_name"]),
-                step_description=str(s.get("step_description") or ""),
-            )
-        except (KeyError, TypeError, ValueError) as e:
-            raise EgoExoError(
-                record.path, f"take {record.take_name}: segment {k} is malformed ({e!r})"
-            ) from e
+        where = f"take {record.take_name}: segment {k}"
+        if not isinstance(s, dict):
+            raise EgoExoError(record.path, f"{where} must be an object, got {_json_type(s)}")
+        fields = {"start_time": float, "end_time": float, "step_unique_id": int, "step_name": str}
+        kinds = {float: "number", int: "integer", str: "string"}
+        values = {}
+        for field, kind in fields.items():
+            if field not in s:
+                raise EgoExoError(record.path, f"{where} has no {field!r}")
+            try:
+                values[field] = kind(s[field])
+            except (TypeError, ValueError, OverflowError) as e:
+                raise EgoExoError(
+                    record.path, f"{where}: field {field!r} is not a {kinds[kind]}: {s[field]!r}"
+                ) from e
+        seg = KeystepSegment(**values, step_description=str(s.get("step_description") or ""))
         if not (np.isfinite(seg.start_time) and np.isfinite(seg.end_time)):
-            raise EgoExoError(record.path, f"take {record.take_name}: segment {k} has no times")
+            raise EgoExoError(
+                record.path,
+                f"{where}: start_time and end_time must be finite, got "
+                f"{seg.start_time}, {seg.end_time}",
+            )
         if seg.end_time < seg.start_time:
-            raise EgoExoError(record.path, f"take {record.take_name}: segment {k} ends first")
+            raise EgoExoError(
+                record.path,
+                f"{where}: end_time {seg.end_time:g} is before start_time {seg.start_time:g}",
+            )
         out.append(seg)
     return out
 
@@ -228,19 +292,27 @@ def parse_segments(record: KeystepRecord) -> list[KeystepSegment]:
 # ---------------------------------------------------------------------------
 
 
+def timesync_column(aria_id: str) -> str:
+    """The timesync.csv column of the Aria RGB stream's device time (ns)."""
+    return f"{aria_id}_{layout.RGB_STREAM_ID}_capture_timestamp_ns"
+
+
 def read_frame_device_times(path, aria_id: str, start_idx: int, end_idx: int) -> np.ndarray:
     """Device time (ns, float64, NaN where missing) of each take frame.
 
     Frame i is row `start_idx + 1 + i` for the rows `range(start_idx + 1,
     end_idx)` (the official tutorials' loop). A file shorter than that gives
-    the rows it has; one with none of them is an error.
+    the rows it has; one with none of them is an error. An empty or "nan" cell
+    is a missing time (no pose for that frame); any other text that is not a
+    finite number, or a row without the column, is an error naming the row
+    (0-based, as the take's indices count), its line and the column.
     """
     path = Path(path)
-    column = f"{aria_id}_{layout.RGB_STREAM_ID}_capture_timestamp_ns"
+    column = timesync_column(aria_id)
     first, stop = start_idx + 1, end_idx
     if stop <= first:
         raise EgoExoError(path, f"empty timesync range [{start_idx}, {end_idx}]")
-    values = []
+    values, bad = [], []  # bad: (row, line, cell or None for a short row)
     try:
         with open(path, newline="") as f:
             reader = csv.reader(f)
@@ -252,27 +324,42 @@ def read_frame_device_times(path, aria_id: str, start_idx: int, end_idx: int) ->
                 if r >= stop:
                     break
                 if r >= first:
-                    values.append(_parse_float(row[col] if col < len(row) else ""))
+                    cell = row[col] if col < len(row) else None
+                    value = _parse_time(cell)
+                    if value is None:
+                        bad.append((r, reader.line_num, cell))
+                    values.append(value)
     except FileNotFoundError as e:
         raise EgoExoError(path, "file not found") from e
     except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise EgoExoError(path, f"unreadable ({e})") from e
+    if bad:
+        r, line, cell = bad[0]
+        what = "is missing (short row)" if cell is None else f"{cell!r} is not a time in ns"
+        more = f" ({len(bad) - 1} more such rows in the take)" if len(bad) > 1 else ""
+        raise EgoExoError(path, f"row {r} (line {line}), column {column!r}: {what}{more}")
     if not values:
         raise EgoExoError(path, f"has no rows {first}..{stop - 1} (take timesync range)")
     return np.asarray(values, np.float64)
 
 
-def _parse_float(text: str) -> float:
+def _parse_time(text: str | None) -> float | None:
+    """A timesync cell as float ns: NaN for an empty or "nan" cell, None if unparseable."""
+    if text is None:
+        return None
     text = text.strip()
     if not text:
         return float("nan")
     try:
         return float(int(text))
     except ValueError:
-        try:
-            return float(text)
-        except ValueError:
-            return float("nan")
+        pass
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    # NaN is how pandas-style writers mark a missing value; inf is never a time.
+    return value if np.isfinite(value) or np.isnan(value) else None
 
 
 # ---------------------------------------------------------------------------
@@ -498,6 +585,14 @@ class RgbVideo:
 # ---------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------
+
+
+def _json_type(value) -> str:
+    """The JSON name of a parsed value's type, for messages."""
+    names = {dict: "an object", list: "a list", str: "a string", bool: "a boolean"}
+    if value is None:
+        return "null"
+    return names.get(type(value), "a number" if isinstance(value, (int, float)) else "?")
 
 
 def _read_json(path: Path):

@@ -21,13 +21,16 @@ named takes that match the filter, dropped or not; a named take that is
 unknown or has no annotation is a problem.
 
 Bad input (a missing or unreadable file, a corrupt video, NaN or missing
-poses, an annotation naming an unknown take) gives one `error:` line per
-problem naming the take and the file; the other takes are still prepared; a
-summary ends the run. The exit status is 1 if any take failed or any problem
-was found (2 for bad arguments or an unreadable takes.json). A scene is
-written to a temporary folder and renamed into place, so a failed take never
-leaves a partial scene; a scene from an earlier run is replaced only on
-success.
+poses, a timesync cell that is not a number, a takes.json or keystep field of
+the wrong type, an annotation naming an unknown take) gives one `error:` line
+per problem naming the take and the file (and the row or field); the other
+takes are still prepared; a summary ends the run. Frames whose timesync cell
+is empty or NaN, or with no trajectory sample near their time, have no pose:
+a `warning:` line names the file that lacks it. The exit status is 1 if any
+take failed or any problem was found (2 for bad arguments or an unreadable
+takes.json). A scene is written to a temporary folder and renamed into place,
+so a failed take never leaves a partial scene (nor an empty output folder); a
+scene from an earlier run is replaced only on success.
 """
 
 from __future__ import annotations
@@ -189,7 +192,9 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
         selected.append((take, record))
 
     prepared = []
-    for take, record in tqdm(selected, desc="prepare", unit="take", file=sys.stderr):
+    # The progress bar only on a terminal (disable=None): piped stderr keeps just the lines.
+    bar = tqdm(selected, desc="prepare", unit="take", file=sys.stderr, disable=None)
+    for take, record in bar:
         try:
             prepare_take(
                 root,

@@ -47,9 +47,9 @@ scene.json (every position in the world frame, metres, +z up):
                            velocity_threshold, min_still_frames
 
 What the builder needs is checked (`check_scene`): the fields take_name,
-take_uid, kitchen, image_size, frames and tasks; per frame index, file,
-position and yaw; per task id, description, mean and sigma (rephrasings
-optional). Every other field is informative.
+take_uid, kitchen, image_size, frames and tasks; per frame index, file (a
+path inside the scene folder), position and yaw; per task id, description,
+mean and sigma (rephrasings optional). Every other field is informative.
 """
 
 from __future__ import annotations
@@ -74,6 +74,18 @@ class SceneError(ValueError):
     def __init__(self, problems: Sequence[str]):
         self.problems = list(problems)
         super().__init__("\n".join(self.problems))
+
+
+def missing_folders(path) -> list[pathlib.Path]:
+    """`path` and its parents that do not exist yet, deepest first.
+
+    prepare and build note them before writing, to remove them if they fail.
+    """
+    path, out = pathlib.Path(path), []
+    while not path.exists() and path != path.parent:
+        out.append(path)
+        path = path.parent
+    return out
 
 
 def _is_number(v) -> bool:
@@ -127,8 +139,17 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
             problems.append(f"{path}: {where}.index {f['index']} appears twice")
         else:
             seen_index.add(f["index"])
-        if not isinstance(f["file"], str) or not f["file"]:
-            problems.append(f"{path}: {where}.file must be a relative path, got {f['file']!r}")
+        file = f["file"]
+        # Inside the scene folder: an absolute path or ".." would read another scene's image.
+        if (
+            not isinstance(file, str)
+            or not file
+            or pathlib.PurePath(file).is_absolute()
+            or ".." in pathlib.PurePath(file).parts
+        ):
+            problems.append(
+                f"{path}: {where}.file must be a path inside the scene folder, got {file!r}"
+            )
         check_vec(f"{where}.position", f["position"])
         if not _is_number(f["yaw"]):
             problems.append(f"{path}: {where}.yaw must be a finite number, got {f['yaw']!r}")

@@ -28,8 +28,8 @@ segments followed by the rephrasings table's entries for the description
 (a JSON object: description -> list of strings).
 
 A scene is written to a temporary folder and renamed into place, so a failed
-take never leaves a partial scene; a scene from an earlier run is replaced
-only on success.
+take never leaves a partial scene (nor the output folders it had to create); a
+scene from an earlier run is replaced only on success.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ from PIL import Image
 
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
-from data_pipeline.scene import POSE_DEVICE, POSE_RGB, SCENE_FILE, SCENES_DIR
+from data_pipeline.scene import POSE_DEVICE, POSE_RGB, SCENE_FILE, SCENES_DIR, missing_folders
 from slapjax import geometry, regions
 
 VIDEOS = ("auto", "full", "448")
@@ -149,9 +149,11 @@ def prepare_take(
     still = has_pose & (speed < options.velocity_threshold)
 
     scenes_dir = Path(out_dir) / SCENES_DIR
-    scenes_dir.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{take.take_name}.", suffix=".tmp", dir=scenes_dir))
+    created = missing_folders(scenes_dir)  # removed again, if still empty, when the take fails
+    tmp = None
     try:
+        scenes_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{take.take_name}.", suffix=".tmp", dir=scenes_dir))
         # Decode once: save the still, sub-sampled frames, count the frames.
         (tmp / "frames").mkdir()
         which = options.video
@@ -175,8 +177,20 @@ def prepare_take(
                 f"{video_path}: {num_video} video frames, {len(device_ns)} timesync rows; "
                 f"using the first {n}"
             )
-        if (~has_pose[:n]).any():
-            warn(f"{traj_path}: {int((~has_pose[:n]).sum())} of {n} frames have no pose")
+        # Say which file lacks what: a frame's time (timesync) or a pose near it (trajectory).
+        no_time = ~np.isfinite(device_ns[:n])
+        no_sample = ~has_pose[:n] & ~no_time
+        if no_time.any():
+            warn(
+                f"{timesync_path}: {int(no_time.sum())} of {n} frames have no time in column "
+                f"{egoexo.timesync_column(take.aria_id)!r} (empty or NaN cells, first at row "
+                f"{take.timesync_start_idx + 1 + int(np.argmax(no_time))}), so no pose"
+            )
+        if no_sample.any():
+            warn(
+                f"{traj_path}: {int(no_sample.sum())} of {n} frames have no pose (no sample "
+                f"within {traj.max_gap_s() * 1e3:.0f} ms of their time)"
+            )
         still = still[:n]
         kept = np.flatnonzero(still & (np.arange(n) % stride == 0))
 
@@ -229,7 +243,15 @@ def prepare_take(
         (tmp / SCENE_FILE).write_text(json.dumps(scene, indent=1))
         _move_into_place(tmp, scenes_dir / take.take_name)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
+        for folder in created:  # deepest first
+            try:
+                folder.rmdir()
+            except FileNotFoundError:  # its own mkdir failed
+                continue
+            except OSError:  # not empty: another take's scene is in it
+                break
         raise
     return scene
 

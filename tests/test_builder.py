@@ -144,6 +144,12 @@ def _edit_scene(data, take, fn):
         (lambda s: s["tasks"][1].update(mean=[1, 2]), "tasks[1].mean must be 3 finite numbers"),
         (lambda s: s["tasks"][1].update(id=s["tasks"][0]["id"]), "appears twice"),
         (lambda s: s.update(image_size=64), "different image_size"),
+        # A frame file must be the scene's own: not absolute, not through "..".
+        (lambda s: s["frames"][0].update(file="/etc/hostname"), "frames[0].file must be a path"),
+        (
+            lambda s: s["frames"][0].update(file=f"../{s['take_name']}/{s['frames'][0]['file']}"),
+            "frames[0].file must be a path inside the scene folder",
+        ),
     ],
 )
 def test_bad_scene_is_reported_and_nothing_written(tmp_path, capsys, edit, message):
@@ -171,8 +177,7 @@ def test_missing_and_wrong_size_images(tmp_path, capsys):
     Image.new("RGB", (8, 8)).save(frames[0], format="JPEG")
     assert builder.main(["--data", str(data), "--out", str(tmp_path / "b")]) == 1
     assert "expected a 32x32 RGB JPEG" in capsys.readouterr().err
-    assert not list((tmp_path / "b").rglob("*.array_record*"))
-    assert not list((tmp_path / "b").rglob("dataset_info.json"))
+    assert not (tmp_path / "b").exists()  # not even the empty dataset folders
 
 
 def test_main_builds_once_then_needs_overwrite(tmp_path, capsys):
