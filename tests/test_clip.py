@@ -26,6 +26,12 @@ import slapjax.clip as clip
 TOL = 1e-4
 
 
+def in_mode(config, params, scan_layers):
+    """The same towers and weights, unrolled or scanned (params stacked)."""
+    config = config.replace(scan_layers=scan_layers)
+    return config, clip.stack_layers(params, config) if scan_layers else params
+
+
 @pytest.fixture(scope="module", params=["quick_gelu", "gelu"])
 def tiny(request):
     config = with_activation(clip.preset("tiny"), request.param)
@@ -41,15 +47,19 @@ def tiny_quick():
     return config, model, clip.params_from_hf_state_dict(config, state_dict_numpy(model))
 
 
-def test_tiny_image_parity(tiny):
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_tiny_image_parity(tiny, scan_layers):
     config, model, params = tiny
+    config, params = in_mode(config, params, scan_layers)
     pixels = random_pixels(config, 4)
     ours = np.asarray(clip.encode_image(params, config, pixels))
     np.testing.assert_allclose(ours, hf_image_features(model, pixels), rtol=0, atol=TOL)
 
 
-def test_tiny_text_parity(tiny):
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_tiny_text_parity(tiny, scan_layers):
     config, model, params = tiny
+    config, params = in_mode(config, params, scan_layers)
     ids = clip.tokenize(CAPTIONS)
     ours = np.asarray(clip.encode_text(params, config, ids))
     np.testing.assert_allclose(ours, hf_text_features(model, ids), rtol=0, atol=TOL)
@@ -67,9 +77,11 @@ def test_legacy_eos_token_id_pools_at_argmax():
 
 
 @pytest.mark.slow
-def test_vit_b32_parity():
-    config = clip.preset("vit_b32")
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_vit_b32_parity(scan_layers):
+    config = clip.preset("vit_b32").replace(scan_layers=scan_layers)
     model = build_hf_model(config, noise=0.01)
+    # The converter stacks the layers itself when the config scans.
     params = clip.params_from_hf_state_dict(config, state_dict_numpy(model))
     pixels = random_pixels(config, 2)
     ids = clip.tokenize(CAPTIONS[:2])
@@ -106,10 +118,9 @@ def test_bfloat16_compute_is_close(tiny_quick):
     pixels = random_pixels(config, 4)
     full = clip.encode_image(params, config, pixels)
     half = clip.encode_image(params, config.replace(dtype="bfloat16"), pixels)
-    assert half.dtype == jnp.bfloat16
-    np.testing.assert_allclose(
-        np.asarray(half, np.float32), full, atol=0.1 * float(jnp.abs(full).max())
-    )
+    # Computed in bfloat16, returned in float32 for the head and the loss.
+    assert half.dtype == jnp.float32
+    np.testing.assert_allclose(half, full, atol=0.1 * float(jnp.abs(full).max()))
 
 
 # ---------------------------------------------------------------------------- preprocessing

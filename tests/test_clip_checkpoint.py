@@ -64,6 +64,26 @@ def test_load_hf_folder(hf_folder):
     assert_same_outputs(config, params, model)
 
 
+def test_scan_mode_load_then_save_hf_is_bit_identical(hf_folder, tmp_path):
+    # Stacked on load, unstacked on save: the file written holds the input's tensors exactly.
+    config, model, folder = hf_folder
+    scanned_config, params = clip.load(folder, scan_layers=True)
+    assert scanned_config == config.replace(scan_layers=True)
+    assert sorted(params["vision_model"]["encoder"]) == ["layers"]
+    assert_same_outputs(scanned_config, params, model)
+    clip.save_hf(scanned_config, params, tmp_path / "saved")
+    ours, theirs = (
+        load_file(tmp_path / "saved/model.safetensors"),
+        load_file(folder / "model.safetensors"),
+    )
+    assert ours.keys() == theirs.keys()
+    for name, tensor in theirs.items():
+        assert ours[name].dtype == tensor.dtype, name
+        np.testing.assert_array_equal(ours[name], tensor, err_msg=name)
+    # config.json says nothing of the scan; it is a run option, not the architecture.
+    assert "scan_layers" not in (tmp_path / "saved/config.json").read_text()
+
+
 def test_load_pytorch_model_bin_equals_safetensors(hf_folder, tmp_path):
     _, model, folder = hf_folder
     shutil.copy(folder / "config.json", tmp_path / "config.json")
@@ -189,6 +209,21 @@ def test_load_openai_state_dict(openai_file):
     config, params = clip.load(path)
     assert config == OPENAI_SIZE
     assert_same_outputs(config, params, model)
+
+
+def test_openai_scan_mode_saves_the_same_file_as_unrolled(openai_file, tmp_path):
+    model, _, path = openai_file
+    config, params = clip.load(path, scan_layers=True)
+    assert config.scan_layers and params["text_model"]["encoder"]["layers"]["mlp"]["fc1"][
+        "kernel"
+    ].shape == (3, 128, 256)
+    assert_same_outputs(config, params, model)
+    clip.save_hf(config, params, tmp_path / "scanned")
+    clip.save_hf(*clip.load(path), tmp_path / "unrolled")
+    for name in ("model.safetensors", "config.json"):
+        assert (tmp_path / "scanned" / name).read_bytes() == (
+            tmp_path / "unrolled" / name
+        ).read_bytes()
 
 
 def test_load_openai_torchscript_archive(openai_file, tmp_path):

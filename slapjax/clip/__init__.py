@@ -6,6 +6,9 @@
     e_l = slapjax.clip.encode_text(params, config, slapjax.clip.tokenize(["turn on the stove"]))
     slapjax.clip.save_hf(config, params, "out/clip")               # transformers-loadable
 
+Scanned towers read and write the same files: `load(path, scan_layers=True)` stacks each
+encoder's layers (`stack_layers` / `unstack_layers` convert in memory), and `save_hf` unstacks.
+
 Modules: `config` (ClipConfig, presets), `model` (towers, encode_*), `checkpoint` (load,
 save_hf), `preprocess` (images), `tokenizer` (BPE), `contrastive` (pretraining loss/step).
 Importing this package does not import torch.
@@ -26,7 +29,17 @@ from slapjax.clip.contrastive import (
     init_train_state,
     make_train_step,
 )
-from slapjax.clip.model import count_params, encode_image, encode_text, init_params, param_shapes
+from slapjax.clip.model import (
+    REMAT_POLICIES,
+    count_params,
+    encode_image,
+    encode_text,
+    init_params,
+    param_counts,
+    param_shapes,
+    stack_layers,
+    unstack_layers,
+)
 from slapjax.clip.preprocess import CLIP_MEAN, CLIP_STD, preprocess_images
 from slapjax.clip.tokenizer import CONTEXT_LENGTH, Tokenizer, tokenize
 
@@ -35,6 +48,7 @@ __all__ = [
     "CLIP_STD",
     "CONTEXT_LENGTH",
     "PRESETS",
+    "REMAT_POLICIES",
     "CheckpointError",
     "ClipConfig",
     "TextConfig",
@@ -51,10 +65,13 @@ __all__ = [
     "init_train_state",
     "load",
     "make_train_step",
+    "param_counts",
     "param_shapes",
     "params_from_hf_state_dict",
     "preprocess_images",
     "preset",
     "save_hf",
+    "stack_layers",
     "tokenize",
+    "unstack_layers",
 ]

@@ -27,6 +27,10 @@ a CLIP checkpoint) raises one `CheckpointError` that names the file and every of
 Conversion rule between the Flax tree and transformers names: `a/layers_3/b/kernel` <->
 `a.layers.3.b.weight`, Dense kernels transposed, the patch-embedding Conv kernel permuted
 (kh, kw, in, out) <-> (out, in, kh, kw), LayerNorm `scale` and Embed `embedding` <-> `weight`.
+
+Files are always per layer. For a config with `scan_layers` (or `load(..., scan_layers=True)`)
+the params are stacked after reading (`model.stack_layers`) and unstacked before writing, so a
+scanned model reads and writes the same files, tensor for tensor.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from flax import traverse_util
 
 from slapjax import files
 from slapjax.clip.config import ClipConfig, TextConfig, VisionConfig
-from slapjax.clip.model import param_shapes
+from slapjax.clip.model import param_shapes, stack_layers, unstack_layers
 
 
 class CheckpointError(ValueError):
@@ -90,9 +94,13 @@ def _from_hf(array: np.ndarray, kind: str) -> np.ndarray:
 
 
 def _expected(config: ClipConfig) -> dict[str, tuple[tuple[str, ...], str, tuple[int, ...]]]:
-    """transformers name -> (Flax path, layout kind, transformers shape) for `config`."""
+    """transformers name -> (Flax path, layout kind, transformers shape) for `config`.
+
+    Paths are those of the per-layer form, which is how every file is laid out.
+    """
+    per_layer = config.replace(scan_layers=False, remat="none")
     out = {}
-    for path, leaf in traverse_util.flatten_dict(param_shapes(config)).items():
+    for path, leaf in traverse_util.flatten_dict(param_shapes(per_layer)).items():
         name, kind = _hf_name(path)
         shape = _to_hf(np.empty(leaf.shape, np.bool_), kind).shape
         out[name] = (path, kind, shape)
@@ -102,6 +110,8 @@ def _expected(config: ClipConfig) -> dict[str, tuple[tuple[str, ...], str, tuple
 def hf_state_dict(config: ClipConfig, params: Mapping) -> dict[str, np.ndarray]:
     """params -> transformers-named float32 numpy arrays (what `save_hf` writes)."""
     expected = _expected(config)
+    if config.scan_layers:
+        params = unstack_layers(dict(params), config)
     flat = traverse_util.flatten_dict(dict(params))
     tensors, problems = {}, _Problems()
     for name, (path, kind, shape) in expected.items():
@@ -127,8 +137,9 @@ def params_from_hf_state_dict(
 ) -> dict:
     """transformers-named arrays -> params, checking names and shapes against `config`.
 
-    `origin` maps a transformers name to the name it was read under, for error messages about
-    converted (OpenAI) checkpoints.
+    The params are stacked (`encoder/layers`) when `config.scan_layers` asks for it. `origin`
+    maps a transformers name to the name it was read under, for error messages about converted
+    (OpenAI) checkpoints.
     """
     origin = origin or {}
     expected = _expected(config)
@@ -148,7 +159,8 @@ def params_from_hf_state_dict(
         origin.get(n, n) for n in tensors if n not in expected and not _IGNORED_HF.match(n)
     ]
     problems.raise_if_any(f"{source}: does not match the CLIP config")
-    return traverse_util.unflatten_dict(flat)
+    params = traverse_util.unflatten_dict(flat)
+    return stack_layers(params, config) if config.scan_layers else params
 
 
 class _Problems:
@@ -390,12 +402,18 @@ def _read_config(file: Path) -> ClipConfig:
 
 
 def load(
-    path: str | os.PathLike, *, dtype=np.float32, hidden_act: str = "quick_gelu"
+    path: str | os.PathLike,
+    *,
+    dtype=np.float32,
+    hidden_act: str = "quick_gelu",
+    scan_layers: bool = False,
 ) -> tuple[ClipConfig, dict]:
     """Reads a CLIP checkpoint (see the module docstring) -> (config, params as numpy arrays).
 
     dtype: floating tensors are cast to it (checkpoints in float16 become float32 by default).
+    It is the storage dtype of the params, not the compute dtype `ClipConfig.dtype`.
     hidden_act: the activation for OpenAI-layout files, whose weights do not record it.
+    scan_layers: return a config with `scan_layers=True` and its stacked params.
     """
     path = Path(path)
     if path.is_dir():
@@ -431,6 +449,7 @@ def load(
         k: v if np.issubdtype(v.dtype, np.integer) or v.dtype == np.bool_ else v.astype(dtype)
         for k, v in tensors.items()
     }
+    config = config.replace(scan_layers=scan_layers)
     return config, params_from_hf_state_dict(config, tensors, str(weights), origin)
 
 

@@ -6,8 +6,18 @@ and `config.to_hf()` are plain field copies. Fields transformers has but the for
 does not use (dropout, initializer ranges, id2label, ...) are dropped on read and written back
 with transformers' defaults.
 
-Presets: `preset("vit_b32" | "vit_b16" | "vit_l14" | "tiny")`. The first three are OpenAI's
-released architectures (QuickGELU, LayerNorm epsilon 1e-5); `tiny` is a test and
+Three fields say how the towers run, not what they are, and are not part of the transformers
+config (`from_hf` leaves them at their defaults, `to_hf` does not write them):
+
+* `dtype`: the compute dtype ("float32" | "bfloat16" | "float16"); parameters stay float32.
+* `scan_layers`: run each encoder's layers with `nn.scan` over parameters stacked on a leading
+  layer axis (`encoder/layers/...`, `[num_layers, ...]`) instead of one module per layer
+  (`encoder/layers_0/...`), so the compiled program holds one layer, not `num_layers`.
+* `remat`: rematerialise each layer in the backward pass: "none", "full" (save nothing), or
+  "dots" (save only the weight matmuls' outputs; see `model.REMAT_POLICIES`).
+
+Presets: `preset("vit_b32" | "vit_b16" | "vit_l14" | "vit_l14_336" | "tiny")`. The first four
+are OpenAI's released architectures (QuickGELU, LayerNorm epsilon 1e-5); `tiny` is a test and
 synthetic-pretraining size that keeps the real 49408-token vocabulary and 77-token context so
 the real tokenizer feeds it.
 """
@@ -18,6 +28,8 @@ import dataclasses
 from typing import Any
 
 ACTIVATIONS = ("quick_gelu", "gelu", "gelu_new", "gelu_pytorch_tanh")
+DTYPES = ("float32", "bfloat16", "float16")
+REMAT = ("none", "full", "dots")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,9 +78,21 @@ class ClipConfig:
     text: TextConfig = TextConfig()
     projection_dim: int = 512
     logit_scale_init_value: float = 2.6592
-    # Compute dtype of the towers ("float32" or "bfloat16"); parameters stay float32. Not part of
-    # the checkpoint: loading always gives float32.
+    # How the towers run (module docstring); none of these is part of the checkpoint.
     dtype: str = "float32"
+    scan_layers: bool = False
+    remat: str = "none"
+
+    def __post_init__(self):
+        # The run options come from experiment configs, so a typo fails here, naming the field.
+        if self.dtype not in DTYPES:
+            raise ValueError(f"ClipConfig.dtype must be one of {DTYPES}, got {self.dtype!r}")
+        if not isinstance(self.scan_layers, bool):
+            raise ValueError(
+                f"ClipConfig.scan_layers must be True or False, got {self.scan_layers!r}"
+            )
+        if self.remat not in REMAT:
+            raise ValueError(f"ClipConfig.remat must be one of {REMAT}, got {self.remat!r}")
 
     def replace(self, **changes: Any) -> ClipConfig:
         return dataclasses.replace(self, **changes)
@@ -136,8 +160,6 @@ class ClipConfig:
                 f"vision: image_size {self.vision.image_size} is not a multiple of "
                 f"patch_size {self.vision.patch_size}"
             )
-        if self.dtype not in ("float32", "bfloat16", "float16"):
-            raise ValueError(f"unsupported compute dtype {self.dtype!r}")
 
 
 def _pick(cls: type, hf: dict[str, Any]):
@@ -177,6 +199,19 @@ PRESETS: dict[str, ClipConfig] = {
             intermediate_size=4096,
             num_hidden_layers=24,
             num_attention_heads=16,
+            patch_size=14,
+        ),
+        text=TextConfig(hidden_size=768, intermediate_size=3072, num_attention_heads=12),
+        projection_dim=768,
+    ),
+    # transformers' openai/clip-vit-large-patch14-336: ViT-L/14's towers at 336 px (577 tokens).
+    "vit_l14_336": ClipConfig(
+        vision=VisionConfig(
+            hidden_size=1024,
+            intermediate_size=4096,
+            num_hidden_layers=24,
+            num_attention_heads=16,
+            image_size=336,
             patch_size=14,
         ),
         text=TextConfig(hidden_size=768, intermediate_size=3072, num_attention_heads=12),

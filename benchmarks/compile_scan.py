@@ -1,0 +1,229 @@
+"""Compile time and step time of CLIP image towers, unrolled against scanned (`scan_layers`).
+
+    .venv/bin/python -m benchmarks.compile_scan [--small] [--presets vit_b32 vit_l14]
+        [--batch 2] [--repeats 3] [--compile-repeats 2] [--remat none]
+        [--out runs/benchmarks/compile_scan.json]
+
+For each preset, the program measured is one jitted forward+backward of the image tower E_V
+(gradient of the mean squared projected embedding with respect to every vision parameter),
+built twice from the same weights: per-layer (`encoder/layers_N`) and scanned
+(`encoder/layers`, stacked with `slapjax.clip.stack_layers`). Measured per variant:
+
+* lower: tracing to StableHLO (`jit(...).lower`), and the HLO text's size;
+* compile: `lowered.compile()`, XLA's optimisation and code generation, which is what grows
+  with depth when every layer is its own copy in the program. Both are the fastest of
+  `--compile-repeats`, with JAX's caches cleared before each;
+* step: the fastest of `--repeats` calls of the compiled program (the machine's noise only
+  adds time), the repeats of all variants interleaved so a burst of load hits them alike;
+  also the process CPU seconds of that call (all threads), which other processes' load
+  disturbs less than wall time;
+* temp memory: the compiled program's scratch bytes (`memory_analysis`), i.e. activations.
+
+Every ratio is of two numbers from this run. `--remat full dots` adds scanned variants with
+those policies. `--small` is a quick run: both presets with their depth kept (12 and 24
+layers, which is what compile time depends on) but width and image size shrunk, batch 1.
+Weights are random (from the shapes, no init compile): the figures are times, not outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import platform
+import time
+
+
+def _small(config):
+    # Same depth and heads; a quarter of the width and a 112-px image keep every step fast.
+    vision = dataclasses.replace(
+        config.vision,
+        hidden_size=config.vision.hidden_size // 4,
+        intermediate_size=config.vision.intermediate_size // 4,
+        image_size=config.vision.patch_size * 4,
+    )
+    return config.replace(vision=vision, projection_dim=config.projection_dim // 4)
+
+
+def _vision_params(config, seed: int):
+    """Random float32 vision-side params in the per-layer layout, as numpy arrays."""
+    import jax
+    import numpy as np
+
+    import slapjax.clip as clip
+
+    shapes = clip.param_shapes(config)
+    vision = {k: shapes[k] for k in ("vision_model", "visual_projection")}
+    rng = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: rng.normal(0, 0.02, s.shape).astype(np.float32), vision)
+
+
+def _variant(config, params, pixels, compile_repeats: int):
+    """Lowers and compiles one forward+backward; returns its figures and the executable."""
+    import jax
+    import jax.numpy as jnp
+
+    import slapjax.clip as clip
+
+    loss = lambda p, x: jnp.mean(clip.encode_image(p, config, x) ** 2)
+    lower_s, compile_s = [], []
+    for _ in range(compile_repeats):
+        jax.clear_caches()  # or the second lowering and compilation are cache hits
+        step = jax.jit(jax.value_and_grad(loss))
+        start = time.perf_counter()
+        lowered = step.lower(params, pixels)
+        lower_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        compiled = lowered.compile()
+        compile_s.append(time.perf_counter() - start)
+    memory = compiled.memory_analysis()
+    figures = {
+        "lower_s": min(lower_s),
+        "compile_s": min(compile_s),
+        "lower_all_s": lower_s,
+        "compile_all_s": compile_s,
+        "hlo_chars": len(lowered.as_text()),
+        "temp_bytes": int(getattr(memory, "temp_size_in_bytes", 0) or 0) if memory else None,
+    }
+    return figures, compiled
+
+
+def run(
+    presets, batch: int, repeats: int, compile_repeats: int, remats, small: bool, seed: int = 0
+) -> dict:
+    import jax
+    import numpy as np
+
+    import slapjax.clip as clip
+
+    results = {}
+    for name in presets:
+        config = clip.preset(name)
+        config = _small(config) if small else config
+        params = jax.tree.map(jax.numpy.asarray, _vision_params(config, seed))
+        stacked = clip.stack_layers(params, config)
+        size = config.vision.image_size
+        pixels = np.random.default_rng(seed).normal(size=(batch, size, size, 3))
+        pixels = jax.numpy.asarray(pixels.astype(np.float32))
+        variants = {"unrolled": (config, params)}
+        for remat in remats:
+            label = "scanned" if remat == "none" else f"scanned_remat_{remat}"
+            variants[label] = (config.replace(scan_layers=True, remat=remat), stacked)
+        figures, executables = {}, {}
+        for label, (variant_config, variant_params) in variants.items():
+            print(f"{name}: compiling {label} ...", flush=True)
+            figures[label], executables[label] = _variant(
+                variant_config, variant_params, pixels, compile_repeats
+            )
+            # One call before timing: first-run allocations are not the step's cost.
+            jax.block_until_ready(executables[label](variant_params, pixels))
+            print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
+        steps = {label: [] for label in variants}
+        cpu = {label: [] for label in variants}
+        for _ in range(repeats):
+            for label, (_, variant_params) in variants.items():
+                start, start_cpu = time.perf_counter(), time.process_time()
+                jax.block_until_ready(executables[label](variant_params, pixels))
+                steps[label].append(time.perf_counter() - start)
+                cpu[label].append(time.process_time() - start_cpu)
+        for label in variants:
+            figures[label]["step_s"] = min(steps[label])
+            figures[label]["step_all_s"] = steps[label]
+            figures[label]["step_cpu_s"] = min(cpu[label])
+        base = figures["unrolled"]
+        for label in variants:
+            if label != "unrolled":
+                f = figures[label]
+                f["compile_speedup"] = base["compile_s"] / f["compile_s"]
+                f["lower_compile_speedup"] = (base["lower_s"] + base["compile_s"]) / (
+                    f["lower_s"] + f["compile_s"]
+                )
+                f["step_ratio"] = f["step_s"] / base["step_s"]
+                f["step_cpu_ratio"] = f["step_cpu_s"] / base["step_cpu_s"]
+        results[name] = {
+            "layers": config.vision.num_hidden_layers,
+            "width": config.vision.hidden_size,
+            "image_size": config.vision.image_size,
+            "vision_params": clip.param_counts(config)["vision"],
+            "variants": figures,
+        }
+        del executables
+    return results
+
+
+def _table(results: dict) -> str:
+    lines = [
+        f"{'tower':8} {'variant':20} {'lower s':>7} {'compile s':>9} {'step ms':>8} "
+        f"{'cpu ms':>8} {'temp MB':>7} {'compile x':>9} {'lower+c x':>9} {'step':>6} "
+        f"{'cpu':>6}"
+    ]
+    for name, r in results.items():
+        for label, f in r["variants"].items():
+            temp = f"{f['temp_bytes'] / 2**20:7.0f}" if f["temp_bytes"] is not None else " " * 7
+            if "step_ratio" in f:
+                ratios = (
+                    f"{f['compile_speedup']:9.2f} {f['lower_compile_speedup']:9.2f} "
+                    f"{f['step_ratio']:6.3f} {f['step_cpu_ratio']:6.3f}"
+                )
+            else:
+                ratios = ""
+            lines.append(
+                f"{name:8} {label:20} {f['lower_s']:7.1f} {f['compile_s']:9.1f} "
+                f"{f['step_s'] * 1e3:8.0f} {f['step_cpu_s'] * 1e3:8.0f} {temp} {ratios}"
+            )
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["vit_b32", "vit_l14"])
+    parser.add_argument("--batch", type=int, default=None, help="default 2 (1 with --small)")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--compile-repeats", type=int, default=2)
+    parser.add_argument(
+        "--remat", nargs="+", default=["none"], choices=["none", "full", "dots"],
+        help="remat policies of the scanned variants",
+    )  # fmt: skip
+    parser.add_argument("--small", action="store_true", help="shrunk width, same depth")
+    parser.add_argument("--out", default="runs/benchmarks/compile_scan.json")
+    args = parser.parse_args(argv)
+    batch = args.batch or (1 if args.small else 2)
+    load_before = pathlib.Path("/proc/loadavg").read_text().split()[:3]
+    start = time.perf_counter()
+    results = run(args.presets, batch, args.repeats, args.compile_repeats, args.remat, args.small)
+    import jax
+
+    report = {
+        "batch": batch,
+        "repeats": args.repeats,
+        "compile_repeats": args.compile_repeats,
+        "small": args.small,
+        "device": str(jax.devices()[0]),
+        "cpus": os.cpu_count(),
+        "machine": platform.machine(),
+        "loadavg_before": load_before,
+        "loadavg_after": pathlib.Path("/proc/loadavg").read_text().split()[:3],
+        "wall_s": time.perf_counter() - start,
+        "presets": results,
+    }
+    print(
+        f"\nE_V forward+backward, batch {batch}, fastest of {args.repeats} steps, on "
+        f"{report['device']} ({report['cpus']} CPUs, load {' '.join(load_before)} -> "
+        f"{' '.join(report['loadavg_after'])}){' [--small]' if args.small else ''}"
+    )
+    print(_table(results))
+    print(
+        "compile x, lower+c x: unrolled time / this variant's (compile alone, lower+compile); "
+        "step, cpu: this variant's step / unrolled step (wall, process CPU)"
+    )
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out} ({report['wall_s']:.0f} s)")
+    return report
+
+
+if __name__ == "__main__":
+    main()
