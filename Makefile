@@ -14,14 +14,14 @@ STEP ?=
 # vocabulary file it ships (importing open_clip would pull torchvision).
 OPEN_CLIP := open-clip-torch==3.3.0
 
-.PHONY: install test demo train eval sweep export navigate bench lint clean
+.PHONY: install test demo train eval sweep export navigate bench lint clean serve
 
 install: $(STAMP)
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[torch,dev]'
+	$(BIN)/pip install --quiet -e '.[torch,serve,dev]'
 	$(BIN)/pip install --quiet --no-deps $(OPEN_CLIP)
 	touch $(STAMP)
 
@@ -47,11 +47,18 @@ export: install
 navigate: install
 	$(BIN)/python -m slapjax navigate --exp $(EXP)
 
+serve: install
+	@test -n "$(EXPORT)" || { echo "usage: make serve EXPORT=<folder of make export>"; exit 2; }
+	$(BIN)/python -m slapjax.export.serve --export $(EXPORT)
+
 bench: install
 	$(BIN)/python -m benchmarks.run_all
 
+LINTED := slapjax data_pipeline experiments tests benchmarks
+
 lint: install
-	$(BIN)/ruff check slapjax data_pipeline experiments tests benchmarks
+	$(BIN)/ruff check $(LINTED)
+	$(BIN)/ruff format --check $(LINTED)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

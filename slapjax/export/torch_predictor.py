@@ -24,7 +24,10 @@ What it reproduces (the export's head.json and preprocess.json spell out the num
   image is paired with every task by a broadcast add.
 
 `predict(images, tasks)`: `tasks` is one list of strings asked of every image (the result
-is the full [B, T] grid), or one list per image, all of the same length.
+is the full [B, T] grid), or one list per image, all of the same length. `predict_each(images,
+task_lists)` is the service's batched entry point: one forward pass for images that each ask
+their own list, of any length. `text_cache` (any mutable mapping, e.g. a bounded LRU) replaces
+the default unbounded dict of task embeddings.
 
 Loading checks the folder against its manifest.json (file sizes and sha256) first, so a
 truncated, edited or missing file is reported by name before anything is parsed.
@@ -36,7 +39,7 @@ import hashlib
 import html
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import MutableMapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -296,7 +299,15 @@ def square_crop(array: np.ndarray, size: int) -> np.ndarray:
 class SlapPredictor:
     """An export loaded in torch: `predict(images, tasks) -> (mean [B, T, 3], sigma [B, T])`."""
 
-    def __init__(self, clip_model, tokenizer, head: AffordanceHead, preprocess: dict, device):
+    def __init__(
+        self,
+        clip_model,
+        tokenizer,
+        head: AffordanceHead,
+        preprocess: dict,
+        device,
+        text_cache: MutableMapping[str, torch.Tensor] | None = None,
+    ):
         self.clip = clip_model
         self.tokenizer = tokenizer
         self.head = head
@@ -307,13 +318,18 @@ class SlapPredictor:
         self.norm_eps = float(preprocess["embeddings"]["eps"])
         self._mean = torch.tensor(preprocess["mean"], dtype=torch.float32).view(1, 3, 1, 1)
         self._std = torch.tensor(preprocess["std"], dtype=torch.float32).view(1, 3, 1, 1)
-        self._text: dict[str, torch.Tensor] = {}
+        # Task string -> normalised embedding: a dict kept for life, or the caller's mapping.
+        self._text: MutableMapping[str, torch.Tensor] = {} if text_cache is None else text_cache
 
     # ------------------------------------------------------------------ loading
 
     @classmethod
     def from_export(
-        cls, folder, device: str | torch.device = "cpu", verify_checksums: bool = True
+        cls,
+        folder,
+        device: str | torch.device = "cpu",
+        verify_checksums: bool = True,
+        text_cache: MutableMapping[str, torch.Tensor] | None = None,
     ) -> SlapPredictor:
         """Loads an export folder; ExportError names any missing, bad or corrupted file."""
         folder = Path(folder)
@@ -351,7 +367,7 @@ class SlapPredictor:
                 f"{config.vision_config.image_size} in {clip_dir / 'config.json'}"
             )
         clip_model.eval().to(device)
-        return cls(clip_model, tokenizer, head.to(device), pre, device)
+        return cls(clip_model, tokenizer, head.to(device), pre, device, text_cache=text_cache)
 
     # ------------------------------------------------------------------ towers
 
@@ -397,13 +413,17 @@ class SlapPredictor:
     def text_embeddings(self, texts: Sequence[str], batch_size: int = 256) -> torch.Tensor:
         """Normalised E_L embeddings [N, D]; each distinct string runs the tower once."""
         texts = [str(t) for t in texts]
-        missing = list(dict.fromkeys(t for t in texts if t not in self._text))
+        # Held here for this call, so a bounded cache may evict while the call fills it.
+        found = {t: self._text[t] for t in dict.fromkeys(texts) if t in self._text}
+        missing = [t for t in dict.fromkeys(texts) if t not in found]
         for i in range(0, len(missing), batch_size):
             chunk = missing[i : i + batch_size]
             ids = self.token_ids(chunk).to(self.device)
             emb = self._normalize(self._features(self.clip.get_text_features(input_ids=ids)))
-            self._text.update(zip(chunk, emb.float(), strict=True))
-        return torch.stack([self._text[t] for t in texts])
+            fresh = dict(zip(chunk, emb.float(), strict=True))
+            found.update(fresh)
+            self._text.update(fresh)
+        return torch.stack([found[t] for t in texts])
 
     # ------------------------------------------------------------------ regions
 
@@ -419,6 +439,29 @@ class SlapPredictor:
         flat = [t for row in grid for t in row]
         e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
         return self.head(e_v, e_l)
+
+    @torch.inference_mode()
+    def predict_each(
+        self, images, task_lists: Sequence[Sequence[str]]
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """One forward pass for B images, image b asking its own `task_lists[b]` (any length).
+
+        B pairs (mean [T_b, 3], sigma [T_b]): the rows `predict(image_b, task_lists[b])` gives,
+        up to float32 rounding (GEMMs of other shapes). A service's batch of requests.
+        """
+        rows = [[row] if isinstance(row, str) else [str(t) for t in row] for row in task_lists]
+        if any(not row for row in rows):
+            raise ValueError("predict_each needs at least one task string for every image")
+        e_v = self.image_embeddings(images)
+        if len(rows) != len(e_v):
+            raise ValueError(f"predict_each got {len(e_v)} images and {len(rows)} task lists")
+        width = max(len(row) for row in rows)
+        # The head sees each (image, task) pair on its own, so short rows are padded with
+        # their own first task (already embedded) and the padding is cut off again.
+        grid = [row + row[:1] * (width - len(row)) for row in rows]
+        e_l = self.text_embeddings([t for row in grid for t in row]).view(len(grid), width, -1)
+        mean, sigma = self.head(e_v, e_l)
+        return [(mean[b, : len(row)], sigma[b, : len(row)]) for b, row in enumerate(rows)]
 
 
 def _task_grid(tasks, batch: int) -> list[list[str]]:

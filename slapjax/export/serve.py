@@ -1,0 +1,190 @@
+"""A reference PyTorch service for an export: HTTP inference with dynamic batching, no JAX.
+
+    python -m slapjax.export.serve --export runs/synthetic/export \\
+        [--host 127.0.0.1 --port 8080 --device cpu|cuda --max-batch 32 --max-wait-ms 5]
+    make serve EXPORT=runs/synthetic/export
+
+    curl -s localhost:8080/v1/predict -H 'content-type: application/json' \\
+        -d '{"image": "'"$(base64 -w0 kitchen.jpg)"'", "tasks": ["turn on the stove"]}'
+    curl -s localhost:8080/v1/predict -F image=@kitchen.jpg -F 'tasks=["turn on the stove"]'
+
+Routes:
+
+    POST /v1/predict         {"image": "<base64 JPEG or PNG>", "tasks": ["...", ...]} (or a
+                             multipart form: an `image` file and a `tasks` JSON list) ->
+                             {"frame": "egocentric: origin at the camera, x forward, y left,
+                             z up; metres", "regions": [{"task", "mean": [x, y, z], "sigma"}]}
+                             in the order of the tasks
+    POST /v1/task-obstacle   the same plus "sigma_bound" (default 2.0) -> {"frame",
+                             "sigma_bound", "polygon": [[x, y], ...] (counter-clockwise),
+                             "area", "regions"}: Algorithm 1, `slapjax.obstacles`
+    GET  /healthz            200 {"status": "ready", ...} once the model is loaded and a
+                             warm-up batch ran; 503 {"status": "loading" | "failed" |
+                             "draining"} before, after a failed load, and after SIGTERM
+    GET  /metrics            Prometheus text: requests by endpoint and status, latency,
+                             batch sizes, forward time, queue depth, text-cache hits
+
+Mixture exports: when head.json declares `"modes": K` with K > 1, each region also carries
+`"modes": [{"weight", "mean", "sigma"}]` and obstacles bound every mode
+(`slapjax.export.serving.answers` says what a K-mode predictor returns). Today's exports have
+one mode and answer without `modes`.
+
+Batching: requests are decoded and centre-cropped as they arrive; the batcher puts up to
+`--max-batch` images in one forward pass, waiting at most `--max-wait-ms` for companions and
+only while other requests are on their way, so a lone client waits for nobody. Each request
+keeps its own task list; every distinct task string of a batch runs the text tower at most
+once, then stays in a bounded LRU (`--text-cache` strings). `--max-batch 1` turns batching off.
+
+Limits (flags of the same names): body size (413), a body or image that cannot be read (400),
+another content type or image format (415), an image too small or too large, no tasks, too
+many tasks, a task string too long, a bad `sigma_bound`, an unknown field (422); 503 while
+loading and when the queue holds `--max-queue` jobs. Errors are `{"error": "<what and why>"}`.
+A request never stops the process: an unexpected error is a 500 and is logged.
+
+Shutdown: on SIGTERM (or Ctrl-C) the server stops accepting connections, `/healthz` turns
+503, every request already received is answered (up to `--graceful-timeout-s`), then the
+process exits 0 and logs how many prediction requests it accepted and answered.
+
+Why FastAPI on uvicorn rather than LitServe: the service must answer before the model exists
+(503s and exact 4xx wording from the raw body), batch requests that each bring a different
+number of tasks through one text cache, and drain on SIGTERM under its own rules; with
+FastAPI and uvicorn (the stack LitServe itself builds on) that is one small batcher
+(`serving/batcher.py`), with nothing hidden in a framework's worker processes.
+
+Needs torch, transformers, fastapi, uvicorn, python-multipart and prometheus-client
+(`pip install -e '.[torch,serve]'`); JAX is never imported (tests/test_serve.py checks it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+from pathlib import Path
+
+import uvicorn
+
+from slapjax.export.serving.app import Options, Service, create_app
+from slapjax.export.serving.inputs import Limits
+
+log = logging.getLogger("slapjax.serve")
+
+
+class Server(uvicorn.Server):
+    """uvicorn's server, which also logs its address and drains the service on SIGTERM."""
+
+    def __init__(self, config: uvicorn.Config, service: Service):
+        super().__init__(config)
+        self.service = service
+        self.exit_code = 0
+        self.in_flight_at_stop: int | None = None
+        service.on_failure = self.fail
+
+    def fail(self) -> None:
+        """The model could not be loaded: stop, exit 2 (called from the loading thread)."""
+        self.exit_code = 2
+        self.should_exit = True
+
+    async def startup(self, sockets=None) -> None:
+        await super().startup(sockets=sockets)
+        if self.started:
+            host, port = self.servers[0].sockets[0].getsockname()[:2]
+            log.info("serving on http://%s:%d", host, port)
+
+    def handle_exit(self, sig, frame) -> None:
+        if not self.should_exit:
+            self.in_flight_at_stop = self.service.traffic.in_flight
+            log.info("signal %d: draining %d request(s) in flight", sig, self.in_flight_at_stop)
+            self.service.drain()
+        super().handle_exit(sig, frame)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m slapjax.export.serve",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--export", required=True, help="export folder (python -m slapjax export)")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8080, help="0: any free port (logged)")
+    parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
+    parser.add_argument("--max-batch", type=int, default=32, help="images per forward pass")
+    parser.add_argument("--max-wait-ms", type=float, default=5.0, help="longest wait for a batch")
+    parser.add_argument("--max-queue", type=int, default=1024, help="jobs waiting, then 503")
+    parser.add_argument("--text-cache", type=int, default=4096, help="task embeddings kept")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument("--graceful-timeout-s", type=int, default=30)
+    parser.add_argument("--log-level", default="info")
+    parser.add_argument("--access-log", action="store_true", help="log every request")
+    for f in dataclasses.fields(Limits):
+        flag = f"--{f.name.replace('_', '-')}"
+        parser.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
+    return parser
+
+
+def options_from_args(args: argparse.Namespace) -> Options:
+    limits = Limits(**{f.name: getattr(args, f.name) for f in dataclasses.fields(Limits)})
+    return Options(
+        export=args.export,
+        device=args.device,
+        max_batch=args.max_batch,
+        max_wait_ms=args.max_wait_ms,
+        max_queue=args.max_queue,
+        text_cache=args.text_cache,
+        threads=args.threads,
+        limits=limits,
+    )
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("max_batch", "max_queue", "text_cache"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1")
+    if args.max_wait_ms < 0 or args.threads < 0:
+        parser.error("--max-wait-ms and --threads must be >= 0")
+    if not Path(args.export).is_dir():
+        print(f"error: {args.export}: export folder does not exist", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
+    )
+    asgi_app, service = create_app(options_from_args(args))
+    config = uvicorn.Config(
+        asgi_app,
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=args.access_log,
+        timeout_graceful_shutdown=args.graceful_timeout_s,
+    )
+    server = Server(config, service)
+
+    # uvicorn raises the signal it stopped on again once it has shut down; with these handlers
+    # in place that stops nothing more, and the process exits with its own code. (One that
+    # comes before uvicorn takes the signals over stops the server as soon as it starts.)
+    def stop(sig, frame):
+        server.should_exit = True
+
+    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        server.run()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    traffic = service.traffic
+    signalled = server.in_flight_at_stop
+    log.info(
+        "stopped: %d prediction request(s) accepted, %d answered%s",
+        traffic.accepted, traffic.answered,
+        "" if signalled is None else f" ({signalled} in flight at the signal)",
+    )  # fmt: skip
+    return server.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

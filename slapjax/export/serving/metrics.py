@@ -1,0 +1,123 @@
+"""What the service says about itself: Prometheus metrics and the accepted/answered counts.
+
+`GET /metrics` serves, in Prometheus' text format (one registry per app, so two apps in one
+process do not share counts):
+
+    slap_requests_total{endpoint, status}   HTTP requests answered
+    slap_request_seconds{endpoint}          latency histogram, request start to last byte
+    slap_in_flight_requests                 requests being handled now
+    slap_batch_size                         images per forward pass (histogram)
+    slap_forward_seconds                    time of each forward pass (histogram)
+    slap_queue_depth                        jobs waiting for a batch
+    slap_text_cache_hits_total, slap_text_cache_misses_total, slap_text_cache_entries
+    slap_ready                              1 once the model is loaded and warmed up
+
+`MetricsMiddleware` measures every HTTP request (the endpoint label is the route, or
+"other", so a client cannot grow the label set) and counts the predictions accepted and
+answered, which the server logs when it stops.
+"""
+
+from __future__ import annotations
+
+import time
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+ENDPOINTS = ("/v1/predict", "/v1/task-obstacle", "/healthz", "/metrics")
+PREDICTIONS = ("/v1/predict", "/v1/task-obstacle")
+LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+class Metrics:
+    """The registry and its series (names above)."""
+
+    def __init__(self):
+        self.registry = registry = CollectorRegistry()
+        self.requests = Counter(
+            "slap_requests", "HTTP requests answered", ["endpoint", "status"], registry=registry
+        )
+        self.latency = Histogram(
+            "slap_request_seconds",
+            "HTTP request latency, from the request to the last byte of the answer",
+            ["endpoint"],
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        )
+        self.in_flight = Gauge(
+            "slap_in_flight_requests", "requests being handled", registry=registry
+        )
+        self.batch_size = Histogram(
+            "slap_batch_size", "images per forward pass", buckets=BATCH_BUCKETS, registry=registry
+        )
+        self.forward = Histogram(
+            "slap_forward_seconds",
+            "time of one batched forward pass",
+            buckets=LATENCY_BUCKETS,
+            registry=registry,
+        )
+        self.queue_depth = Gauge("slap_queue_depth", "jobs waiting for a batch", registry=registry)
+        self.cache_hits = Counter(
+            "slap_text_cache_hits", "task strings found in the text cache", registry=registry
+        )
+        self.cache_misses = Counter(
+            "slap_text_cache_misses", "task strings run through the text tower", registry=registry
+        )
+        self.cache_entries = Gauge(
+            "slap_text_cache_entries", "task embeddings in the cache", registry=registry
+        )
+        self.ready = Gauge(
+            "slap_ready", "1 once the model is loaded and warmed up", registry=registry
+        )
+
+    def render(self) -> tuple[bytes, str]:
+        """The text exposition and its content type."""
+        return generate_latest(self.registry), CONTENT_TYPE_LATEST
+
+
+class MetricsMiddleware:
+    """ASGI middleware: latency and status of every request; accepted/answered predictions."""
+
+    def __init__(self, app, metrics: Metrics):
+        self.app = app
+        self.metrics = metrics
+        self.accepted = 0  # prediction requests that reached the app (whatever the answer)
+        self.answered = 0  # ... whose answer was handed, whole, to the server
+        self.in_flight = 0
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope["path"]
+        endpoint = path if path in ENDPOINTS else "other"
+        prediction = endpoint in PREDICTIONS
+        status = 500  # if the app fails before it answers
+        finished = False
+
+        async def send_and_watch(message):
+            nonlocal status, finished
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+            if message["type"] == "http.response.body" and not message.get("more_body", False):
+                finished = True
+
+        start = time.perf_counter()
+        self.in_flight += 1
+        self.metrics.in_flight.inc()
+        self.accepted += prediction
+        try:
+            await self.app(scope, receive, send_and_watch)
+        finally:
+            self.in_flight -= 1
+            self.metrics.in_flight.dec()
+            self.answered += prediction and finished
+            self.metrics.requests.labels(endpoint, str(status)).inc()
+            self.metrics.latency.labels(endpoint).observe(time.perf_counter() - start)
