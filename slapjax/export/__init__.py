@@ -3,6 +3,7 @@
     python -m slapjax export --exp smoke                 # -> runs/smoke/export/
     python -m slapjax export --workdir RUN --out FOLDER [--step N]
     python -m slapjax predict --export FOLDER --image IMG --task "turn on the stove"
+    python -m slapjax serve --export FOLDER [--port 8080]   # the HTTP service
 
     from slapjax.export.torch_predictor import SlapPredictor   # torch only, no JAX
     predictor = SlapPredictor.from_export("runs/smoke/export")
@@ -21,8 +22,9 @@ The export folder:
 
 Modules: `writer` (JAX side: writes the folder), `cli` (`python -m slapjax export`),
 `torch_predictor` (the PyTorch side; one self-contained file the service can vendor),
-`predict_cli` (`python -m slapjax predict`). Importing this package imports neither JAX nor
-torch; the names below load their module on first use.
+`predict_cli` (`python -m slapjax predict`), `serve` and `serving/` (the reference HTTP
+service, `python -m slapjax.export.serve` or `python -m slapjax serve`). Importing this
+package imports neither JAX nor torch; the names below load their module on first use.
 """
 
 from __future__ import annotations
