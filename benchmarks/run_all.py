@@ -391,9 +391,24 @@ def write_markdown(path: pathlib.Path, ctx: dict) -> None:
         FINDINGS.rstrip(),
         "",
     ]
+    lines += ["", KEPT_MARKER, "", kept_sections(path)]
     tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines))
+    tmp.write_text("\n".join(lines).rstrip() + "\n")
     os.replace(tmp, path)
+
+
+# Sections measured by benchmarks that `make bench` does not run (the HTTP service, compile
+# times of scanned towers, ...) sit below this line, each written from its own command's
+# output; regenerating the file keeps them as they are.
+KEPT_MARKER = "<!-- Sections below come from their own commands; make bench keeps them. -->"
+
+
+def kept_sections(path: pathlib.Path) -> str:
+    """The text below KEPT_MARKER in the current file ("" when there is none)."""
+    if not path.exists():
+        return ""
+    text = path.read_text()
+    return text.split(KEPT_MARKER, 1)[1].strip() + "\n" if KEPT_MARKER in text else ""
 
 
 def main(argv=None) -> int:
