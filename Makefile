@@ -4,7 +4,13 @@ SHELL := /bin/bash
 PY ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.installed
+# ACCEL=cpu (default; what the tests use) | cuda (JAX's CUDA 12 plugin) | tpu (libtpu): the
+# same JAX version each time, from the pyproject extras of the same names.
+ACCEL ?= cpu
+ACCELS := cpu cuda tpu
+$(if $(filter $(ACCEL),$(ACCELS)),,$(error ACCEL=$(ACCEL): choose one of $(ACCELS)))
+ACCEL_EXTRA := $(if $(filter cpu,$(ACCEL)),,$(ACCEL),)
+STAMP := $(VENV)/.installed-$(ACCEL)
 EXP ?= smoke
 ARG ?=
 SET ?=
@@ -21,12 +27,12 @@ install: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[torch,serve,dev]'
+	$(BIN)/pip install --quiet -e '.[$(ACCEL_EXTRA)torch,serve,dev]'
 	$(BIN)/pip install --quiet --no-deps $(OPEN_CLIP)
 	touch $(STAMP)
 
 test: install
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n 2 --dist loadfile
 
 demo: install
 	$(BIN)/python -m slapjax demo
