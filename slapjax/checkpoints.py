@@ -2,21 +2,35 @@
 
 `python -m slapjax train` leaves in its workdir:
 
-    config.json        the experiment's config (ml_collections, as JSON)
+    config.json        the experiment's config (ml_collections, as JSON), written once
+    config_history.jsonl  changes a resumed run was allowed to make to it (one JSON per line)
     clip_config.json   the CLIP architecture, as transformers' CLIPConfig dict
     checkpoints/<step>/params      trainable parameters (orbax, one folder per step)
     checkpoints/<step>/opt_state   optimizer state, data/  the input iterator's state
+    checkpoints/<step>/slapjax_checksums.json  size and sha256 of every file of the step
     frozen/            the frozen parameters (orbax), written once: they never change
 
 A run's full parameter tree is the step's trainable leaves merged over the
 frozen ones. `restore` is the one reader: `slapjax.run.Run` (evaluation, export,
 the predictor, navigation) and fine-tuning's `init_from` go through it.
+
+orbax records no checksum, so a flipped byte would load silently: each finished
+step (and frozen/) carries a manifest of its files, checked before orbax reads
+them. When the newest step is damaged `pick_step` says which file and falls
+back to the newest intact step; a step written before manifests existed loads
+"unverified".
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -26,15 +40,228 @@ import orbax.checkpoint as ocp
 from flax import traverse_util
 
 from slapjax import clip as clip_lib
+from slapjax import files
 
 CONFIG = "config.json"
+CONFIG_HISTORY = "config_history.jsonl"
 CLIP_CONFIG = "clip_config.json"
 CHECKPOINTS = "checkpoints"
 FROZEN = "frozen"
+MANIFEST = "slapjax_checksums.json"
+# Where the trainer moves a damaged step before it trains past it again.
+SET_ASIDE = "checkpoints_corrupt"
 
 
 class RunError(RuntimeError):
     """A run folder cannot be read (no config.json, no checkpoint); the message names it."""
+
+
+class CheckpointCorrupt(RunError):
+    """A checkpoint file is missing, truncated or changed; the message names the file."""
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+# =============================================================================
+# Checksums
+# =============================================================================
+
+
+def _sha256(path: Path, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_manifest(folder) -> None:
+    """Records the size and sha256 of every file under `folder` in folder/MANIFEST.
+
+    Called once orbax has finished a step (the trainer waits for it first), so the
+    manifest describes the files exactly as they were committed.
+    """
+    folder = Path(folder)
+    entries = {}
+    for path in sorted(p for p in folder.rglob("*") if p.is_file() and p.name != MANIFEST):
+        entries[path.relative_to(folder).as_posix()] = {
+            "size": path.stat().st_size,
+            "sha256": _sha256(path),
+        }
+    manifest = {"format": "slapjax-checksums", "version": 1, "files": entries}
+    files.atomic_write_json(folder / MANIFEST, manifest, indent=1)
+
+
+def verify(folder) -> bool:
+    """True when every file of `folder` matches its manifest; False when it has none.
+
+    Raises CheckpointCorrupt naming the first file that is missing, of another size, or
+    whose sha256 differs.
+    """
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        return False
+    try:
+        listed = json.loads(path.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise CheckpointCorrupt(f"{path}: unreadable checksum manifest ({e})") from None
+    for name, want in listed.items():
+        file = folder / name
+        if not file.is_file():
+            raise CheckpointCorrupt(f"{file}: missing (listed in {MANIFEST})")
+        size = file.stat().st_size
+        if size != want["size"]:
+            raise CheckpointCorrupt(
+                f"{file}: truncated or changed ({size} bytes, {want['size']} when saved)"
+            )
+        if _sha256(file) != want["sha256"]:
+            raise CheckpointCorrupt(f"{file}: corrupt (sha256 differs from when it was saved)")
+    return True
+
+
+# =============================================================================
+# Steps
+# =============================================================================
+
+
+def step_dir(workdir, step: int) -> Path:
+    return Path(workdir).absolute() / CHECKPOINTS / str(step)
+
+
+def checkpoint_steps(workdir) -> list[int]:
+    """The finished steps of a run, ascending (orbax's unfinished tmp folders are not)."""
+    folder = Path(workdir).absolute() / CHECKPOINTS
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit() and p.is_dir())
+
+
+def unverified(folders) -> str:
+    """The one line saying that `folders` are read without checksums."""
+    return (
+        f"{', '.join(map(str, folders))}: no checksums (saved before slapjax recorded them, or "
+        "stopped before the manifest was written): loading unverified"
+    )
+
+
+class Picked(NamedTuple):
+    step: int
+    skipped: list[int]  # newer steps found damaged, newest first
+    verified: bool  # False: the step has no manifest
+
+
+def pick_step(workdir, step: int | None = None, say: Callable[[str], None] = _say) -> Picked:
+    """The step to read, checked against its manifest, and the newer damaged steps skipped.
+
+    With `step`, that step or CheckpointCorrupt. Without, the newest intact step: each
+    damaged newer one is reported through `say` (one line naming the file), then which step
+    is used instead. RunError when the run holds no checkpoint, or no intact one.
+    """
+    workdir = Path(workdir).absolute()
+    steps = checkpoint_steps(workdir)
+    if not steps:
+        raise RunError(f"{workdir / CHECKPOINTS} holds no checkpoint")
+    if step is not None:
+        if step not in steps:
+            have = ", ".join(map(str, steps))
+            raise RunError(f"{workdir / CHECKPOINTS}: no step {step} (have {have})")
+        return Picked(step, [], verify(step_dir(workdir, step)))
+    skipped, problems = [], []
+    for candidate in reversed(steps):
+        try:
+            verified = verify(step_dir(workdir, candidate))
+        except CheckpointCorrupt as e:
+            skipped.append(candidate)
+            problems.append(f"step {candidate}: {e}")
+            continue
+        for problem in problems:
+            say(f"skipping checkpoint {problem}")
+        if skipped:
+            say(f"using checkpoint step {candidate}, the newest intact one")
+        return Picked(candidate, skipped, verified)
+    # One line, whatever the number of steps: every problem is in it.
+    raise RunError(f"{workdir / CHECKPOINTS}: no intact checkpoint ({'; '.join(problems)})")
+
+
+def set_aside(workdir, step: int) -> Path:
+    """Moves a damaged step out of checkpoints/ (into SET_ASIDE/) so it can be saved again."""
+    workdir = Path(workdir).absolute()
+    target = workdir / SET_ASIDE / str(step)
+    n = 1
+    while target.exists():
+        n += 1
+        target = workdir / SET_ASIDE / f"{step}-{n}"
+    target.parent.mkdir(exist_ok=True)
+    os.replace(step_dir(workdir, step), target)
+    return target
+
+
+# =============================================================================
+# Reading through orbax
+# =============================================================================
+
+
+def _drop_closed_loop_reports(previous):
+    def hook(unraisable):
+        error = unraisable.exc_value
+        if isinstance(error, RuntimeError) and str(error) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.slapjax_closed_loop = True
+    return hook
+
+
+def read_failure(error: BaseException) -> str | None:
+    """The line of an orbax/TensorStore error (or its causes) naming the file it failed on."""
+    chain, seen = [], error
+    while seen is not None and len(chain) < 10:
+        chain.append(seen)
+        seen = seen.__cause__ or seen.__context__
+    for e in chain:
+        for line in str(e).splitlines():
+            if "Error reading" in line or "Error opening" in line:
+                line = line.strip()
+                return line if len(line) <= 300 else line[:297] + "..."
+    return None
+
+
+def read_error(folder, error: BaseException) -> str:
+    """One line for a failure reading the checkpoint `folder`, naming the file where known."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    cause = read_failure(error) or (lines[0][:300] if lines else type(error).__name__)
+    return f"{folder}: cannot read the checkpoint ({cause})"
+
+
+@contextlib.contextmanager
+def reading(folder, passthrough: tuple[type[BaseException], ...] = ()):
+    """Turns an orbax/TensorStore failure while reading `folder` into one CheckpointCorrupt.
+
+    Errors of the `passthrough` types that name no file (e.g. the trainer's "the tree does
+    not match" ValueError) propagate unchanged. After a failed read TensorStore still
+    completes the other reads of the batch, each into orbax's already closed event loop, and
+    every one reports `RuntimeError: Event loop is closed` as an unraisable exception
+    (hundreds of lines). They say nothing the raised error does not, so those reports, and
+    only those, are dropped.
+    """
+    if not getattr(sys.unraisablehook, "slapjax_closed_loop", False):
+        sys.unraisablehook = _drop_closed_loop_reports(sys.unraisablehook)
+    try:
+        yield
+    except RunError:
+        raise
+    except Exception as e:
+        if isinstance(e, passthrough) and read_failure(e) is None:
+            raise
+        raise CheckpointCorrupt(read_error(folder, e)) from e
+
+
+# =============================================================================
+# The run folder
+# =============================================================================
 
 
 def save_frozen(workdir: str, frozen) -> None:
@@ -43,23 +270,79 @@ def save_frozen(workdir: str, frozen) -> None:
     if frozen and not os.path.exists(path):
         with ocp.StandardCheckpointer() as ckptr:
             ckptr.save(path, frozen)
+        if jax.process_index() == 0:
+            write_manifest(path)
 
 
-def load_frozen(workdir: str, like=None):
-    """The frozen parameters of a run ({} when every parameter trained)."""
+def check_frozen(workdir) -> bool:
+    """Verifies frozen/ against its manifest: False when it has none (CheckpointCorrupt when
+    a file is damaged); True when it matches or there is no frozen/."""
+    path = Path(workdir).absolute() / FROZEN
+    return not path.exists() or verify(path)
+
+
+def load_frozen(
+    workdir: str, like=None, *, checked: bool = False, say: Callable[[str], None] = _say
+):
+    """The frozen parameters of a run ({} when every parameter trained), verified first
+    unless the caller `checked` them already."""
     path = os.path.join(os.path.abspath(workdir), FROZEN)
     if not os.path.exists(path):
         return {}
-    with ocp.StandardCheckpointer() as ckptr:
+    if not checked and not check_frozen(workdir):
+        say(unverified([path]))
+    with reading(path), ocp.StandardCheckpointer() as ckptr:
         return ckptr.restore(path, like) if like is not None else ckptr.restore(path)
 
 
-def load_config(workdir: str) -> ml_collections.ConfigDict:
+def _read_config(workdir: str) -> dict:
     path = os.path.join(os.path.abspath(workdir), CONFIG)
     if not os.path.exists(path):
         raise RunError(f"{os.path.abspath(workdir)} is not a training run (no {CONFIG})")
-    with open(path) as f:
-        return ml_collections.ConfigDict(json.load(f))
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise RunError(f"{path}: unreadable ({e})") from None
+
+
+def config_history(workdir) -> list[dict]:
+    """The recorded changes of a resumed run: [{"time", "step", "changes"}], oldest first.
+
+    `changes` maps a dotted field to {"old": ..., "new": ...}.
+    """
+    path = Path(workdir).absolute() / CONFIG_HISTORY
+    if not path.is_file():
+        return []
+    try:
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except ValueError as e:
+        raise RunError(f"{path}: unreadable ({e})") from None
+
+
+def record_config_change(workdir, entry: dict) -> None:
+    """Appends one entry to config_history.jsonl (rewritten whole, through a rename)."""
+    path = Path(workdir).absolute() / CONFIG_HISTORY
+    old = path.read_text() if path.is_file() else ""
+    files.atomic_write_text(path, old + json.dumps(entry) + "\n")
+
+
+def config_dict(workdir) -> dict:
+    """config.json with every recorded change applied: the config the run trains with now."""
+    config = _read_config(workdir)
+    for entry in config_history(workdir):
+        for field, change in entry["changes"].items():
+            *groups, key = field.split(".")
+            node = config
+            for group in groups:
+                node = node.setdefault(group, {})
+            node[key] = change["new"]
+    return config
+
+
+def load_config(workdir: str) -> ml_collections.ConfigDict:
+    """The run's config: config.json with the changes recorded on resume applied."""
+    return ml_collections.ConfigDict(config_dict(workdir))
 
 
 class Restored(NamedTuple):
@@ -69,16 +352,24 @@ class Restored(NamedTuple):
     step: int
 
 
-def restore(workdir: str, step: int | None = None) -> Restored:
-    """A trained run at `step` (default: the latest); RunError names what is missing."""
+def restore(workdir: str, step: int | None = None, say: Callable[[str], None] = _say) -> Restored:
+    """A trained run at `step` (default: the newest intact one); RunError names what is wrong.
+
+    Damaged or unverified steps are reported through `say` (see `pick_step`).
+    """
     workdir = os.path.abspath(workdir)
     config = load_config(workdir)
+    step, _, verified = pick_step(workdir, step, say)
+    without = [] if verified else [step_dir(workdir, step)]
+    if not check_frozen(workdir):
+        without.append(Path(workdir) / FROZEN)
+    if without:
+        say(unverified(without))
+    frozen = load_frozen(workdir, checked=True)
     mngr = ocp.CheckpointManager(os.path.join(workdir, CHECKPOINTS))
-    step = mngr.latest_step() if step is None else step
-    if step is None:
-        raise RunError(f"{workdir}/{CHECKPOINTS} holds no checkpoint")
-    restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
-    params = merge_params(restored["params"], load_frozen(workdir))
+    with reading(step_dir(workdir, step)):
+        restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+    params = merge_params(restored["params"], frozen)
     with open(os.path.join(workdir, CLIP_CONFIG)) as f:
         clip_config = clip_lib.ClipConfig.from_hf(json.load(f)).replace(dtype=config.model.dtype)
     return Restored(config, clip_config, jax.tree.map(np.asarray, params), int(step))
@@ -88,6 +379,108 @@ def load_params(workdir: str, step: int | None = None):
     """(config, clip_config, params) of a trained run: `restore` without the step."""
     config, clip_config, params, _ = restore(workdir, step)
     return config, clip_config, params
+
+
+# =============================================================================
+# Starting and resuming a run
+# =============================================================================
+
+
+def check_workdir(workdir) -> None:
+    """RunError unless `workdir` is a writable folder, or could be made in one.
+
+    Nothing is created: the folder is made once the inputs are known to be good. The test
+    writes and removes a file (the permission bits alone would pass root on a read-only
+    mount).
+    """
+    path = Path(workdir).absolute()
+    probe = path
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        where = "is" if probe == path else f"is inside {probe}, which is"
+        raise RunError(f"workdir {path} {where} a file, not a folder")
+    try:
+        fd, name = tempfile.mkstemp(dir=probe, prefix=".slapjax-write-test-")
+        os.close(fd)
+        os.unlink(name)
+    except OSError as e:
+        where = "" if probe == path else f" (it would be made in {probe})"
+        raise RunError(f"workdir {path}{where} is not writable: {e.strerror}") from None
+
+
+# Fields a run may resume with changed, and why none of them changes what is trained.
+RESUMABLE = {
+    "train.log_every": "when metrics are written and the loss is checked",
+    "train.checkpoint_every": "when steps are saved: saving reads the state, never changes it",
+    "train.keep_checkpoints": "how many saved steps are kept",
+    "train.eval_every": "evaluation reads a copy of the parameters through its own loader",
+    "train.eval_batches": "how much of the held-out set an evaluation reads",
+    "data.egoexo_root": "only named in messages",
+}
+# Why some tempting changes are refused.
+NOT_RESUMABLE = {
+    "data.worker_count": "the saved loader state is per worker and each worker batches its "
+    "own records, so the batches depend on the count",
+    "train.epochs": "the learning rate of every step depends on the total step count unless "
+    "optim.schedule is 'constant' with optim.warmup_fraction 0",
+}
+
+
+def _constant_rate(config: dict) -> bool:
+    optim = config.get("optim", {})
+    return optim.get("schedule") == "constant" and optim.get("warmup_fraction") == 0
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+_ABSENT = object()
+
+
+def _show(value) -> str:
+    return "(absent)" if value is _ABSENT else json.dumps(value)
+
+
+def config_changes(config: ml_collections.ConfigDict, workdir) -> dict[str, dict]:
+    """How `config` differs from the one `workdir` was trained with, if it may resume with it.
+
+    {} for a new run folder or the same config; {field: {"old", "new"}} when every
+    difference is listed in RESUMABLE (or is train.epochs under a constant learning rate);
+    otherwise RunError naming every field that differs, old -> new.
+    """
+    if not (Path(workdir).absolute() / CONFIG).exists():
+        return {}
+    old = config_dict(workdir)
+    new = json.loads(json.dumps(config.to_dict()))  # tuples -> lists, as config.json holds
+    flat_old, flat_new = _flat(old), _flat(new)
+    changes, refused = {}, []
+    for field in sorted(set(flat_old) | set(flat_new)):
+        a, b = flat_old.get(field, _ABSENT), flat_new.get(field, _ABSENT)
+        if a == b and type(a) is type(b):
+            continue
+        safe = field in RESUMABLE or (
+            field == "train.epochs" and _constant_rate(old) and _constant_rate(new)
+        )
+        if safe:
+            changes[field] = {"old": a, "new": b}
+        else:
+            why = f" ({NOT_RESUMABLE[field]})" if field in NOT_RESUMABLE else ""
+            refused.append(f"{field} {_show(a)} -> {_show(b)}{why}")
+    if refused:
+        raise RunError(
+            f"{Path(workdir).absolute()} was trained with another config; refusing to resume "
+            f"with {', '.join(refused)}. Only {', '.join(RESUMABLE)} (and train.epochs under a "
+            "constant learning rate) may change on resume; otherwise give a new --workdir"
+        )
+    return changes
 
 
 def merge_params(trained, frozen):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import math
 import pkgutil
 from collections.abc import Iterable
 from typing import Any
@@ -116,8 +117,62 @@ def load_experiment(
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigError(f"experiments/{name}.py: get_config must return a ConfigDict")
     apply_overrides(config, overrides)
+    validate(config)
     config.lock()
     return config
+
+
+def _count(minimum: int):
+    def check(v):
+        return isinstance(v, int) and not isinstance(v, bool) and v >= minimum
+
+    return check, f"an int >= {minimum}"
+
+
+def _real(test, what: str):
+    def check(v):
+        real = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        return real and test(v)
+
+    return check, what
+
+
+# What each number of an experiment must be, where the experiment has the field. Checked when
+# the config is loaded, so a zero batch or interval fails at once rather than after compiling.
+NUMBERS = {
+    "train.epochs": _count(1),
+    "train.steps": _count(1),
+    "train.batch_size": _count(1),
+    "train.log_every": _count(1),
+    "train.checkpoint_every": _count(1),
+    "train.keep_checkpoints": _count(1),
+    "train.eval_every": _count(0),  # 0: only at the end
+    "train.eval_batches": _count(0),  # 0: the whole held-out set
+    "train.warmup_steps": _count(0),
+    "train.lr": _real(lambda v: v > 0, "a number > 0"),
+    "train.weight_decay": _real(lambda v: v >= 0, "a number >= 0"),
+    "optim.lr": _real(lambda v: v > 0, "a number > 0"),
+    "optim.vision_lr_mult": _real(lambda v: v >= 0, "a number >= 0"),
+    "optim.weight_decay": _real(lambda v: v >= 0, "a number >= 0"),
+    "optim.b1": _real(lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "optim.b2": _real(lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "optim.grad_clip": _real(lambda v: v >= 0, "a number >= 0 (0: no clipping)"),
+    "optim.warmup_fraction": _real(lambda v: 0 <= v <= 1, "a number in [0, 1]"),
+    "model.head_width": _count(1),
+    "model.head_depth": _count(2),
+    "model.sigma_min": _real(lambda v: v > 0, "a number > 0"),
+    "data.worker_count": _count(0),
+}
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """ConfigError naming the first field of NUMBERS that `config` has and that is out of range."""
+    for path, (check, what) in NUMBERS.items():
+        node = config
+        for key in path.split("."):
+            node = node.get(key) if isinstance(node, ml_collections.ConfigDict) else None
+        if node is not None and not check(node):
+            raise ConfigError(f"config field {path!r} must be {what}, got {node!r}")
 
 
 def _fields(node, prefix="") -> list[str]:

@@ -43,7 +43,9 @@ callable given each example's metadata dict (every feature but `image`;
 strings as str; it runs here, never in a worker). Selection reads the
 metadata once per dataset and process, without decoding images; the samplers
 then draw from the selected records only. With worker_count > 0 the batch
-arrays are grain `SharedMemoryArray`s (numpy subclasses).
+arrays are grain `SharedMemoryArray`s (numpy subclasses), and each worker
+process exits within a second of the process that started it dying, even by
+`kill -9` (`_exit_with_parent`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,8 @@ import json
 import math
 import os
 import pathlib
+import threading
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -205,11 +209,58 @@ def select_examples(
 # ----------------------------------------------------------------------------
 
 
+# The parent watchdog of this process, once it runs as a grain worker.
+_watchdog: threading.Thread | None = None
+
+
+def _exit_with_parent(owner: int, poll_s: float = 0.5) -> None:
+    """Ends this process (a grain worker) once `owner`, the process that started it, is gone.
+
+    grain's workers stop only when told to; after a `kill -9` of the trainer nobody tells them
+    and they wait on a full queue forever, holding their memory. grain has no option for this
+    and its DataLoader takes no worker initialiser, so `_Selection` calls this when it is
+    unpickled in a worker. A thread polls the parent: prctl(PR_SET_PDEATHSIG) would fire when
+    the *thread* that spawned the worker ends, and grain spawns them from short-lived threads.
+    """
+    global _watchdog
+    if _watchdog is not None:
+        return
+    parent = os.getppid()
+
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            return True
+        return True
+
+    def watch():
+        # Reparented (the parent exited, by any means) or the owner gone: nobody reads us.
+        while os.getppid() == parent and alive(owner):
+            time.sleep(poll_s)
+        os._exit(1)
+
+    _watchdog = threading.Thread(target=watch, name="slapjax-exit-with-parent", daemon=True)
+    _watchdog.start()
+
+
 class _Selection(grain.RandomAccessDataSource):
     """The records `indices` of a TFDS source, renumbered 0..len-1.
 
-    Padding positions (at and past len(indices), up to `length`) return None.
+    Padding positions (at and past len(indices), up to `length`) return None. Unpickled in
+    another process (a grain worker), it makes that process exit with its parent.
     """
+
+    def __getstate__(self):
+        return {**self.__dict__, "_owner": os.getpid()}
+
+    def __setstate__(self, state):
+        owner = state.pop("_owner", None)
+        self.__dict__.update(state)
+        if owner is not None and owner != os.getpid():
+            _exit_with_parent(owner)
 
     def __init__(self, source, indices: np.ndarray, length: int | None = None):
         self._source = source

@@ -1,3 +1,4 @@
+# Over 500 lines: one trainer, its sections in reading order (setup to command line).
 """Training SLAP: `train_and_evaluate(config, workdir)`.
 
     python -m slapjax train --exp smoke            # or: make train EXP=smoke
@@ -20,11 +21,18 @@ are saved once in `workdir/frozen/` and never change. When all CLIP parameters
 are frozen, the image embeddings are computed once and the step is head-only.
 The text tower never runs in the step: its embeddings are cached
 (`slapjax.text_cache`) and gathered by task index.
+
+A run folder is made once the inputs are checked and keeps the config it was
+started with: resuming with another one is refused, naming each field, unless
+every change is one `checkpoints.RESUMABLE` lists (then it is recorded in
+config_history.jsonl). Each finished checkpoint step is sealed with a manifest
+of checksums; a resume starts from the newest intact step.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import itertools
 import json
@@ -46,6 +54,7 @@ from tqdm import tqdm
 from slapjax import checkpoints, files, input_pipeline, model, text_cache
 from slapjax import config as config_lib
 from slapjax.checkpoints import merge_params
+from slapjax.clip import CheckpointError
 from slapjax.selection import Selection
 from slapjax.train_step import (
     TextTables,
@@ -214,6 +223,12 @@ class MetricWriter:
             self.tb.close()
 
 
+def say(message: str) -> None:
+    """A line for the user, on stderr (stdout is the final metrics), from process 0 only."""
+    if jax.process_index() == 0:
+        print(message, file=sys.stderr, flush=True)
+
+
 def train_and_evaluate(
     config: ml_collections.ConfigDict,
     workdir: str,
@@ -228,7 +243,20 @@ def train_and_evaluate(
     """
     maybe_initialize_distributed()
     workdir = os.path.abspath(workdir)
-    os.makedirs(workdir, exist_ok=True)
+    # Before any work, and before the folder exists: a bad workdir, or a config the run
+    # folder was not trained with, stops here and leaves the folder as it was.
+    start, damaged = None, []
+    try:
+        checkpoints.check_workdir(workdir)
+        config_changes = checkpoints.config_changes(config, workdir)
+        if checkpoints.checkpoint_steps(workdir):
+            # The newest intact step; damaged newer ones are named (and moved aside below).
+            start, damaged, verified = checkpoints.pick_step(workdir, say=say)
+            if not verified:
+                say(checkpoints.unverified([checkpoints.step_dir(workdir, start)]))
+            checkpoints.check_frozen(workdir)  # only export reads it, but damaged is damaged
+    except checkpoints.RunError as e:
+        raise TrainingError(str(e)) from None
     data_dir = check_data_dir(config)
     rng = jax.random.key(config.seed)
 
@@ -246,7 +274,10 @@ def train_and_evaluate(
         dummy = np.zeros((1, clip_config.projection_dim), np.float32)
         head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
         params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
-    tasks = input_pipeline.load_task_table(data_dir)["tasks"]
+    try:
+        tasks = input_pipeline.load_task_table(data_dir)["tasks"]
+    except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
+        raise TrainingError(str(e)) from None
     text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
@@ -328,22 +359,41 @@ def train_and_evaluate(
         )
 
     # --- checkpoint restore ---------------------------------------------------
-    mngr = checkpoint_manager(workdir, config)
+    # The folder is made only now, once the inputs are good. Damaged steps are moved aside:
+    # they would stop those steps from being saved again.
+    os.makedirs(workdir, exist_ok=True)
     if jax.process_index() == 0:
-        files.atomic_write_json(os.path.join(workdir, "config.json"), config.to_dict())
-        files.atomic_write_json(os.path.join(workdir, "clip_config.json"), clip_config.to_hf())
+        for step in damaged:
+            say(f"moved damaged step {step} to {checkpoints.set_aside(workdir, step)}")
+        for name, value in (
+            (checkpoints.CONFIG, config.to_dict()),
+            (checkpoints.CLIP_CONFIG, clip_config.to_hf()),
+        ):  # written once: a resumed run keeps them (changes go to config_history.jsonl)
+            if not os.path.exists(os.path.join(workdir, name)):
+                files.atomic_write_json(os.path.join(workdir, name), value)
+        if config_changes:
+            when = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+            entry = {"time": when, "step": int(start or 0), "changes": config_changes}
+            checkpoints.record_config_change(workdir, entry)
+            shown = ", ".join(f"{k} {v['old']} -> {v['new']}" for k, v in config_changes.items())
+            say(f"resuming with {shown} (recorded in {checkpoints.CONFIG_HISTORY})")
+    mngr = checkpoint_manager(workdir, config)
     checkpoints.save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
-    start = mngr.latest_step()
     if start is not None:
         try:
-            restored = mngr.restore(
-                start,
-                args=ocp.args.Composite(
-                    params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
-                    opt_state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.opt_state)),
-                    data=ocp.args.JsonRestore(),
-                ),
-            )
+            with checkpoints.reading(checkpoints.step_dir(workdir, start), (ValueError,)):
+                restored = mngr.restore(
+                    start,
+                    args=ocp.args.Composite(
+                        params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
+                        opt_state=ocp.args.StandardRestore(
+                            jax.tree.map(np.asarray, state.opt_state)
+                        ),
+                        data=ocp.args.JsonRestore(),
+                    ),
+                )
+        except checkpoints.CheckpointCorrupt as e:
+            raise TrainingError(str(e)) from None
         except ValueError as e:
             raise TrainingError(
                 f"{os.path.join(workdir, 'checkpoints', str(start))}: cannot resume, the "
@@ -364,7 +414,19 @@ def train_and_evaluate(
         train_iter.set_state(_decode_iter_state(restored["data"]))
     start = int(start or 0)
 
+    unsealed: list[int] = []  # saved steps whose files have no manifest yet
+
+    def seal() -> None:
+        # Only between saves: orbax has finished (and deleted what it drops), nothing writes.
+        mngr.wait_until_finished()
+        for step in unsealed:
+            if jax.process_index() == 0 and checkpoints.step_dir(workdir, step).is_dir():
+                checkpoints.write_manifest(checkpoints.step_dir(workdir, step))
+        unsealed.clear()
+
     def save(step: int):
+        seal()  # orbax's save waits for the previous one anyway
+        unsealed.append(step)
         mngr.save(
             step,
             args=ocp.args.Composite(
@@ -431,7 +493,7 @@ def train_and_evaluate(
                 writer.write(done, run_eval(done))
         if end > start or start == 0:
             save(end)
-        mngr.wait_until_finished()
+        seal()
         final = {k: float(v) for k, v in last.items()}
         if end == total_steps:
             evals = run_eval(end)
@@ -440,6 +502,8 @@ def train_and_evaluate(
     finally:
         bar.close()
         writer.close()
+        with contextlib.suppress(Exception):  # the error being raised is the one to report
+            seal()  # the steps saved before a failure are as good as any
         mngr.close()
     final["step"] = end
     return final
@@ -458,6 +522,11 @@ def _decode_iter_state(blob: dict):
 # =============================================================================
 # Command line
 # =============================================================================
+
+
+def one_line(error: BaseException) -> str:
+    """An error's message on one line (a few library messages list items on several)."""
+    return " ".join(line.strip() for line in str(error).splitlines() if line.strip())
 
 
 def add_experiment_flags(parser: argparse.ArgumentParser) -> None:
@@ -488,15 +557,19 @@ def main(argv=None) -> int:
     add_experiment_flags(parser)
     args = parser.parse_args(argv)
     try:
-        config = config_lib.load_experiment(args.exp, args.arg, args.set)
+        config = config_lib.load_experiment(args.exp, args.arg, args.set)  # numbers checked
         workdir = args.workdir or os.path.join("runs", args.exp)
+        checkpoints.check_workdir(workdir)  # before the experiment makes any data
         experiment = importlib.import_module(f"experiments.{args.exp}")
         if hasattr(experiment, "prepare"):
             experiment.prepare(config)  # e.g. generate the synthetic data it needs
         metrics = train_and_evaluate(config, workdir)
-    except (config_lib.ConfigError, TrainingError) as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (config_lib.ConfigError, TrainingError, checkpoints.RunError, CheckpointError) as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
         return 2
+    except OSError as e:  # a file the library could not read or write; the error names it
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        return 1
     print(json.dumps(metrics, indent=2))
     print(f"run folder: {workdir}")
     return 0

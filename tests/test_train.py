@@ -72,6 +72,11 @@ def test_resuming_a_mismatched_checkpoint_says_which_and_why(tfds_dir, tmp_path)
     config = smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
     train.train_and_evaluate(config, str(tmp_path), stop_after=2, progress=False)
     other = smoke_config(tfds_dir, "train.epochs=1", "model.head_depth=3")
+    # Refused by the run folder's config, before any restore...
+    with pytest.raises(train.TrainingError, match=r"model\.head_depth 4 -> 3"):
+        train.train_and_evaluate(other, str(tmp_path), progress=False)
+    # ...and, when config.json agrees (a step an older slapjax wrote), by the restore itself.
+    (tmp_path / "config.json").write_text(json.dumps(other.to_dict()))
     with pytest.raises(train.TrainingError, match=r"checkpoints/2: cannot resume"):
         train.train_and_evaluate(other, str(tmp_path), progress=False)
 

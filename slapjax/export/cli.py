@@ -5,7 +5,9 @@
     make export EXP=smoke [STEP=40]
 
 The new folder is checked against the JAX model with the torch predictor before it replaces
-anything (skip with --no-verify); see `slapjax.export.writer`.
+anything (skip with --no-verify); see `slapjax.export.writer`. The checkpoint is verified
+against its checksums first: a damaged newest step is named and the newest intact one
+exported; a damaged `--step` or frozen/ is one line of error.
 """
 
 from __future__ import annotations
@@ -46,9 +48,12 @@ def main(argv=None) -> int:
 
     try:
         summary = writer.export_run(workdir, out, args.step, check=args.verify)
-    except writer.ExportError as e:
+    except writer.ExportError as e:  # a damaged checkpoint included: the message names it
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # e.g. an --out that cannot be written; the error names the file
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print(f"exported {workdir} step {summary['step']} to {summary['folder']}")
     for name, size in summary["files"].items():
         print(f"  {name:<28} {size / 1e6:10.3f} MB")

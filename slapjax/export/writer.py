@@ -249,13 +249,6 @@ def verify(folder: Path, params, clip_config, head, atol: float = 1e-4) -> dict[
 # =============================================================================
 
 
-def checkpoint_steps(workdir: Path) -> list[int]:
-    folder = workdir / checkpoints.CHECKPOINTS
-    if not folder.is_dir():
-        return []
-    return sorted(int(p.name) for p in folder.iterdir() if p.name.isdigit())
-
-
 def _check_target(out: Path) -> None:
     # Only an earlier export (or an empty folder) may be replaced: never a user's folder.
     if out.exists() and not (
@@ -271,7 +264,7 @@ def export_run(
     workdir, out = Path(workdir).absolute(), Path(out).absolute()
     if not (workdir / checkpoints.CONFIG).is_file():
         raise ExportError(f"{workdir}: not a training run (no {checkpoints.CONFIG})")
-    steps = checkpoint_steps(workdir)
+    steps = checkpoints.checkpoint_steps(workdir)
     if not steps:
         raise ExportError(f"{workdir / checkpoints.CHECKPOINTS}: holds no checkpoint")
     if step is not None and step not in steps:
@@ -279,6 +272,8 @@ def export_run(
         raise ExportError(f"{workdir / checkpoints.CHECKPOINTS}: no step {step} (have {have})")
     _check_target(out)
     try:
+        # Verified against each step's checksums; a damaged newest step is named on stderr
+        # and the newest intact one exported instead (an explicit `step` is never replaced).
         run = Run.from_workdir(str(workdir), step)
     except RunError as e:
         raise ExportError(str(e)) from None
