@@ -6,8 +6,8 @@ import types
 
 import pytest
 
-from slapjax import config as cfg
 from experiments.orchestrate import sweep
+from slapjax import config as cfg
 from slapjax import train
 
 
