@@ -1,6 +1,7 @@
 """TFDS dataset of pre-rectified SLAP examples, built from prepared scenes.
 
     python -m data_pipeline build --data DATA_DIR [--seed 0] [--out TFDS_DIR]
+    python -m data_pipeline build --data DATA_DIR1 DATA_DIR2 ... --out TFDS_DIR
     build(data_dir, out=None, seed=0, ...) -> the dataset folder
 
 reads `DATA_DIR/scenes/<take_name>/scene.json` (+ `frames/`, see
@@ -34,6 +35,12 @@ T is the largest number of tasks of any take; padded slots have mean 0,
 sigma 1 (a harmless finite value), task_index -1 and both flags False. The
 one split, `train`, holds every example; the trainer selects by the flags,
 whose seeded draw `data_pipeline.splits` describes.
+
+Several DATA_DIRs (`--data` repeated or given several folders, e.g. the
+shards of `prepare --shard`, or a shell glob) are built as the union of their
+scenes: the same dataset, example for example, as one folder holding them all
+would give. A take prepared in two of them is an error naming both; TFDS_DIR
+(`--out`) must then be given.
 
 `tasks.json` (`slapjax.input_pipeline.TASK_TABLE`), written inside the dataset
 folder (so it appears with the dataset, atomically), is the side table of task
@@ -128,7 +135,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
     def __init__(
         self,
         *,
-        scenes_dir,  # DATA_DIR, holding scenes/ (TFDS's own `data_dir` is where it writes)
+        scenes_dir,  # DATA_DIR holding scenes/, or several (TFDS's `data_dir` is where it writes)
         seed: int = 0,
         seen_fraction: float = DEFAULT_SEEN_FRACTION,
         heldout_fraction: float = DEFAULT_HELDOUT_FRACTION,
@@ -140,11 +147,10 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
         if not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        self._scenes_dir = pathlib.Path(scenes_dir)
         # The feature shapes (T, S) depend on the scenes, and `_info` runs inside
         # the base constructor, so the plan is made first.
         self._plan = make_plan(
-            load_scenes(self._scenes_dir),
+            load_scenes(scenes_dir),
             seed=seed,
             seen_fraction=seen_fraction,
             heldout_fraction=heldout_fraction,
@@ -309,7 +315,9 @@ def build(
 ) -> pathlib.Path:
     """Builds the dataset of `data_dir/scenes/`; returns its folder.
 
-    The folder is `out/slap_scenes/<config>/<version>`; `out` defaults to
+    `data_dir` may be a sequence of folders: the union of their scenes (a take
+    in two of them is a SceneError naming both); then `out` is required. The
+    folder is `out/slap_scenes/<config>/<version>`; `out` defaults to
     `data_dir/tfds`. An existing dataset with the same config is an error
     unless `overwrite`; then the new one is built beside it and swapped in, so
     a failed rebuild leaves the old one intact (TFDS itself would delete it
@@ -317,6 +325,16 @@ def build(
     SceneError for bad scenes, FileExistsError, NotADirectoryError for an
     `out` that is a file, or ValueError for bad split parameters.
     """
+    if not isinstance(data_dir, (str, os.PathLike)):
+        data_dir = [os.fspath(d) for d in data_dir]
+        if len(data_dir) == 1:
+            data_dir = data_dir[0]
+        elif not data_dir:
+            raise ValueError("no DATA_DIR given")
+        elif out is None:
+            raise ValueError(
+                f"{len(data_dir)} DATA_DIRs given: pass the TFDS folder to write (--out)"
+            )
     out_dir = pathlib.Path(out) if out is not None else pathlib.Path(data_dir) / "tfds"
     if out_dir.exists() and not out_dir.is_dir():
         raise NotADirectoryError(f"{out_dir}: not a folder (the TFDS output folder)")
@@ -381,8 +399,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m data_pipeline build",
         description="Build the TFDS dataset from prepared scenes.",
     )
-    parser.add_argument("--data", required=True, help="DATA_DIR holding scenes/ from prepare")
-    parser.add_argument("--out", default=None, help="TFDS data dir (default: DATA_DIR/tfds)")
+    parser.add_argument(
+        "--data",
+        required=True,
+        nargs="+",
+        action="extend",
+        metavar="DATA_DIR",
+        help="DATA_DIR holding scenes/ from prepare; several: the union of their scenes",
+    )
+    parser.add_argument(
+        "--out", default=None, help="TFDS data dir (default: DATA_DIR/tfds, for one DATA_DIR)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="split seed")
     parser.add_argument("--seen-fraction", type=float, default=DEFAULT_SEEN_FRACTION)
     parser.add_argument("--heldout-fraction", type=float, default=DEFAULT_HELDOUT_FRACTION)
@@ -392,7 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     tfds.display_progress_bar(sys.stderr.isatty())
     try:
         path = build(
-            args.data,
+            args.data[0] if len(args.data) == 1 else args.data,
             args.out,
             seed=args.seed,
             seen_fraction=args.seen_fraction,

@@ -3,7 +3,8 @@
     python -m data_pipeline prepare --root EGOEXO_ROOT --out DATA_DIR \\
         [--scenario-filter cooking] [--takes NAME ...] [--rephrasings FILE] \\
         [--image-size 224] [--frame-stride N | --sample-fps F] \\
-        [--min-still-frames 10] [--velocity-threshold 0.1] [--video auto|full|448]
+        [--min-still-frames 10] [--velocity-threshold 0.1] [--video auto|full|448] \\
+        [--jobs N] [--shard i/n]
 
     summary = prepare(root, out, PrepareOptions(image_size=224), takes=None)
 
@@ -19,6 +20,19 @@ annotation scenario contains it, in any case), not `is_dropped` and
 downloaded; the others are counted as skipped, by reason. With `takes`, the
 named takes that match the filter, dropped or not; a named take that is
 unknown or has no annotation is a problem.
+
+Scale. `--jobs N` prepares N takes at once, each in its own process (forked
+from a fresh server process, never from the caller); every take is
+independent, and the scenes, the lines printed (in take order: a take's
+warnings, then its error), the summary and the exit status are those of the
+serial run.
+`--shard i/n` (1-based, as `slapjax sweep --shard`) keeps only the candidate
+takes i, i + n, i + 2n, ... in the order the serial run goes through them
+(takes.json's, or `takes`'), before selecting, so that n machines sharing one
+download (a SLURM array: `--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT`
+with `--array=1-n`) between them prepare, skip and report every take exactly
+once; the keystep files are read, and their problems reported, by each. `build
+--data DIR1 DIR2 ...` takes the union of the shards' scenes.
 
 Bad input (a missing or unreadable file, a corrupt video, NaN or missing
 poses, a timesync cell that is not a number, a takes.json or keystep field of
@@ -36,8 +50,11 @@ scene from an earlier run is replaced only on success.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import json
+import multiprocessing
+import multiprocessing.forkserver
 import sys
 from pathlib import Path
 
@@ -45,7 +62,7 @@ from tqdm import tqdm
 
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
-from data_pipeline.scene import SCENES_DIR
+from data_pipeline.scene import SCENES_DIR, missing_folders
 from data_pipeline.take_to_scene import VIDEOS, PrepareOptions, prepare_take
 
 
@@ -59,15 +76,18 @@ class PrepareSummary:
     failed: list[str]
     skipped: dict[str, int]  # reason -> number of takes
     problems: list[str]  # every `error:` line, without the prefix
+    shard: tuple[int, int] = (1, 1)  # (i, n) of `--shard`
 
     @property
     def exit_status(self) -> int:
         return 1 if (self.problems or not self.prepared) else 0
 
     def lines(self) -> list[str]:
+        i, n = self.shard
         out = [
             f"prepared {len(self.prepared)} of {len(self.selected)} selected takes "
-            f"into {self.out / SCENES_DIR}"
+            + (f"(shard {i}/{n}) " if n > 1 else "")
+            + f"into {self.out / SCENES_DIR}"
         ]
         if self.skipped:
             out.append(
@@ -93,6 +113,15 @@ def _read_rephrasings(path: Path) -> dict[str, list[str]]:
     return table
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """`--shard` "i/n" -> (i, n); `PrepareOptions.check` checks the range."""
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like i/n (e.g. 1/4), got {text!r}") from None
+    return i, n
+
+
 def _scenario_matches(take: egoexo.Take, record, pattern: str | None) -> bool:
     if not pattern:
         return True
@@ -110,6 +139,8 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
     `egoexo.EgoExoError` for an unreadable takes.json or rephrasings file.
     """
     options.check()
+    # Started now, the workers' server imports this module while the takes are selected.
+    context = _worker_context() if options.jobs > 1 else None
     root, out = Path(root), Path(out)
     problems: list[str] = []
 
@@ -161,7 +192,9 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
     failed: list[str] = []
     skipped: dict[str, int] = {}
     selected = []
-    for name in takes or [r["take_name"] for r in records]:
+    shard_index, shard_count = options.shard
+    candidates = takes or [r["take_name"] for r in records]
+    for name in candidates[shard_index - 1 :: shard_count]:
         if name not in by_name:
             error(f"{name}: {root / layout.TAKES_JSON}: no such take")
             failed.append(name)
@@ -192,29 +225,116 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
         selected.append((take, record))
 
     prepared = []
-    # The progress bar only on a terminal (disable=None): piped stderr keeps just the lines.
-    bar = tqdm(selected, desc="prepare", unit="take", file=sys.stderr, disable=None)
-    for take, record in bar:
-        try:
-            prepare_take(
-                root,
-                take,
-                record,
-                out,
-                options,
-                table,
-                warn=lambda line, t=take.take_name: warn(f"{t}: {line}"),
-            )
+    jobs = [(root, take, record, out, options, table) for take, record in selected]
+    for k, (warnings, problem) in enumerate(_run(jobs, options.jobs, context)):
+        take = jobs[k][1]
+        for line in warnings:
+            warn(line)
+        if problem is None:
             prepared.append(take.take_name)
-        except egoexo.EgoExoError as e:
-            error(f"{take.take_name}: {e}")
-            failed.append(take.take_name)
-        except Exception as e:  # one bad take must not stop the others
-            error(f"{take.take_name}: {take.take_dir}: {type(e).__name__}: {e}")
+        else:
+            error(problem)
             failed.append(take.take_name)
     return PrepareSummary(
-        out, [t.take_name for t, _ in selected], prepared, failed, skipped, problems
+        out,
+        [t.take_name for t, _ in selected],
+        prepared,
+        failed,
+        skipped,
+        problems,
+        options.shard,
     )
+
+
+def _prepare_one(root, take, record, out, options, table) -> tuple[list[str], str | None]:
+    """Prepares one take: (its warning lines, its error line or None), without the prefixes.
+
+    Runs in a worker process under `--jobs`, so it prints nothing: the caller prints the
+    lines in take order. There it does nothing once the run is stopped (`_stop`).
+    """
+    if _stop is not None and _stop.is_set():
+        return [], None  # nobody reads it
+    warnings = []
+    try:
+        prepare_take(
+            root,
+            take,
+            record,
+            out,
+            options,
+            table,
+            warn=lambda line: warnings.append(f"{take.take_name}: {line}"),
+        )
+    except KeyboardInterrupt:  # Ctrl-C reaches every worker: none starts another take
+        if _stop is not None:
+            _stop.set()
+        raise
+    except egoexo.EgoExoError as e:
+        return warnings, f"{take.take_name}: {e}"
+    except Exception as e:  # one bad take must not stop the others
+        return warnings, f"{take.take_name}: {take.take_dir}: {type(e).__name__}: {e}"
+    return warnings, None
+
+
+# In a `--jobs` worker: the run's stop event, set when it is interrupted.
+_stop = None
+
+
+def _init_worker(stop) -> None:
+    global _stop
+    _stop = stop
+
+
+def _worker_context():
+    """How `--jobs` workers start: forked from a fresh server process, started here.
+
+    The server imports this module once, so each worker starts in milliseconds; the caller,
+    which may run threads (JAX's, a test's), is never forked.
+    """
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([__name__])
+    multiprocessing.forkserver.ensure_running()
+    return context
+
+
+def _run(jobs: list[tuple], processes: int, context):
+    """Yields `_prepare_one(*job)` for each job, in order, from up to `processes` processes."""
+    # The progress bar only on a terminal (disable=None): piped stderr keeps just the lines.
+    bar = tqdm(total=len(jobs), desc="prepare", unit="take", file=sys.stderr, disable=None)
+    with bar:
+        if processes == 1 or len(jobs) <= 1:
+            for job in jobs:
+                yield _prepare_one(*job)
+                bar.update()
+            return
+        # The workers share out/scenes/: made here, so that a failing take (which removes the
+        # folders it made, when empty) cannot remove it under another; removed at the end
+        # if no take landed in it, as the serial run leaves it.
+        scenes_dir = Path(jobs[0][3]) / SCENES_DIR
+        created = missing_folders(scenes_dir)
+        scenes_dir.mkdir(parents=True, exist_ok=True)
+        stop = context.Event()
+        pool = concurrent.futures.ProcessPoolExecutor(
+            min(processes, len(jobs)), context, initializer=_init_worker, initargs=(stop,)
+        )
+        try:
+            futures = [pool.submit(_prepare_one, *job) for job in jobs]
+            done = 0  # the results up to here are yielded; the bar counts finished takes
+            for _ in concurrent.futures.as_completed(futures):
+                bar.update()
+                while done < len(futures) and futures[done].done():
+                    yield futures[done].result()
+                    done += 1
+        except BaseException:  # interrupted: the takes already queued to workers are skipped
+            stop.set()
+            raise
+        finally:
+            pool.shutdown(cancel_futures=True)
+            for folder in created:  # deepest first
+                try:
+                    folder.rmdir()
+                except OSError:  # not empty: a scene is in it
+                    break
 
 
 # ---------------------------------------------------------------------------
@@ -277,22 +397,36 @@ def _parser() -> argparse.ArgumentParser:
         help="which RGB video to decode; auto: the 448 px copy when present "
         "and --image-size <= 448",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=defaults.jobs,
+        help="prepare this many takes at once, one process each (default %(default)s)",
+    )
+    p.add_argument(
+        "--shard",
+        default="1/1",
+        metavar="I/N",
+        help="prepare only the takes I, I+N, I+2N, ... (1-based), e.g. one of N machines",
+    )
     return p
 
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    options = PrepareOptions(
-        image_size=args.image_size,
-        frame_stride=args.frame_stride,
-        sample_fps=args.sample_fps,
-        min_still_frames=args.min_still_frames,
-        velocity_threshold=args.velocity_threshold,
-        video=args.video,
-        scenario_filter=args.scenario_filter,
-        rephrasings=args.rephrasings,
-    )
     try:
+        options = PrepareOptions(
+            image_size=args.image_size,
+            frame_stride=args.frame_stride,
+            sample_fps=args.sample_fps,
+            min_still_frames=args.min_still_frames,
+            velocity_threshold=args.velocity_threshold,
+            video=args.video,
+            scenario_filter=args.scenario_filter,
+            rephrasings=args.rephrasings,
+            jobs=args.jobs,
+            shard=parse_shard(args.shard),
+        )
         summary = prepare(args.root, args.out, options, takes=args.takes)
     except (ValueError, egoexo.EgoExoError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pathlib
 from collections.abc import Sequence
 
@@ -193,18 +194,51 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
 def load_scenes(data_dir) -> list[dict]:
     """All scenes under `data_dir/scenes/`, checked, sorted by take name.
 
+    `data_dir` may also be a sequence of folders (the shards of `prepare
+    --shard`): then the union of their scenes, sorted by take name as if one
+    folder held them all; a take in two of them is a problem naming both.
     Each scene dict gets `_dir`, its folder. Raises SceneError listing every
     problem found (all scenes are checked before failing, so one run reports
     them all).
     """
-    root = pathlib.Path(data_dir) / SCENES_DIR
-    if not root.is_dir():
-        raise SceneError(
-            [
-                f"{root}: no such folder (expected prepared scenes from "
-                "`python -m data_pipeline prepare`)"
-            ]
+    several = not isinstance(data_dir, (str, os.PathLike))
+    roots = [pathlib.Path(d) / SCENES_DIR for d in (data_dir if several else [data_dir])]
+    scenes, problems = [], []
+    where: dict[str, pathlib.Path] = {}  # take name -> the scenes folder it came from
+    for root in roots:
+        found, bad = _read_scenes(root)
+        problems.extend(bad)
+        for scene in found:
+            first = where.setdefault(scene["take_name"], root)
+            if first != root:
+                problems.append(
+                    f"{scene['take_name']}: prepared in both {first} and {root}; "
+                    "build each take from one folder"
+                )
+            else:
+                scenes.append(scene)
+    scenes.sort(key=lambda s: s["take_name"])
+    sizes = {s["image_size"] for s in scenes}
+    if len(sizes) > 1:
+        by_size = {
+            size: [s["take_name"] for s in scenes if s["image_size"] == size] for size in sizes
+        }
+        problems.append(
+            f"{', '.join(map(str, roots))}: scenes have different image_size values {by_size}; "
+            "prepare them all at one size"
         )
+    if problems:
+        raise SceneError(problems)
+    return scenes
+
+
+def _read_scenes(root: pathlib.Path) -> tuple[list[dict], list[str]]:
+    """(the checked scenes of one scenes/ folder, by take name; its problems)."""
+    if not root.is_dir():
+        return [], [
+            f"{root}: no such folder (expected prepared scenes from "
+            "`python -m data_pipeline prepare`)"
+        ]
     scenes, problems = [], []
     # Dot-folders are prepare's temporaries (".<take>.*.tmp", ".<take>.old-*").
     for folder in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
@@ -231,17 +265,6 @@ def load_scenes(data_dir) -> list[dict]:
         scene = dict(scene, frames=sorted(scene["frames"], key=lambda f: f["index"]))
         scene["_dir"] = folder
         scenes.append(scene)
-    sizes = {s["image_size"] for s in scenes}
-    if len(sizes) > 1:
-        by_size = {
-            size: [s["take_name"] for s in scenes if s["image_size"] == size] for size in sizes
-        }
-        problems.append(
-            f"{root}: scenes have different image_size values {by_size}; "
-            "prepare them all at one size"
-        )
-    if problems:
-        raise SceneError(problems)
-    if not scenes:
-        raise SceneError([f"{root}: no prepared scenes found"])
-    return scenes
+    if not scenes and not problems:
+        problems.append(f"{root}: no prepared scenes found")
+    return scenes, problems

@@ -64,6 +64,8 @@ class PrepareOptions:
     video: str = "auto"  # "auto": the 448 px copy when present and enough, "full", "448"
     scenario_filter: str | None = None  # keep takes whose scenario contains it (any case)
     rephrasings: str | os.PathLike | None = None  # JSON: description -> [rephrasings]
+    jobs: int = 1  # takes prepared at once, each in its own process
+    shard: tuple[int, int] = (1, 1)  # (i, n): only the takes i, i + n, i + 2n, ... (1-based)
 
     def stride(self, fps: float) -> int:
         if self.frame_stride is not None:
@@ -81,6 +83,11 @@ class PrepareOptions:
             )
         if self.video not in VIDEOS:
             raise ValueError(f"--video must be one of {', '.join(VIDEOS)}, got {self.video!r}")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
+            raise ValueError(f"--jobs must be a positive integer, got {self.jobs!r}")
+        i, n = self.shard
+        if not 1 <= i <= n:
+            raise ValueError(f"--shard {i}/{n}: need 1 <= i <= n")
 
 
 def clip_resize(image: Image.Image, size: int) -> Image.Image:
