@@ -64,6 +64,7 @@ from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
 from data_pipeline.scene import SCENES_DIR, missing_folders
 from data_pipeline.take_to_scene import VIDEOS, PrepareOptions, prepare_take
+from slapjax import cli
 
 
 @dataclasses.dataclass
@@ -111,15 +112,6 @@ def _read_rephrasings(path: Path) -> dict[str, list[str]]:
     ):
         raise egoexo.EgoExoError(path, "expected a JSON object: description -> list of strings")
     return table
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """`--shard` "i/n" -> (i, n); `PrepareOptions.check` checks the range."""
-    try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise ValueError(f"--shard must look like i/n (e.g. 1/4), got {text!r}") from None
-    return i, n
 
 
 def _scenario_matches(take: egoexo.Take, record, pattern: str | None) -> bool:
@@ -425,7 +417,7 @@ def main(argv=None) -> int:
             scenario_filter=args.scenario_filter,
             rephrasings=args.rephrasings,
             jobs=args.jobs,
-            shard=parse_shard(args.shard),
+            shard=cli.parse_shard(args.shard),
         )
         summary = prepare(args.root, args.out, options, takes=args.takes)
     except (ValueError, egoexo.EgoExoError) as e:

@@ -33,3 +33,14 @@ def dispatch(prog: str, commands: dict[str, tuple[str, str]], argv=None) -> int:
             return 1
         raise
     return int(module.main(rest) or 0)
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """`--shard` "i/n" (1-based: shard i of n) -> (i, n); ValueError names the bad value."""
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise ValueError(f"--shard must look like i/n (e.g. 1/4), got {text!r}") from None
+    if not 1 <= i <= n:
+        raise ValueError(f"--shard {i}/{n}: need 1 <= i <= n")
+    return i, n

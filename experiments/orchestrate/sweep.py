@@ -27,8 +27,8 @@ import os
 import pkgutil
 import sys
 
+from slapjax import cli, files
 from slapjax import config as config_lib
-from slapjax import files
 
 
 def sweep_names() -> list[str]:
@@ -61,14 +61,9 @@ def load_sweep(name: str):
 
 def parse_shard(text: str) -> tuple[int, int]:
     try:
-        i, n = (int(x) for x in text.split("/"))
-    except ValueError:
-        raise config_lib.ConfigError(
-            f"--shard must look like i/n (e.g. 1/4), got {text!r}"
-        ) from None
-    if not 1 <= i <= n:
-        raise config_lib.ConfigError(f"--shard {text}: need 1 <= i <= n")
-    return i, n
+        return cli.parse_shard(text)
+    except ValueError as e:
+        raise config_lib.ConfigError(str(e)) from None
 
 
 def write_table(folder: str, runs: list[dict]) -> str:
