@@ -25,8 +25,24 @@ import numpy as np
 
 from slapjax import checkpoints, text_cache
 from slapjax import model as model_lib
+from slapjax.clip import tokenizer as clip_tokenizer
 
 RunError = checkpoints.RunError
+
+
+def check_texts(texts, name: str) -> list[str]:
+    """`texts` as a list; ValueError naming `name[i]` for one with no text once cleaned.
+
+    "", spaces or "&nbsp;" would embed the start and end tokens alone, and the head would
+    still answer a confident region for them. The rule is the torch predictor's.
+    """
+    texts = list(texts)
+    for i, text in enumerate(texts):
+        if not isinstance(text, str) or not clip_tokenizer.clean(text):
+            raise ValueError(
+                f"{name}[{i}]: empty or only whitespace ({text!r}); a task must be some text"
+            )
+    return texts
 
 
 class Run:
@@ -61,15 +77,20 @@ class Run:
     def from_workdir(cls, workdir: str, step: int | None = None) -> Run:
         """Loads a run folder written by `python -m slapjax train` (latest step by default).
 
-        Raises RunError (no config.json, no checkpoint).
+        Every file read is checked against the step's checksums first: a damaged newest step
+        is named on stderr and the newest intact one loaded. Raises RunError (no config.json,
+        no checkpoint, no intact one; CheckpointCorrupt names a damaged file of `step`).
         """
         workdir = os.path.abspath(workdir)
         config, clip_config, params, step = checkpoints.restore(workdir, step)
         return cls(config, clip_config, params, step=step, workdir=workdir)
 
     def text_embeddings(self, texts) -> np.ndarray:
-        """Normalised E_L embeddings [T, D] of `texts`, embedding only the new strings."""
-        return self._texts(texts)
+        """Normalised E_L embeddings [T, D] of `texts`, embedding only the new strings.
+
+        ValueError naming `texts[i]` when one is empty once cleaned (see `check_texts`).
+        """
+        return self._texts(check_texts(texts, "texts"))
 
     def predict(self, images_uint8, texts) -> tuple[np.ndarray, np.ndarray]:
         """Regions of every text for every image: mu [B, T, 3] (ego, metres), sigma [B, T].
@@ -88,7 +109,7 @@ class Run:
             texts = [texts]
         if len(texts) == 0:
             raise ValueError("predict needs at least one task string")
-        e_l = self.text_embeddings(texts)
+        e_l = self.text_embeddings(texts)  # refuses an empty task, naming texts[i]
         mu, sigma = self._predict(self.params, jnp.asarray(images), jnp.asarray(e_l))
         return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
 

@@ -41,9 +41,26 @@ RANDOM_TASKS = [
 STRINGS = [*TASKS, "cut bread", "wash a pan", *RANDOM_TASKS]
 
 
+_SMOKE: dict = {}
+
+
+def smoke_run(tmp_path_factory) -> dict:
+    """A one-step smoke run, exported with `python -m slapjax export --exp smoke` (verified).
+
+    Built once per pytest session: test_tokenizer_parity.py and test_reliability_predict.py
+    import this module and use the same run (a test that breaks an export breaks a copy).
+    """
+    if not _SMOKE:
+        _SMOKE.update(_build_smoke_run(tmp_path_factory))
+    return _SMOKE
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    """A one-step smoke run, exported with `python -m slapjax export --exp smoke` (verified)."""
+    return smoke_run(tmp_path_factory)
+
+
+def _build_smoke_run(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("export")
     scene_fixture.write_scenes(root / "prepared")
     assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0

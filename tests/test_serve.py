@@ -25,15 +25,17 @@ import httpx
 import numpy as np
 import pytest
 from PIL import Image
+from safetensors.torch import load_file, save_file
+from starlette.testclient import TestClient
 
 from data_pipeline import builder
 from slapjax import config as cfg
 from slapjax import obstacles, train
 from slapjax.export import cli as export_cli
-from slapjax.export import serve
+from slapjax.export import serve, writer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.serving import answers
-from slapjax.export.serving.app import Options, Service
+from slapjax.export.serving.app import Options, Service, create_app
 from slapjax.export.serving.batcher import Batcher, Overloaded, TextCache
 from slapjax.export.serving.inputs import RequestError
 from slapjax.export.serving.metrics import Metrics
@@ -355,6 +357,9 @@ BAD = [
     bad_json("task too long", 422, r"^tasks\[1\]: 101 characters, at most 100$",
              tasks=["a", "b" * 101]),
     bad_json("blank task", 422, r"^tasks\[1\]: empty$", tasks=["a", "  "]),
+    bad_json("a task blank once cleaned", 422,
+             r"^tasks\[1\]: empty or only whitespace \('&nbsp;'\); a task must be some text$",
+             tasks=["a", "&nbsp;"]),
     bad("multipart, an unknown part", 422, r"^unknown field 'other'",
         data={"tasks": '["a"]'}, files={"other": ("x", b"1")}),
     bad("multipart, tasks not JSON", 422, r"^tasks: expected a JSON list of strings$",
@@ -534,6 +539,53 @@ def test_a_broken_or_missing_export_stops_the_server(export, tmp_path, capsys):
     with pytest.raises(RequestError, match="failed to load: ExportError") as refused:
         service.require_ready()
     assert refused.value.status == 503
+
+
+def test_a_non_finite_region_is_a_500_naming_the_task_and_the_service_goes_on(export, monkeypatch):
+    asgi_app, service = create_app(Options(export=str(export), max_batch=4))
+    poison, good = image_array(32, 32, seed=40), image_array(32, 32, seed=41)
+    with TestClient(asgi_app) as client:
+        deadline = time.monotonic() + 120
+        while client.get("/healthz").status_code != 200:
+            assert service.state == "loading" and time.monotonic() < deadline, service.error
+            time.sleep(0.05)
+        # A model that is NaN for one image only (the head, on that image's embedding).
+        e_poison = service.predictor.image_embeddings(poison)[0]
+        real = service.predictor.head.forward
+
+        def forward(e_v, e_l):
+            mean, sigma = real(e_v, e_l)
+            hit = (e_v - e_poison).abs().amax(dim=-1) < 1e-4
+            return mean.masked_fill(hit[:, None, None], float("nan")), sigma
+
+        monkeypatch.setattr(service.predictor.head, "forward", forward)
+        reply = post_json(client, image_b64(encode(poison)), ["cut bread", "wash the dishes"])
+        assert reply.status_code == 500, reply.text
+        assert reply.json()["error"] == (
+            "tasks[0]: the model gave a non-finite mean or sigma for this image and task "
+            "'cut bread'; no region is served"
+        )
+        # It goes on: another image is answered, and in a batch with the bad one as well.
+        reply = post_json(client, image_b64(encode(good)), ["wash the dishes"])
+        assert reply.status_code == 200 and np.isfinite(regions_array(reply.json())[0]).all()
+        bad_answer, good_answer = service.run_batch([poison, good], [["a"], ["b", "c"]])
+        assert isinstance(bad_answer, tp.NonFiniteError) and bad_answer.task == "a"
+        assert good_answer[0].shape == (2, 3) and np.isfinite(good_answer[0]).all()
+        assert client.get("/healthz").status_code == 200
+
+
+def test_a_model_non_finite_at_warm_up_never_becomes_ready(export, tmp_path):
+    broken = tmp_path / "overflowing"
+    shutil.copytree(export, broken)
+    head = load_file(str(broken / "head.safetensors"))
+    head["out.weight"].fill_(3e38)  # finite weights, whose regions overflow
+    save_file(head, str(broken / "head.safetensors"))
+    writer.write_manifest(broken)
+    service = Service(Options(export=str(broken)), Metrics())
+    service.load()
+    assert service.state == "failed"
+    assert re.match(r"NonFiniteError: image 0, task 'warm up': the model gave a non-finite",
+                    service.error)  # fmt: skip
 
 
 # =============================================================================

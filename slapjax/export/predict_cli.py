@@ -7,18 +7,40 @@ Runs the torch predictor (no JAX), prints each task's region in the viewer's ego
 frame (x forward, y left, z up; metres) and writes a top-down plot around the viewer: the
 image as the model saw it (centre crop) beside the floor map with each task's mean and its
 1-sigma and 2-sigma circles.
+
+Every bad input is one line on stderr and exit status 2, checked before the model loads
+where it can be, and nothing is written: an empty or blank --task (its number named), an
+--out that cannot be written (a folder, under a file, an unknown plot format, no write
+permission), an image that cannot be read, a decompression bomb (more pixels than
+PIL.Image.MAX_IMAGE_PIXELS; PIL itself only warns below twice that, here it is refused
+before decoding), a --device this machine does not have, a broken export, and a region the
+model answers with NaN or infinity.
+
+An image whose shorter side is under MIN_IMAGE_SIDE (16) pixels is refused, not upsampled:
+stretched to the model's size it is a blur of a few colours, nothing like a training frame,
+and the head would still give a confident region for it. The service refuses the same
+(its --min-image-side default).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from slapjax import files
+
+# Pixels, the shorter side: the service's default --min-image-side (serving.inputs.Limits).
+MIN_IMAGE_SIDE = 16
+
+
+class InputError(Exception):
+    """A bad flag or file: the message, one line, names it."""
 
 
 def describe(task: str, mean, sigma: float) -> str:
@@ -95,38 +117,121 @@ def main(argv=None) -> int:
     parser.add_argument("--out", default=None, help="plot path (default: <image stem>_slap.png)")
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     args = parser.parse_args(argv)
-
-    from PIL import Image, UnidentifiedImageError
-
-    from slapjax.export.torch_predictor import ExportError, SlapPredictor
-
     try:
-        with Image.open(args.image) as image:
-            array = np.asarray(image.convert("RGB"))
-    except (OSError, UnidentifiedImageError) as e:
-        print(f"error: {args.image}: cannot read the image ({e})", file=sys.stderr)
-        return 2
-    import transformers
-
-    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar, in this CLI
-    try:
-        predictor = SlapPredictor.from_export(args.export, device=args.device)
-    except ExportError as e:
+        return predict(args)
+    except InputError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    mean, sigma = predictor.predict(array, args.task)
+
+
+def check_tasks(tasks: list[str]) -> None:
+    from slapjax.export import torch_predictor as tp
+
+    for i, task in enumerate(tasks, 1):
+        if not tp.clean_text(task):  # nothing left for the tokenizer: "", spaces, "&nbsp;"
+            raise InputError(
+                f"--task {i} of {len(tasks)}: empty or only whitespace ({task!r}); "
+                "give the task as text"
+            )
+
+
+def check_out(out: Path) -> None:
+    """`out` can be written: a known plot format, not a folder, under a writable folder.
+
+    The folders it needs are created when the plot is written (as before); here only the
+    nearest existing one is checked, so nothing is made for a run that then fails.
+    """
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    known = FigureCanvasBase.get_supported_filetypes()
+    if fmt not in known:
+        raise InputError(
+            f"--out {out}: unknown plot format {fmt!r} (known: {', '.join(sorted(known))})"
+        )
+    if out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give the plot's file name")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise InputError(f"--out {out}: the file exists and cannot be written (permissions)")
+    folder = out.absolute().parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise InputError(f"--out {out}: {folder} is a file, not a folder")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out}: the folder {folder} cannot be written (permissions)")
+
+
+def read_image(path: str) -> np.ndarray:
+    """The image as uint8 RGB [H, W, 3]; its size is checked from the header, then decoded."""
+    from PIL import Image, UnidentifiedImageError
+
+    limit = Image.MAX_IMAGE_PIXELS
+    try:
+        # PIL raises DecompressionBombError past twice its limit and only warns past it:
+        # the warning is an error here too, so nothing over the limit is ever decoded.
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)
+            image = Image.open(path)
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise InputError(
+            f"{path}: refused before decoding, more pixels than PIL.Image.MAX_IMAGE_PIXELS "
+            f"= {limit} ({e})"
+        ) from None
+    except (OSError, UnidentifiedImageError) as e:
+        raise InputError(f"{path}: cannot read the image ({e})") from None
+    with image:
+        width, height = image.size
+        if min(width, height) < MIN_IMAGE_SIDE:
+            raise InputError(
+                f"{path}: {width}x{height} is too small; the shorter side must be at least "
+                f"{MIN_IMAGE_SIDE} pixels (small images are refused, not upsampled)"
+            )
+        try:
+            return np.asarray(image.convert("RGB"))
+        except (OSError, ValueError, SyntaxError) as e:  # truncated or corrupted data
+            raise InputError(f"{path}: cannot decode the image ({e})") from None
+
+
+def predict(args) -> int:
+    """The command after parsing; InputError for every bad input (see the module docstring)."""
+    out = Path(args.out) if args.out else Path(f"{Path(args.image).stem}_slap.png")
+    # The cheap checks first, so a bad flag never waits for the model to load.
+    check_tasks(args.task)
+    check_out(out)
+    array = read_image(args.image)
+
+    import transformers
+
+    from slapjax.export import torch_predictor as tp
+
+    try:
+        device = tp.resolve_device(args.device)
+    except ValueError as e:  # "device 'cuda': cuda is not available on this machine ..."
+        raise InputError(str(e)) from None
+    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar, in this CLI
+    try:
+        predictor = tp.SlapPredictor.from_export(args.export, device=device)
+    except (tp.ExportError, OSError) as e:  # OSError: also the tokenizer's BPE file missing
+        raise InputError(str(e)) from None
+    try:
+        mean, sigma = predictor.predict(array, args.task)
+    except tp.NonFiniteError as e:  # nothing printed, nothing plotted
+        raise InputError(f"{args.image}: {e}") from None
     means, sigmas = mean[0].cpu().numpy(), sigma[0].cpu().numpy()
 
     h, w = array.shape[:2]
     print(f"{args.image} ({w}x{h}) -> {predictor.image_size} px; egocentric frame, metres:")
     for task, m, s in zip(args.task, means, sigmas, strict=True):
         print("  " + describe(task, m, float(s)))
-    out = Path(args.out) if args.out else Path(f"{Path(args.image).stem}_slap.png")
     # The region the model saw, at the image's own resolution (it sees it at image_size).
     short = min(h, w)
     top, left = (h - short) // 2, (w - short) // 2
     crop = array[top : top + short, left : left + short]
     title = f"{Path(args.image).name}, export {args.export}"
-    plot(out, crop, predictor.image_size, args.task, means, sigmas, title)
+    try:
+        plot(out, crop, predictor.image_size, args.task, means, sigmas, title)
+    except OSError as e:  # e.g. the disk filled up; the atomic write left nothing behind
+        raise InputError(f"--out {out}: cannot write the plot ({e})") from None
     print(f"plot: {out}")
     return 0

@@ -1,3 +1,4 @@
+# Over 500 lines: one self-contained file a service vendors, every check of the folder in it.
 """SLAP on PyTorch: load an export folder and predict task regions, with no JAX anywhere.
 
     predictor = SlapPredictor.from_export("runs/synthetic/export")        # device="cuda" too
@@ -5,9 +6,12 @@
     # mean [B, T, 3]: egocentric frame of each image (x forward, y left, z up), metres
     # sigma [B, T]:   ground-plane standard deviation of the region, metres
 
-Needs torch, transformers, safetensors, numpy and PIL only (ftfy, when installed, is used
-to clean task text exactly as the trainer's tokenizer does). This file imports nothing else
-from slapjax, so a service can vendor it alone.
+Needs torch, transformers, safetensors, numpy and PIL, and for the text the trainer's own
+tokenizer: slapjax/clip/tokenizer.py (plain Python on ftfy, regex and numpy, reading CLIP's BPE
+file from the installed open-clip-torch wheel). That file is loaded by its path, because
+importing `slapjax.clip.tokenizer` would run `slapjax/clip/__init__.py`, which imports JAX;
+nothing else of slapjax is read, so a service can vendor the two files (tokenizer.py as
+`../clip/tokenizer.py` beside this one's folder).
 
 What it reproduces (the export's head.json and preprocess.json spell out the numbers):
 
@@ -16,9 +20,12 @@ What it reproduces (the export's head.json and preprocess.json spell out the num
   own preprocessing and the one `python -m data_pipeline prepare` used to cut the training
   frames, which were stored already square at the model's size; an image already at that
   size is not resampled at all, so it gives exactly the trainer's numbers.
-* text: cleaned (ftfy, HTML entities, whitespace, lower case), CLIP BPE, start and end
-  tokens, truncated to the context length, zero padded. Every distinct string is embedded
-  once and cached for the life of the predictor, as the trainer caches its frozen E_L.
+* text: tokenized by the trainer's tokenizer itself, so training and serving read the same
+  ids: cleaned (ftfy, HTML entities, whitespace, lower case), CLIP BPE, start and end tokens
+  (a literal "<|endoftext|>" in a task is text, not a special id), truncated to the context
+  length, zero padded. Every distinct string is embedded once and cached for the life of the
+  predictor, as the trainer caches its frozen E_L. A task that is empty once cleaned ("",
+  spaces, "&nbsp;") is refused with a ValueError naming its position (`check_tasks`).
 * both embeddings L2-normalised, e / (|e| + 1e-6), then the head: its first layer is one
   Linear over [e_v, e_l] split in an image part (with the bias) and a text part, so every
   image is paired with every task by a broadcast add.
@@ -30,15 +37,20 @@ their own list, of any length. `text_cache` (any mutable mapping, e.g. a bounded
 the default unbounded dict of task embeddings.
 
 Loading checks the folder against its manifest.json (file sizes and sha256) first, so a
-truncated, edited or missing file is reported by name before anything is parsed.
+truncated, edited or missing file is reported by name before anything is parsed, then every
+tensor of both weight files (CLIP too) for NaN and infinity, naming the file and tensor. No
+region with a non-finite mean or sigma is ever returned: `NonFiniteError` names the image and
+the task instead.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
-import html
+import importlib.util
 import json
 import math
+import sys
 from collections.abc import MutableMapping, Sequence
 from pathlib import Path
 
@@ -70,14 +82,37 @@ REQUIRED_FILES = (
 RESIZE_MODE = "shortest_side_bicubic_center_crop"
 ACTIVATIONS = {"gelu_tanh": lambda x: F.gelu(x, approximate="tanh"), "gelu": F.gelu}
 
-try:  # The trainer's tokenizer runs ftfy first; without it, odd quotes may tokenize apart.
-    import ftfy
-except ImportError:  # pragma: no cover - ftfy is installed with the project
-    ftfy = None
+
+def _load_clip_tokenizer():
+    """slapjax/clip/tokenizer.py, executed by its path under a private module name.
+
+    `import slapjax.clip.tokenizer` would first run slapjax/clip/__init__.py, which imports
+    the JAX model; the tokenizer module itself needs only ftfy, regex and numpy.
+    """
+    name = "_slapjax_clip_tokenizer"
+    if name not in sys.modules:
+        path = Path(__file__).resolve().parent.parent / "clip" / "tokenizer.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        sys.modules[name] = module
+    return sys.modules[name]
+
+
+clip_tokenizer = _load_clip_tokenizer()
 
 
 class ExportError(ValueError):
     """An export folder is missing, incomplete or corrupted; the message names the file."""
+
+
+class NonFiniteError(RuntimeError):
+    """The model gave a NaN or infinite mean or sigma; `image` and `task` say for which pair."""
+
+    def __init__(self, message: str, image: str, task: str):
+        super().__init__(message)
+        self.image = image
+        self.task = task
 
 
 # =============================================================================
@@ -192,6 +227,29 @@ class AffordanceHead(torch.nn.Module):
         return out[..., :3], F.softplus(out[..., 3]) + self.sigma_min
 
 
+def check_finite(path: Path, name: str, value: torch.Tensor) -> None:
+    """ExportError naming the file and the tensor when `value` holds a NaN or an infinity."""
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        bad = int((~torch.isfinite(value)).sum())
+        raise ExportError(
+            f"{path}: tensor {name!r} holds {bad} non-finite value(s) (NaN or infinity) of "
+            f"{value.numel()}; this export cannot predict"
+        )
+
+
+def check_finite_file(path: Path) -> None:
+    """Every tensor of a safetensors file finite, read one tensor at a time (memory-mapped)."""
+    from safetensors import safe_open
+
+    try:
+        handle = safe_open(str(path), framework="pt")
+    except Exception as e:  # safetensors raises its own error types for bad headers
+        raise ExportError(f"{path}: cannot be read as safetensors ({e})") from None
+    with handle:
+        for name in handle.keys():
+            check_finite(path, name, handle.get_tensor(name))
+
+
 def load_head(folder: Path, spec: dict) -> AffordanceHead:
     from safetensors.torch import load_file
 
@@ -230,8 +288,7 @@ def load_head(folder: Path, spec: dict) -> AffordanceHead:
                 f"{path}: {name} has shape {tuple(value.shape)}, {HEAD_JSON} implies "
                 f"{tuple(expected[name].shape)}"
             )
-        if not torch.isfinite(value).all():
-            raise ExportError(f"{path}: {name} holds non-finite values")
+        check_finite(path, name, value)
     head.load_state_dict({k: v.float() for k, v in tensors.items()})
     return head.eval()
 
@@ -243,19 +300,42 @@ def load_head(folder: Path, spec: dict) -> AffordanceHead:
 
 def clean_text(text: str) -> str:
     """The trainer tokenizer's cleaning: ftfy, HTML entities twice, whitespace, lower case."""
-    if ftfy is not None:
-        text = ftfy.fix_text(text)
-    text = html.unescape(html.unescape(text)).strip()
-    return " ".join(text.split()).lower()
+    return clip_tokenizer.clean(text)
+
+
+def check_tasks(tasks: Sequence[str], name: str = "tasks") -> list[str]:
+    """`tasks` as strings; ValueError naming `name[i]` for one that is empty once cleaned.
+
+    Empty means no text left for the tokenizer ("", spaces, "&nbsp;"): the tower would embed
+    the start and end tokens alone and the head would still answer a confident region.
+    """
+    tasks = [str(t) for t in tasks]
+    for i, task in enumerate(tasks):
+        if _is_blank(task):
+            raise ValueError(
+                f"{name}[{i}]: empty or only whitespace ({task!r}); a task must be some text"
+            )
+    return tasks
+
+
+@functools.lru_cache(maxsize=1 << 14)
+def _is_blank(text: str) -> bool:
+    # Cached: a service asks the same tasks again and again, and ftfy takes tens of us.
+    return not clean_text(text)
 
 
 def _as_arrays(images) -> list[np.ndarray]:
     """Images in any accepted form -> list of uint8 [H, W, 3] arrays."""
+    return [array for array, _ in _read_images(images)]
+
+
+def _read_images(images) -> list[tuple[np.ndarray, str | None]]:
+    """Images in any accepted form -> (uint8 [H, W, 3] array, path or None) per image."""
     if isinstance(images, (str, Path)):
         with Image.open(images) as image:
-            return [np.asarray(image.convert("RGB"))]
+            return [(np.asarray(image.convert("RGB")), str(images))]
     if isinstance(images, Image.Image):
-        return [np.asarray(images.convert("RGB"))]
+        return [(np.asarray(images.convert("RGB")), None)]
     if isinstance(images, torch.Tensor):
         images = images.detach().cpu().numpy()
     if isinstance(images, np.ndarray):
@@ -263,9 +343,9 @@ def _as_arrays(images) -> list[np.ndarray]:
             raise ValueError(
                 f"images must be uint8 [H, W, 3] or [B, H, W, 3], got {images.dtype} {images.shape}"
             )
-        return [images] if images.ndim == 3 else list(images)
+        return [(images, None)] if images.ndim == 3 else [(a, None) for a in images]
     if isinstance(images, Sequence) and len(images) > 0:
-        return [a for image in images for a in _as_arrays(image)]
+        return [pair for image in images for pair in _read_images(image)]
     raise TypeError(
         "images must be a path, a PIL image, a uint8 array or tensor, or a non-empty list of "
         f"those; got {type(images).__name__}"
@@ -331,7 +411,11 @@ class SlapPredictor:
         verify_checksums: bool = True,
         text_cache: MutableMapping[str, torch.Tensor] | None = None,
     ) -> SlapPredictor:
-        """Loads an export folder; ExportError names any missing, bad or corrupted file."""
+        """Loads an export folder; ExportError names any missing, bad or corrupted file.
+
+        ValueError when this machine has no `device` (e.g. "cuda" without CUDA).
+        """
+        device = resolve_device(device)
         folder = Path(folder)
         check_export(folder, verify_checksums=verify_checksums)
         head_spec = read_json(folder, HEAD_JSON)
@@ -340,6 +424,9 @@ class SlapPredictor:
         head = load_head(folder, head_spec)
 
         clip_dir = folder / CLIP_DIR
+        # Every CLIP tensor, not only the head's: a NaN anywhere in a tower makes every
+        # embedding NaN, and transformers loads it without a word.
+        check_finite_file(clip_dir / "model.safetensors")
         try:
             clip_model, info = transformers.CLIPModel.from_pretrained(
                 clip_dir, output_loading_info=True
@@ -349,12 +436,17 @@ class SlapPredictor:
         bad = {k: v for k, v in info.items() if k != "error_msgs" and v}
         if bad or info.get("error_msgs"):
             raise ExportError(f"{clip_dir / 'model.safetensors'}: does not fit config.json {bad}")
-        try:
-            tokenizer = transformers.CLIPTokenizer.from_pretrained(clip_dir)
-        except Exception as e:
-            raise ExportError(f"{clip_dir / 'tokenizer.json'}: cannot be loaded ({e})") from None
+        # The trainer's tokenizer, not transformers' (which differs on some strings); the
+        # export's tokenizer.json stays for other readers. FileNotFoundError when the
+        # open-clip-torch wheel with the BPE file is not installed.
+        tokenizer = clip_tokenizer.default_tokenizer()
 
         config = clip_model.config
+        if config.text_config.vocab_size != tokenizer.vocab_size:
+            raise ExportError(
+                f"{clip_dir / 'config.json'}: vocab_size {config.text_config.vocab_size}, the "
+                f"trainer's tokenizer has {tokenizer.vocab_size} tokens"
+            )
         dim = config.projection_dim
         if head.in_image.in_features != dim:
             raise ExportError(
@@ -397,22 +489,17 @@ class SlapPredictor:
         return self._normalize(torch.cat(out).float())
 
     def token_ids(self, texts: Sequence[str]) -> torch.Tensor:
-        """Token ids [N, context] as the trainer's tokenizer makes them (zero padded)."""
-        rows = self.tokenizer(
-            [clean_text(t) for t in texts],
-            add_special_tokens=True,
-            truncation=True,
-            max_length=self.context_length,
-        )["input_ids"]
-        ids = torch.zeros((len(rows), self.context_length), dtype=torch.long)
-        for i, row in enumerate(rows):
-            ids[i, : len(row)] = torch.tensor(row, dtype=torch.long)
-        return ids
+        """Token ids [N, context], made by the trainer's tokenizer itself (zero padded)."""
+        ids = self.tokenizer([str(t) for t in texts], self.context_length)
+        return torch.from_numpy(ids.astype(np.int64))
 
     @torch.inference_mode()
     def text_embeddings(self, texts: Sequence[str], batch_size: int = 256) -> torch.Tensor:
-        """Normalised E_L embeddings [N, D]; each distinct string runs the tower once."""
-        texts = [str(t) for t in texts]
+        """Normalised E_L embeddings [N, D]; each distinct string runs the tower once.
+
+        ValueError naming `texts[i]` when one is empty once cleaned (see `check_tasks`).
+        """
+        texts = check_tasks(texts, "texts")
         # Held here for this call, so a bounded cache may evict while the call fills it.
         found = {t: self._text[t] for t in dict.fromkeys(texts) if t in self._text}
         missing = [t for t in dict.fromkeys(texts) if t not in found]
@@ -432,13 +519,17 @@ class SlapPredictor:
         """mean [B, T, 3] (metres, egocentric: x forward, y left, z up) and sigma [B, T] (metres).
 
         `tasks`: a string, a list of T strings asked of every image, or a list of B lists of T
-        strings (one per image).
+        strings (one per image). ValueError for an empty task (naming its position);
+        NonFiniteError, naming the image and the task, instead of a NaN or infinite region.
         """
-        e_v = self.image_embeddings(images)
-        grid = _task_grid(tasks, len(e_v))
+        images = _read_images(images)
+        grid = _task_grid(tasks, len(images))
+        e_v = self.image_embeddings([array for array, _ in images])
         flat = [t for row in grid for t in row]
         e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
-        return self.head(e_v, e_l)
+        mean, sigma = self.head(e_v, e_l)
+        _refuse_non_finite(mean, sigma, grid, [path for _, path in images])
+        return mean, sigma
 
     @torch.inference_mode()
     def predict_each(
@@ -448,11 +539,14 @@ class SlapPredictor:
 
         B pairs (mean [T_b, 3], sigma [T_b]): the rows `predict(image_b, task_lists[b])` gives,
         up to float32 rounding (GEMMs of other shapes). A service's batch of requests.
+        The same errors as `predict` (the first bad pair of the batch is named).
         """
-        rows = [[row] if isinstance(row, str) else [str(t) for t in row] for row in task_lists]
+        rows = [[row] if isinstance(row, str) else list(row) for row in task_lists]
         if any(not row for row in rows):
             raise ValueError("predict_each needs at least one task string for every image")
-        e_v = self.image_embeddings(images)
+        rows = [check_tasks(row, f"task_lists[{b}]") for b, row in enumerate(rows)]
+        images = _read_images(images)
+        e_v = self.image_embeddings([array for array, _ in images])
         if len(rows) != len(e_v):
             raise ValueError(f"predict_each got {len(e_v)} images and {len(rows)} task lists")
         width = max(len(row) for row in rows)
@@ -461,7 +555,50 @@ class SlapPredictor:
         grid = [row + row[:1] * (width - len(row)) for row in rows]
         e_l = self.text_embeddings([t for row in grid for t in row]).view(len(grid), width, -1)
         mean, sigma = self.head(e_v, e_l)
+        _refuse_non_finite(mean, sigma, rows, [path for _, path in images])
         return [(mean[b, : len(row)], sigma[b, : len(row)]) for b, row in enumerate(rows)]
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    """`device` as a torch.device; ValueError in one line when this machine has none such."""
+    try:
+        resolved = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"device {str(device)!r}: not a torch device ({e})") from None
+    backend = {"cuda": torch.cuda, "mps": torch.backends.mps}.get(resolved.type)
+    if backend is not None and not backend.is_available():
+        raise ValueError(
+            f"device {str(device)!r}: {resolved.type} is not available on this machine "
+            f"(torch {torch.__version__}); use --device cpu"
+        )
+    if resolved.type == "cuda" and (resolved.index or 0) >= torch.cuda.device_count():
+        raise ValueError(
+            f"device {str(device)!r}: this machine has {torch.cuda.device_count()} CUDA device(s)"
+        )
+    return resolved
+
+
+def _refuse_non_finite(mean, sigma, rows: list[list[str]], paths: list[str | None]) -> None:
+    """NonFiniteError naming the first (image, task) pair whose mean or sigma is not finite.
+
+    `rows[b]` are image b's tasks (columns past its length are padding and are not looked at).
+    """
+    finite = torch.isfinite(mean).all(dim=-1) & torch.isfinite(sigma)  # [B, T]
+    if bool(finite.all()):
+        return
+    bad = [(b, t) for b, row in enumerate(rows) for t in range(len(row)) if not finite[b, t]]
+    if not bad:
+        return
+    b, t = bad[0]
+    image = f"image {b}" + (f" ({paths[b]})" if paths[b] else "")
+    values = ", ".join(f"{float(v):.3g}" for v in mean[b, t])
+    raise NonFiniteError(
+        f"{image}, task {rows[b][t]!r}: the model gave a non-finite region (mean [{values}], "
+        f"sigma {float(sigma[b, t]):.3g}); {len(bad)} of {sum(map(len, rows))} "
+        "(image, task) pairs are non-finite, none is returned",
+        image=image,
+        task=rows[b][t],
+    )
 
 
 def _task_grid(tasks, batch: int) -> list[list[str]]:
@@ -471,12 +608,12 @@ def _task_grid(tasks, batch: int) -> list[list[str]]:
     if not tasks:
         raise ValueError("predict needs at least one task string")
     if all(isinstance(t, str) for t in tasks):
-        return [tasks] * batch
+        return [check_tasks(tasks)] * batch
     if len(tasks) != batch or any(isinstance(t, str) or not t for t in tasks):
         raise ValueError(
             f"tasks must be a list of strings or {batch} non-empty lists (one per image)"
         )
-    rows = [[str(t) for t in row] for row in tasks]
+    rows = [check_tasks(row, f"tasks[{b}]") for b, row in enumerate(tasks)]
     if len({len(r) for r in rows}) != 1:
         raise ValueError(
             f"every image needs the same number of tasks, got {[len(r) for r in rows]}"

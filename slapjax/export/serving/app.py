@@ -7,6 +7,12 @@ and transformers are imported there, not when this module is), and until it has 
 run a warm-up batch `/healthz` and both prediction routes answer 503. Every request-borne
 problem is a `RequestError` answered with its 4xx; anything else a request triggers is a 500
 naming the error (uvicorn logs its traceback), and the process goes on.
+
+Task strings pass the predictor's own rule as well (`torch_predictor.check_tasks`: nothing
+left once cleaned, e.g. "&nbsp;", is a 422 naming `tasks[i]`). A region the model answers
+with NaN or infinity is never sent: that request gets a 500 naming its task, the other
+requests of its batch are answered (their images are run again one at a time), and the
+service goes on.
 """
 
 from __future__ import annotations
@@ -63,6 +69,10 @@ class Options:
     limits: Limits = dataclasses.field(default_factory=Limits)
 
 
+class _NotYet(Exception):
+    """Stands for torch_predictor.NonFiniteError until the loading thread imports it."""
+
+
 class Service:
     """The loaded model and the service's state: loading -> ready -> draining (or failed)."""
 
@@ -73,6 +83,8 @@ class Service:
         self.error: str | None = None
         self.predictor = None
         self.crop = None  # torch_predictor.square_crop, once imported
+        self.check_tasks = None  # torch_predictor.check_tasks, once imported
+        self.non_finite: type[Exception] = _NotYet  # then torch_predictor.NonFiniteError
         self.modes = 1
         self.warmup_s: float | None = None
         self.cache = TextCache(options.text_cache)
@@ -103,6 +115,8 @@ class Service:
             head = torch_predictor.read_json(Path(self.options.export), torch_predictor.HEAD_JSON)
             self.modes = answers.head_modes(head)
             self.predictor, self.crop = predictor, torch_predictor.square_crop
+            self.check_tasks = torch_predictor.check_tasks
+            self.non_finite = torch_predictor.NonFiniteError
             loaded = time.perf_counter()
             # Warm-up: the first forward passes at the two batch sizes that matter (not
             # counted in the metrics; the cache is emptied after).
@@ -132,14 +146,31 @@ class Service:
 
     # ------------------------------------------------------------------ batches
 
-    def run_batch(self, images: list[np.ndarray], task_lists: list[list[str]]) -> list[tuple]:
-        """One forward pass (on the batcher's thread) -> numpy outputs per image."""
+    def run_batch(self, images: list[np.ndarray], task_lists: list[list[str]]) -> list:
+        """One forward pass (on the batcher's thread) -> numpy outputs per image.
+
+        When the batch holds a non-finite region, each image runs again alone: its answer is
+        then its outputs or, for the image whose region is not finite, the NonFiniteError.
+        """
         hits, misses = self.cache.hits, self.cache.misses
-        outputs = self.predictor.predict_each(np.stack(images), task_lists)
+        try:
+            outputs = self.predictor.predict_each(np.stack(images), task_lists)
+        except self.non_finite:
+            pairs = zip(images, task_lists, strict=True)
+            outputs = [self._alone(image, tasks) for image, tasks in pairs]
         self.metrics.cache_hits.inc(self.cache.hits - hits)
         self.metrics.cache_misses.inc(self.cache.misses - misses)
         self.metrics.cache_entries.set(len(self.cache))
-        return [tuple(t.float().cpu().numpy() for t in out) for out in outputs]
+        return [
+            out if isinstance(out, Exception) else tuple(t.float().cpu().numpy() for t in out)
+            for out in outputs
+        ]
+
+    def _alone(self, image: np.ndarray, tasks: list[str]):
+        try:
+            return self.predictor.predict_each(image[None], [tasks])[0]
+        except self.non_finite as e:
+            return e
 
     def on_batch(self, size: int, seconds: float) -> None:
         self.metrics.batch_size.observe(size)
@@ -162,6 +193,10 @@ class Service:
             body = await read_body(request, limits.max_body_bytes)
             query = await parse_query(request, body, fields)
             tasks = check_tasks(query.tasks, limits)
+            try:  # the predictor's rule too: no text left once cleaned ("&nbsp;")
+                tasks = self.check_tasks(tasks)
+            except ValueError as e:
+                raise RequestError(422, str(e)) from None
             sigma_bound = check_sigma_bound(query.sigma_bound, limits, obstacles.SIGMA_BOUND)
             if len(query.image) <= INLINE_DECODE_BYTES:
                 image = self._decode(query.image)
@@ -171,6 +206,13 @@ class Service:
             output = await self.batcher.submit(image, tasks)
         except Overloaded as e:
             raise RequestError(503, f"overloaded: {e}") from None
+        if isinstance(output, self.non_finite):  # never a NaN in an answer
+            log.error("no region served: %s", output)
+            raise RequestError(
+                500,
+                f"tasks[{tasks.index(output.task)}]: the model gave a non-finite mean or sigma "
+                f"for this image and task {output.task!r}; no region is served",
+            )
         return tasks, output, sigma_bound
 
     def _decode(self, data: bytes) -> np.ndarray:

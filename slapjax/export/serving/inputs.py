@@ -33,7 +33,10 @@ OBSTACLE_FIELDS = frozenset({"image", "tasks", "sigma_bound"})
 
 
 class RequestError(Exception):
-    """A request the service refuses: `status` (4xx) and a message naming the problem."""
+    """A request the service refuses: `status` (4xx) and a message naming the problem.
+
+    Also the 500 of a request whose region the model gave as NaN or infinity (app.py).
+    """
 
     def __init__(self, status: int, message: str):
         super().__init__(message)
