@@ -21,7 +21,8 @@ The export folder:
     README.md          the same, for people
 
 Modules: `writer` (JAX side: writes the folder), `cli` (`python -m slapjax export`),
-`torch_predictor` (the PyTorch side; one self-contained file the service can vendor),
+`torch_predictor` (the PyTorch side, JAX-free; a service can vendor it together with
+`slapjax/clip/tokenizer.py`, the training tokenizer it loads by path),
 `predict_cli` (`python -m slapjax predict`), `serve` and `serving/` (the reference HTTP
 service, `python -m slapjax.export.serve` or `python -m slapjax serve`). Importing this
 package imports neither JAX nor torch; the names below load their module on first use.
@@ -34,6 +35,7 @@ import importlib
 _LAZY = {
     "SlapPredictor": "slapjax.export.torch_predictor",
     "ExportError": "slapjax.export.torch_predictor",
+    "NonFiniteError": "slapjax.export.torch_predictor",
     "export_run": "slapjax.export.writer",
 }
 

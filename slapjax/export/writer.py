@@ -133,7 +133,8 @@ def preprocess_spec(clip_config) -> dict:
         "std": [float(v) for v in clip_lib.CLIP_STD],
         "pixel_values": "float32 [B, 3, S, S] = (uint8 / 255 - mean) / std",
         "text": {
-            "tokenizer": "clip/tokenizer.json (CLIP BPE, transformers.CLIPTokenizer)",
+            "tokenizer": "slapjax.clip.tokenizer, as in training (clip/tokenizer.json holds "
+            "the same BPE for transformers clients, which differ on special-token text)",
             "clean": "ftfy.fix_text, html.unescape twice, collapse whitespace, lower case",
             "context_length": int(clip_config.text.max_position_embeddings),
             "ids": "<|startoftext|> text <|endoftext|>, truncated to context_length, "
@@ -166,13 +167,14 @@ README_TEXT = """\
 From `{workdir}` at step {step}. Load it with PyTorch alone:
 
 ```python
-from slapjax.export.torch_predictor import SlapPredictor  # or vendor that one file
+from slapjax.export.torch_predictor import SlapPredictor  # or vendor it with clip/tokenizer.py
 predictor = SlapPredictor.from_export("{name}")
 mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
 ```
 
 - `clip/`: a `transformers.CLIPModel` folder (config.json, model.safetensors) holding the
-  trained vision tower E_V and the frozen text tower E_L, and its `CLIPTokenizer`.
+  trained vision tower E_V and the frozen text tower E_L, and its `CLIPTokenizer` for other
+  clients (the predictor tokenizes exactly as training did, with slapjax's tokenizer).
 - `head.safetensors`, `head.json`: the head A_theta ({depth} layers, width {width}, GELU
   (tanh approximation), LayerNorm eps {eps}); `head.json` lists its layers and forward pass.
 - `preprocess.json`: images RGB, shorter side to {size} (PIL bicubic), centre crop, /255,
