@@ -59,6 +59,7 @@ serve: install
 
 bench: install
 	$(BIN)/python -m benchmarks.run_all
+	$(BIN)/python -m benchmarks.accelerator --small --out runs/benchmarks
 
 LINTED := slapjax data_pipeline experiments tests benchmarks
 

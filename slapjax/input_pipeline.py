@@ -59,6 +59,7 @@ import pathlib
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import grain.python as grain
@@ -439,3 +440,42 @@ def make_eval_loader(
         worker_buffer_size=worker_buffer_size,
         read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local),
     )
+
+
+# ----------------------------------------------------------------------------
+# Decoding a whole selection at once (slapjax.data_cache).
+# ----------------------------------------------------------------------------
+
+
+def decode_examples(
+    data_dir,
+    indices: np.ndarray,
+    *,
+    features: Sequence[str] | None = None,
+    threads: int = 8,
+    chunk: int = 64,
+) -> dict[str, np.ndarray]:
+    """The records `indices`, decoded, as one array per feature, in the order given.
+
+    `features` (default: every numeric feature of a batch but `valid`) names the columns kept.
+    The JPEG decode runs in `threads` threads, `chunk` records each (the decoders release the
+    GIL); the arrays are allocated once and each thread fills its own rows.
+    """
+    indices = np.asarray(indices, np.int64)
+    keys = tuple(features or (k for k in _DTYPES if k != "valid"))
+    source = data_source(data_dir)
+    if not len(indices):
+        raise ValueError(f"{dataset_dir(data_dir)}: no examples to decode")
+    first = _ToArrays().map(dict(source[int(indices[0])], example_index=int(indices[0])))
+    out = {k: np.empty((len(indices), *first[k].shape), first[k].dtype) for k in keys}
+
+    def fill(start: int) -> None:
+        rows = indices[start : start + chunk]
+        for i, ex in enumerate(source.__getitems__([int(j) for j in rows])):
+            ex = _ToArrays().map(dict(ex, example_index=int(rows[i])))
+            for k in keys:
+                out[k][start + i] = ex[k]
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        list(pool.map(fill, range(0, len(indices), chunk)))
+    return out
