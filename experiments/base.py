@@ -42,7 +42,9 @@ def get_config(arg=None):
 
     c.clip = dict(
         init=arg.clip,  # checkpoint path for both towers
-        preset="vit_b32",  # architecture used when init is empty (tests only)
+        # architecture used when init is empty (tests, benchmarks): vit_b32, vit_b16, vit_l14,
+        # vit_l14_336, tiny (--set clip.preset=vit_l14_336)
+        preset="vit_b32",
         require_init=True,  # refuse to train from random CLIP weights
     )
 
@@ -51,7 +53,19 @@ def get_config(arg=None):
         head_depth=4,
         sigma_min=0.01,  # m; softplus(sigma) + sigma_min keeps sigma > 0
         train_vision=True,  # False: the paper's E_V-frozen ablation
-        dtype="float32",  # compute dtype of the towers ("bfloat16" on accelerators)
+        # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
+        # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm
+        # statistics, softmax, the loss and the metrics stay float32.
+        dtype="auto",
+        scan_layers=False,  # True: nn.scan over each encoder's stacked layers (compiles faster)
+        remat="none",  # "none" | "full" | "dots": recompute activations in the backward pass
+    )
+    # Mesh(devices, ('data', 'fsdp')): the batch over both axes; parameters and optimizer
+    # moments split over 'fsdp' (slapjax.sharding). -1 takes the devices the other leaves.
+    c.mesh = dict(
+        data=-1,
+        fsdp=1,  # 1: every device holds the whole state (data parallelism)
+        min_shard_bytes=2**20,  # smaller arrays stay replicated (slapjax.sharding)
     )
     # Parameter path patterns (regex over "a/b/c" paths) -> "train" | "frozen".
     # First match wins; every parameter must match some rule.
@@ -80,7 +94,8 @@ def get_config(arg=None):
 
     c.train = dict(
         epochs=150,
-        batch_size=64,  # images per step; every task of each image is a pair
+        batch_size=64,  # images per micro-batch; every task of each image is a pair
+        accum_steps=1,  # micro-batches per update: the effective batch is accum x batch_size
         log_every=50,
         checkpoint_every=1000,
         keep_checkpoints=3,

@@ -40,7 +40,7 @@ import orbax.checkpoint as ocp
 from flax import traverse_util
 
 from slapjax import clip as clip_lib
-from slapjax import files
+from slapjax import files, model
 
 CONFIG = "config.json"
 CONFIG_HISTORY = "config_history.jsonl"
@@ -371,7 +371,14 @@ def restore(workdir: str, step: int | None = None, say: Callable[[str], None] = 
         restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
     params = merge_params(restored["params"], frozen)
     with open(os.path.join(workdir, CLIP_CONFIG)) as f:
-        clip_config = clip_lib.ClipConfig.from_hf(json.load(f)).replace(dtype=config.model.dtype)
+        clip_config = clip_lib.ClipConfig.from_hf(json.load(f))
+    # The run's compute dtype; the towers unrolled (a run trained with scan_layers saved its
+    # layers stacked: unstacked here, so every reader sees the ordinary per-layer params).
+    options = model.clip_options(config)
+    if options["scan_layers"]:
+        stacked = clip_config.replace(scan_layers=True)
+        params = {**params, "clip": clip_lib.unstack_layers(params["clip"], stacked)}
+    clip_config = clip_config.replace(dtype=options["dtype"])
     return Restored(config, clip_config, jax.tree.map(np.asarray, params), int(step))
 
 
@@ -417,6 +424,9 @@ RESUMABLE = {
     "train.eval_every": "evaluation reads a copy of the parameters through its own loader",
     "train.eval_batches": "how much of the held-out set an evaluation reads",
     "data.egoexo_root": "only named in messages",
+    "mesh.data": "the mesh only places the state: a step restores onto any mesh shape",
+    "mesh.fsdp": "the mesh only places the state: a step restores onto any mesh shape",
+    "mesh.min_shard_bytes": "which arrays are split over 'fsdp': placement, not numbers",
 }
 # Why some tempting changes are refused.
 NOT_RESUMABLE = {

@@ -162,6 +162,13 @@ NUMBERS = {
     "model.head_depth": _count(2),
     "model.sigma_min": _real(lambda v: v > 0, "a number > 0"),
     "data.worker_count": _count(0),
+    "train.accum_steps": _count(1),
+    "mesh.data": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),
+    "mesh.fsdp": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),
+    "mesh.min_shard_bytes": _count(0),
+    "model.dtype": (lambda v: v in ("auto", "float32", "bfloat16"), "auto, float32 or bfloat16"),
+    "model.remat": (lambda v: v in ("none", "full", "dots"), "none, full or dots"),
+    "model.scan_layers": (lambda v: isinstance(v, bool), "True or False"),
 }
 
 

@@ -22,6 +22,8 @@ Parameters are one pytree: {"clip": <CLIP params, HF names>, "head": ...}.
 
 from __future__ import annotations
 
+import functools
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -45,6 +47,8 @@ class AffordanceHead(nn.Module):
     width: int = 512
     depth: int = 4
     sigma_min: float = 0.01
+    # The compute dtype; parameters, LayerNorm statistics and the outputs stay float32.
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, e_v, e_l):
@@ -56,14 +60,21 @@ class AffordanceHead(nn.Module):
             raise ValueError(f"head depth must be >= 2, got {self.depth}")
         # First layer split over the concatenation (see the module docstring);
         # only one of the two parts carries the bias.
-        h_v = nn.Dense(self.width, name="in_image")(e_v)
-        h_l = nn.Dense(self.width, use_bias=False, name="in_text")(e_l)
+        # float32: the modules' own defaults (the dtype of the inputs), exactly as before.
+        low = None if self.dtype == "float32" else jnp.dtype(self.dtype)
+        dense = functools.partial(nn.Dense, dtype=low, param_dtype=jnp.float32)
+        # Flax computes LayerNorm statistics in float32 whatever `dtype` is.
+        norm = functools.partial(
+            nn.LayerNorm, epsilon=HEAD_LAYER_NORM_EPS, dtype=low, param_dtype=jnp.float32
+        )
+        h_v = dense(self.width, name="in_image")(e_v)
+        h_l = dense(self.width, use_bias=False, name="in_text")(e_l)
         h = h_v[:, None, :] + h_l
-        h = nn.gelu(nn.LayerNorm(epsilon=HEAD_LAYER_NORM_EPS, name="norm_0")(h))
+        h = nn.gelu(norm(name="norm_0")(h))
         for i in range(1, self.depth - 1):
-            h = nn.Dense(self.width, name=f"dense_{i}")(h)
-            h = nn.gelu(nn.LayerNorm(epsilon=HEAD_LAYER_NORM_EPS, name=f"norm_{i}")(h))
-        out = nn.Dense(4, name="out")(h)
+            h = dense(self.width, name=f"dense_{i}")(h)
+            h = nn.gelu(norm(name=f"norm_{i}")(h))
+        out = dense(4, name="out")(h).astype(jnp.float32)
         mu = out[..., :3]
         sigma = nn.softplus(out[..., 3]) + self.sigma_min
         return mu, sigma
@@ -74,6 +85,34 @@ def head_from_config(config) -> AffordanceHead:
         width=config.model.head_width,
         depth=config.model.head_depth,
         sigma_min=config.model.sigma_min,
+        dtype=compute_dtype(config),
+    )
+
+
+# `model.dtype`: "auto" computes in bfloat16 on an accelerator and in float32 on a CPU (where
+# bfloat16 is no faster); an explicit dtype is used as given.
+DTYPES = ("auto", "float32", "bfloat16")
+
+
+def compute_dtype(config) -> str:
+    """The compute dtype `config.model.dtype` names on this backend ("auto" resolved)."""
+    name = config.model.get("dtype", "float32")
+    if name not in DTYPES:
+        raise ValueError(f"model.dtype must be one of {', '.join(DTYPES)}, got {name!r}")
+    if name == "auto":
+        return "bfloat16" if jax.default_backend() in ("gpu", "tpu") else "float32"
+    return name
+
+
+def clip_options(config) -> dict:
+    """ClipConfig's run options from `config.model` (dtype, scan_layers, remat).
+
+    Run folders written before these fields existed computed unrolled, without remat.
+    """
+    return dict(
+        dtype=compute_dtype(config),
+        scan_layers=bool(config.model.get("scan_layers", False)),
+        remat=config.model.get("remat", "none"),
     )
 
 

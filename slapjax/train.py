@@ -47,11 +47,10 @@ import ml_collections
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
-from jax.sharding import Mesh, NamedSharding
-from jax.sharding import PartitionSpec as P
 from tqdm import tqdm
 
-from slapjax import checkpoints, files, input_pipeline, model, text_cache
+from slapjax import checkpoints, files, input_pipeline, model, sharding, text_cache
+from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax.checkpoints import merge_params
 from slapjax.clip import CheckpointError
@@ -268,12 +267,21 @@ def train_and_evaluate(
             _, clip_config, params = checkpoints.load_params(config.init_from)
         except checkpoints.RunError as e:
             raise TrainingError(str(e)) from e
-        clip_config = clip_config.replace(dtype=config.model.dtype)
+        clip_config = clip_config.replace(**model.clip_options(config))
+        if clip_config.scan_layers:
+            params = {**params, "clip": clip_lib.stack_layers(params["clip"], clip_config)}
     else:
         clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
         dummy = np.zeros((1, clip_config.projection_dim), np.float32)
         head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
         params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
+    counts = clip_lib.param_counts(clip_config)
+    how = f" (model.dtype auto on {jax.default_backend()})" if config.model.dtype == "auto" else ""
+    say(
+        f"model: E_V {counts['vision']:,}, E_L {counts['text']:,} and head "
+        f"{model.count_params(params['head']):,} parameters; computing in {clip_config.dtype}"
+        f"{how}, scan_layers={clip_config.scan_layers}, remat={clip_config.remat}"
+    )
     try:
         tasks = input_pipeline.load_task_table(data_dir)["tasks"]
     except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
@@ -285,10 +293,14 @@ def train_and_evaluate(
 
     # --- data ----------------------------------------------------------------
     n_devices, n_proc = jax.device_count(), jax.process_count()
-    batch_size = config.train.batch_size
-    if batch_size % n_devices:
+    # One update reads accum_steps micro-batches of train.batch_size: the next
+    # accum_steps x batch_size examples, in order (the loaders batch the effective batch).
+    accum = int(config.train.get("accum_steps", 1))
+    micro_batch = config.train.batch_size
+    batch_size = micro_batch * accum
+    if micro_batch % n_devices:
         raise TrainingError(
-            f"train.batch_size={batch_size} is not divisible by the {n_devices} devices"
+            f"train.batch_size={micro_batch} is not divisible by the {n_devices} devices"
         )
     local_batch = batch_size // n_proc
     # Fine-tuning on one demonstration uses all of its images (None: any block).
@@ -340,20 +352,33 @@ def train_and_evaluate(
     )
 
     # --- sharding ------------------------------------------------------------
-    mesh = Mesh(np.asarray(jax.devices()), ("data",))
-    replicated = NamedSharding(mesh, P())
-    data_sharding = NamedSharding(mesh, P("data"))
-    state = jax.device_put(state, replicated)
+    # Mesh (data, fsdp): the batch over both axes, the state by the fsdp rule (replicated
+    # when mesh.fsdp is 1: data parallelism). See slapjax.sharding.
+    try:
+        mesh = sharding.make_mesh(config)
+    except sharding.MeshError as e:
+        raise TrainingError(str(e)) from None
+    replicated = sharding.replicated(mesh)
+    data_sharding = sharding.batch_sharding(mesh, accum)
+    state_sharding = sharding.state_shardings(mesh, state, config)
+    state = jax.device_put(state, state_sharding)
     update = jax.jit(
         make_update(
-            clip_config, head, optimizer, rephrase=config.data.rephrase, cached_images=cached_images
+            clip_config,
+            head,
+            optimizer,
+            rephrase=config.data.rephrase,
+            cached_images=cached_images,
+            accum_steps=accum,
         ),
-        in_shardings=(replicated, data_sharding, replicated),
-        out_shardings=(replicated, replicated),
+        in_shardings=(state_sharding, data_sharding, replicated),
+        out_shardings=(state_sharding, replicated),
         donate_argnums=(0,),
     )
 
     def shard(batch):
+        if accum > 1:  # [accum x B, ...] -> [accum, B, ...]: consecutive micro-batches
+            batch = {k: v.reshape((accum, -1) + v.shape[1:]) for k, v in batch.items()}
         return jax.tree.map(
             lambda x: jax.make_array_from_process_local_data(data_sharding, x), batch
         )
@@ -382,13 +407,12 @@ def train_and_evaluate(
     if start is not None:
         try:
             with checkpoints.reading(checkpoints.step_dir(workdir, start), (ValueError,)):
+                # Straight into this run's shardings, whatever mesh the step was saved on.
                 restored = mngr.restore(
                     start,
                     args=ocp.args.Composite(
-                        params=ocp.args.StandardRestore(jax.tree.map(np.asarray, state.params)),
-                        opt_state=ocp.args.StandardRestore(
-                            jax.tree.map(np.asarray, state.opt_state)
-                        ),
+                        params=ocp.args.StandardRestore(abstract(state.params)),
+                        opt_state=ocp.args.StandardRestore(abstract(state.opt_state)),
                         data=ocp.args.JsonRestore(),
                     ),
                 )
@@ -409,7 +433,7 @@ def train_and_evaluate(
                 params=restored["params"],
                 opt_state=restored["opt_state"],
             ),
-            replicated,
+            state_sharding,
         )
         train_iter.set_state(_decode_iter_state(restored["data"]))
     start = int(start or 0)
@@ -507,6 +531,11 @@ def train_and_evaluate(
         mngr.close()
     final["step"] = end
     return final
+
+
+def abstract(tree):
+    """ShapeDtypeStructs with each array's sharding: an orbax restore target."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
 
 
 def _encode_iter_state(state) -> dict:

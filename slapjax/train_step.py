@@ -136,13 +136,18 @@ class TrainState:
 
 
 def init_clip(config, rng) -> tuple[clip_lib.ClipConfig, dict]:
-    """CLIP config and params from `config.clip.init`, or random (`config.clip.preset`)."""
+    """CLIP config and params from `config.clip.init`, or random (`config.clip.preset`).
+
+    The config computes as `config.model` says (`model.clip_options`: dtype, scan_layers,
+    remat); with `scan_layers` the params come stacked (`[num_layers, ...]` per encoder).
+    """
+    options = model.clip_options(config)
     if config.clip.init:
-        clip_config, params = clip_lib.load(config.clip.init)
+        clip_config, params = clip_lib.load(config.clip.init, scan_layers=options["scan_layers"])
     else:
-        clip_config = clip_lib.preset(config.clip.preset)
+        clip_config = clip_lib.preset(config.clip.preset).replace(**options)
         params = clip_lib.init_params(clip_config, rng)
-    clip_config = clip_config.replace(dtype=config.model.dtype)
+    clip_config = clip_config.replace(**options)
     return clip_config, jax.tree.map(np.asarray, params)
 
 
@@ -169,7 +174,8 @@ def make_optimizer(
         {k: (o.vision_lr_mult if k.startswith("clip/") else 1.0) for k in trainable}
     )
     # Decay matrices only, not biases, LayerNorm scales or embeddings of rank < 2.
-    decay = unflatten({k: bool(np.ndim(v) >= 2) for k, v in trainable.items()})
+    # A scanned tower's layer leaves carry a leading [num_layers] axis that is no rank.
+    decay = unflatten({k: bool(_rank(k, v) >= 2) for k, v in trainable.items()})
     # One expression per parameter (`slapjax.optim`): the same arithmetic as
     # optax.chain(clip_by_global_norm, multi_transform(adamw per label)), about 2x faster.
     return optim.fused_adamw(
@@ -181,6 +187,12 @@ def make_optimizer(
         b2=o.b2,
         grad_clip=o.grad_clip,
     )
+
+
+def _rank(path: str, value) -> int:
+    """A parameter's rank per layer: stacked (`.../encoder/layers/...`) leaves less their
+    layer axis (`clip.stack_layers`)."""
+    return np.ndim(value) - (1 if "/encoder/layers/" in path else 0)
 
 
 def split_params(params, mask):
@@ -197,13 +209,22 @@ def split_params(params, mask):
 # =============================================================================
 
 
-def lookup_text(text: TextTables, task_index, rng, rephrase: bool):
-    """Text embeddings [B, T, D] per pair: a random rephrasing, or the description."""
+def text_choice(text: TextTables, task_index, rng, rephrase: bool):
+    """Which string of each pair's task is its text [B, T]: a random rephrasing, or 0."""
     if rephrase:
         n = text.task_num[task_index]
-        choice = jax.random.randint(rng, task_index.shape, 0, jnp.iinfo(jnp.int32).max) % n
-    else:
-        choice = jnp.zeros_like(task_index)
+        return jax.random.randint(rng, task_index.shape, 0, jnp.iinfo(jnp.int32).max) % n
+    return jnp.zeros_like(task_index)
+
+
+def lookup_text(text: TextTables, task_index, rng, rephrase: bool, choice=None):
+    """Text embeddings [B, T, D] per pair: a random rephrasing, or the description.
+
+    `choice` (from `text_choice`) replaces the draw: gradient accumulation draws it for the
+    whole effective batch, so micro-batches get the strings one large batch would.
+    """
+    if choice is None:
+        choice = text_choice(text, task_index, rng, rephrase)
     string = text.task_strings[task_index, choice]
     return text.embeddings[string]
 
@@ -232,14 +253,66 @@ def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
     return loss_fn
 
 
-def make_update(clip_config, head, optimizer, *, rephrase: bool, cached_images: bool):
+def make_sum_loss(clip_config, head, *, cached_images: bool):
+    """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
+    pairs, pair count): one micro-batch's share of an accumulated step."""
+
+    def sum_loss(train_params, state: TrainState, batch, choice):
+        params = merge_params(train_params, state.frozen)
+        if cached_images:
+            e_v = batch["image_emb"]
+        else:
+            e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
+        e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
+        mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
+        d = regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+        m = batch["pair_mask"].astype(jnp.float32)
+        return jnp.sum(d * m), jnp.sum(m)
+
+    return sum_loss
+
+
+def accumulated_grads(sum_loss, state: TrainState, batch, rng, rephrase: bool):
+    """(mean d_F, pairs, gradients) of an effective batch given as [N, B, ...] micro-batches.
+
+    The gradients of each micro-batch's d_F sum are summed by a `lax.scan` and divided by the
+    effective batch's pair count, which is the gradient of the mean over all its pairs: one
+    batch of N x B (the text strings are drawn for all N x B images at once, as it draws them).
+    """
+    n, b = batch["task_index"].shape[:2]
+    flat_index = batch["task_index"].reshape((n * b,) + batch["task_index"].shape[2:])
+    choice = text_choice(state.text, flat_index, rng, rephrase).reshape(batch["task_index"].shape)
+    value_and_grad = jax.value_and_grad(sum_loss, has_aux=True)
+
+    def micro(carry, xs):
+        grads, total, count = carry
+        micro_batch, micro_choice = xs
+        (s, c), g = value_and_grad(state.params, state, micro_batch, micro_choice)
+        return (jax.tree.map(jnp.add, grads, g), total + s, count + c), None
+
+    zeros = jax.tree.map(jnp.zeros_like, state.params)
+    init = (zeros, jnp.zeros((), jnp.float32), jnp.zeros((), jnp.float32))
+    (grads, total, count), _ = jax.lax.scan(micro, init, (batch, choice))
+    scale = 1.0 / jnp.maximum(count, 1.0)
+    return total * scale, count, jax.tree.map(lambda g: g * scale, grads)
+
+
+def make_update(
+    clip_config, head, optimizer, *, rephrase: bool, cached_images: bool, accum_steps: int = 1
+):
+    """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
+    micro-batches whose gradients are summed (`accumulated_grads`) before one update."""
     loss_fn = make_loss(clip_config, head, rephrase=rephrase, cached_images=cached_images)
+    sum_loss = make_sum_loss(clip_config, head, cached_images=cached_images)
 
     def update(state: TrainState, batch, rng):
         rng = jax.random.fold_in(rng, state.step)
-        (loss, pairs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-            state.params, state, batch, rng
-        )
+        if accum_steps == 1:  # today's step, exactly
+            (loss, pairs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                state.params, state, batch, rng
+            )
+        else:
+            loss, pairs, grads = accumulated_grads(sum_loss, state, batch, rng, rephrase)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {

@@ -1,0 +1,273 @@
+"""Model scale in the trainer: gradient accumulation, the (data, fsdp) mesh, checkpoints that
+move between mesh shapes, and the default path left as it was.
+
+The mesh tests run `python tests/test_scale.py meshes OUT` in a subprocess with 8 fake CPU
+devices (XLA_FLAGS=--xla_force_host_platform_device_count=8) and compare with this process's
+single device.
+"""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+REPO = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+sys.path.insert(0, REPO)
+
+from data_pipeline import builder  # noqa: E402
+from slapjax import checkpoints, sharding, train, train_step  # noqa: E402
+from slapjax import config as cfg  # noqa: E402
+
+MESHES = ((8, 1), (4, 2), (2, 4), (1, 8))
+KINDS = {"trained": [], "frozen": ["model.train_vision=False"]}
+
+
+def make_data(root) -> str:
+    import scene_fixture
+
+    scene_fixture.write_scenes(os.path.join(root, "prepared"))
+    out = os.path.join(root, "tfds")
+    assert builder.main(["--data", os.path.join(root, "prepared"), "--out", out]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def tfds_dir(tmp_path_factory):
+    return make_data(str(tmp_path_factory.mktemp("scale_data")))
+
+
+def config(tfds_dir, *overrides):
+    return cfg.load_experiment(
+        "smoke",
+        None,
+        [f"data.dir={tfds_dir}", "train.log_every=1", "train.epochs=1", *overrides],
+    )
+
+
+def losses(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [r["loss"] for r in map(json.loads, f) if "loss" in r]
+
+
+def run(tfds_dir, workdir, *overrides, stop_after=None):
+    c = config(tfds_dir, *overrides)
+    train.train_and_evaluate(c, str(workdir), stop_after=stop_after, progress=False)
+    return losses(workdir)
+
+
+# ----------------------------------------------------------------------- accumulation
+
+
+def test_accumulating_four_micro_batches_is_one_batch_four_times_larger(tfds_dir, tmp_path):
+    # 44 training images: one update of 32 either way.
+    run(tfds_dir, tmp_path / "big", "train.batch_size=32")
+    run(tfds_dir, tmp_path / "accum", "train.batch_size=8", "train.accum_steps=4")
+    _, _, big = checkpoints.load_params(str(tmp_path / "big"))
+    _, _, acc = checkpoints.load_params(str(tmp_path / "accum"))
+    flat_big, flat_acc = train_step.flatten(big), train_step.flatten(acc)
+    assert flat_big.keys() == flat_acc.keys()
+    for k in flat_big:
+        # The gradient of an attention key bias is 0 in exact arithmetic (softmax is invariant
+        # to adding one number to a query's logits): Adam normalises its rounding noise into
+        # steps of any sign, so it is compared loosely (the lr is 9e-4 at this step).
+        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
+        np.testing.assert_allclose(flat_acc[k], flat_big[k], atol=atol, err_msg=k)
+    assert losses(tmp_path / "big") == pytest.approx(losses(tmp_path / "accum"), abs=1e-5)
+
+
+def test_accumulation_logs_the_losses_of_the_larger_batch(tfds_dir, tmp_path):
+    big = run(tfds_dir, tmp_path / "big", "train.batch_size=8")
+    acc = run(tfds_dir, tmp_path / "accum", "train.batch_size=4", "train.accum_steps=2")
+    assert len(big) == len(acc) == 5  # updates counted, not micro-batches
+    np.testing.assert_allclose(acc, big, atol=1e-5)
+
+
+# ----------------------------------------------------------- scanned towers, bf16, remat
+
+
+def test_scanned_rematerialised_towers_train_as_the_unrolled_ones(tfds_dir, tmp_path):
+    unrolled = run(tfds_dir, tmp_path / "unrolled", "train.batch_size=8", stop_after=3)
+    scanned = run(
+        tfds_dir,
+        tmp_path / "scanned",
+        "train.batch_size=8",
+        "model.scan_layers=True",
+        "model.remat=full",
+        stop_after=3,
+    )
+    np.testing.assert_allclose(scanned, unrolled, atol=1e-5)
+    # A scanned run's folder reads back per layer (unstacked), like any other.
+    _, clip_config, a = checkpoints.load_params(str(tmp_path / "scanned"))
+    _, _, b = checkpoints.load_params(str(tmp_path / "unrolled"))
+    assert not clip_config.scan_layers
+    flat_a, flat_b = train_step.flatten(a), train_step.flatten(b)
+    assert flat_a.keys() == flat_b.keys()
+    for k in flat_a:
+        # Key biases: zero gradients in exact arithmetic, Adam steps on their rounding noise.
+        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
+        np.testing.assert_allclose(flat_a[k], flat_b[k], atol=atol, err_msg=k)
+
+
+def test_bfloat16_computes_low_and_keeps_float32_parameters(tfds_dir, tmp_path):
+    curve = run(tfds_dir, tmp_path, "train.batch_size=8", "model.dtype=bfloat16", stop_after=3)
+    assert np.all(np.isfinite(curve))
+    _, clip_config, params = checkpoints.load_params(str(tmp_path))
+    assert clip_config.dtype == "bfloat16"
+    assert {np.asarray(v).dtype for v in jax.tree.leaves(params)} == {np.dtype(np.float32)}
+
+
+# ------------------------------------------------------------------------------- the rule
+
+
+def test_fsdp_rule_takes_the_largest_divisible_axis_and_replicates_small_ones():
+    P = jax.sharding.PartitionSpec
+    assert sharding.fsdp_spec((12, 768, 3072), 4, 8) == P(None, None, "fsdp")
+    assert sharding.fsdp_spec((12, 3072, 769), 4, 8) == P(None, "fsdp", None)
+    assert sharding.fsdp_spec((7, 9), 4, 8, min_bytes=0) == P()  # nothing divides
+    assert sharding.fsdp_spec((768,), 4, 8) == P()  # 3 KiB < 1 MiB: replicated
+    assert sharding.fsdp_spec((768, 768), 4, 1) == P()  # fsdp=1: data parallel
+    mesh = sharding.mesh_shape(cfg.load_experiment("base", None, []), 8)
+    assert mesh == (8, 1)
+
+
+# ------------------------------------------------------------------ meshes (subprocess)
+
+
+def _shard_bytes(state, shardings):
+    """(bytes one device holds, bytes of split leaves, bytes of replicated leaves), from each
+    leaf's sharding (`shard_shape`: what each device's shard of it is)."""
+    on_device, split, replicated = 0, 0, 0
+    for leaf, s in zip(jax.tree.leaves(state), jax.tree.leaves(shardings), strict=True):
+        itemsize = np.dtype(leaf.dtype).itemsize
+        on_device += int(np.prod(s.shard_shape(leaf.shape))) * itemsize
+        nbytes = int(np.prod(leaf.shape)) * itemsize
+        if s.is_fully_replicated:
+            replicated += nbytes
+        else:
+            split += nbytes
+    return on_device, split, replicated
+
+
+def worker_meshes(out_path):
+    """In 8 fake devices: 3 steps on each mesh, trained and frozen; memory on (1, 8);
+    a step saved on (8, 1) restored on (2, 4)."""
+    root = os.path.dirname(out_path)
+    data = make_data(os.path.join(root, "data"))
+    out = {"losses": {}}
+    captured = {}
+    real = sharding.state_shardings
+
+    def capture(mesh, state, config):
+        shardings = real(mesh, state, config)
+        # Params and Adam's moments (frozen params and text tables follow the same rule).
+        parts = lambda t: {"params": t.params, "opt_state": t.opt_state}  # noqa: E731
+        captured["bytes"] = _shard_bytes(parts(state), parts(shardings))
+        return shardings
+
+    sharding.state_shardings = capture
+    for name, extra in KINDS.items():
+        for d, f in MESHES:
+            workdir = os.path.join(root, f"{name}_{d}x{f}")
+            mesh = [f"mesh.data={d}", f"mesh.fsdp={f}", "mesh.min_shard_bytes=0"]
+            out["losses"][f"{name} {d}x{f}"] = run(data, workdir, *extra, *mesh, stop_after=3)
+            if (d, f) == (1, 8):
+                out[f"bytes {name}"] = captured["bytes"]
+    # Saved on (8, 1) after 2 steps; the third step resumed on (2, 4).
+    saved = os.path.join(root, "saved")
+    run(data, saved, "mesh.data=8", "mesh.fsdp=1", stop_after=2)
+    shutil.copytree(saved, os.path.join(root, "saved_1dev"))
+    resumed = os.path.join(root, "resumed")
+    shutil.copytree(saved, resumed)
+    # A mesh change is resumable (checkpoints.RESUMABLE): recorded, not refused.
+    out["resumed 2x4"] = run(data, resumed, "mesh.data=2", "mesh.fsdp=4", stop_after=1)
+    # Params restored onto (2, 4) shardings are bit-identical to the saved ones.
+    import orbax.checkpoint as ocp
+
+    c = config(data, "mesh.data=2", "mesh.fsdp=4", "mesh.min_shard_bytes=0")
+    mesh24 = sharding.make_mesh(c)
+    _, _, saved_params = checkpoints.load_params(saved)
+    mask = train_step.trainable_mask(saved_params, train_step.effective_rules(c))
+    trained, _ = train_step.split_params(saved_params, mask)
+    targets = jax.tree.map(
+        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+        trained,
+        sharding.tree_shardings(mesh24, trained, 0),
+    )
+    mngr = ocp.CheckpointManager(os.path.join(saved, "checkpoints"))
+    got = mngr.restore(2, args=ocp.args.Composite(params=ocp.args.StandardRestore(targets)))
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(np.asarray(a), b)), got["params"], trained)
+    out["restored bit-identical"] = all(jax.tree.leaves(same))
+    out["restored sharded"] = any(
+        not x.sharding.is_fully_replicated for x in jax.tree.leaves(got["params"])
+    )
+    with open(out_path, "w") as f:
+        json.dump(out, f)
+
+
+@pytest.fixture(scope="module")
+def eight_devices(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eight")
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu"
+    )
+    out = root / "out.json"
+    res = subprocess.run(
+        [sys.executable, __file__, "meshes", str(out)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+    return root, json.loads(out.read_text())
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_every_mesh_gives_the_one_device_losses(tfds_dir, tmp_path, eight_devices, kind):
+    one = run(tfds_dir, tmp_path, *KINDS[kind], stop_after=3)
+    for d, f in MESHES:
+        np.testing.assert_allclose(
+            eight_devices[1]["losses"][f"{kind} {d}x{f}"], one, atol=1e-5, err_msg=f"{d}x{f}"
+        )
+
+
+@pytest.mark.parametrize("kind", list(KINDS))
+def test_fsdp_8_holds_an_eighth_of_the_state_per_device(eight_devices, kind):
+    on_device, sharded, replicated = eight_devices[1][f"bytes {kind}"]
+    # The figure: device 0 holds on_device bytes of params + moments, at most
+    # sharded / 8 + replicated (every leaf that divides by 8 is split, min_shard_bytes=0).
+    assert sharded > 0
+    assert on_device <= sharded / 8 + replicated
+    print(f"{kind}: {on_device} B on one device of {sharded} B sharded + {replicated} B replicated")
+
+
+def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_devices):
+    root, out = eight_devices
+    assert out["restored bit-identical"] and out["restored sharded"]
+    uninterrupted = out["losses"]["trained 8x1"]
+    np.testing.assert_allclose(out["resumed 2x4"][-1], uninterrupted[2], atol=1e-6)
+    # ... and on one device (a subprocess: the run folder names the 8-device run's data).
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    out_path = tmp_path / "one.json"
+    args = [sys.executable, __file__, "resume", str(root / "saved_1dev"), str(out_path)]
+    res = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-4000:]
+    resumed = json.loads(out_path.read_text())
+    np.testing.assert_allclose(resumed[-1], uninterrupted[2], atol=1e-6)
+
+
+if __name__ == "__main__" and sys.argv[1:2] == ["meshes"]:
+    worker_meshes(sys.argv[2])
+if __name__ == "__main__" and sys.argv[1:2] == ["resume"]:
+    data = os.path.join(os.path.dirname(sys.argv[2]), "data", "tfds")
+    # The default mesh (data=-1): the one device; mesh.data 8 -> -1 is recorded, not refused.
+    with open(sys.argv[3], "w") as f:
+        json.dump(run(data, sys.argv[2], stop_after=1), f)
