@@ -91,7 +91,7 @@ def measured_peak() -> dict:
 def make_setup(preset: str, dtype: str) -> ts.Setup:
     """`train_step.make_setup("vit_b32")` with another CLIP preset (vit_l14) allowed."""
     config = ts.recipe_config("vit_b32", (f"clip.preset={preset}", f"model.dtype={dtype}"))
-    clip_config = clip_lib.preset(preset).replace(dtype=config.model.dtype)
+    clip_config = clip_lib.preset(preset).replace(dtype=model.compute_dtype(config))
     rng = jax.random.key(0)
     clip_params = jax.tree.map(
         np.asarray, jax.jit(lambda r: clip_lib.init_params(clip_config, r))(rng)

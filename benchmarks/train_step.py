@@ -76,7 +76,9 @@ def recipe_config(recipe: str, overrides=()):
 def recipe_clip_config(recipe: str, config) -> tuple[clip_lib.ClipConfig, str]:
     """(CLIP architecture, where it came from) for `recipe`."""
     if recipe == "vit_b32":
-        return clip_lib.preset("vit_b32").replace(dtype=config.model.dtype), "preset vit_b32"
+        return clip_lib.preset("vit_b32").replace(
+            dtype=model.compute_dtype(config)
+        ), "preset vit_b32"
     if os.path.exists(SYNTHETIC_CLIP):
         import json
 
@@ -89,7 +91,7 @@ def recipe_clip_config(recipe: str, config) -> tuple[clip_lib.ClipConfig, str]:
             vision=dataclasses.replace(tiny.vision, image_size=config.data.image_size)
         )
         source = f"preset tiny at {config.data.image_size} px ({SYNTHETIC_CLIP} absent)"
-    return clip_config.replace(dtype=config.model.dtype), source
+    return clip_config.replace(dtype=model.compute_dtype(config)), source
 
 
 @dataclasses.dataclass
@@ -356,7 +358,7 @@ def run(
     return {
         "recipe": recipe,
         "clip": setup.clip_source,
-        "dtype": setup.config.model.dtype,
+        "dtype": model.compute_dtype(setup.config),
         "batch": batch,
         "task_slots": setup.task_slots,
         "mean_tasks": mean_tasks,

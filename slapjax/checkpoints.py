@@ -1,5 +1,8 @@
 """What a run folder holds on disk, and reading it back.
 
+(About 500 lines: the folder's layout, its integrity manifests and the resume rules are one
+contract, kept together.)
+
 `python -m slapjax train` leaves in its workdir:
 
     config.json        the experiment's config (ml_collections, as JSON), written once
@@ -454,6 +457,32 @@ def _flat(tree: dict, prefix: str = "") -> dict:
 
 _ABSENT = object()
 
+# Fields added after run folders were first written, with the value the code assumes when a
+# config.json lacks them: a resume that sets them to exactly that value changes nothing.
+IMPLIED = {
+    "model.scan_layers": False,
+    "model.remat": "none",
+    "train.accum_steps": 1,
+    "mesh.data": -1,
+    "mesh.fsdp": 1,
+    "mesh.min_shard_bytes": 2**20,
+    "data.cache": "none",
+}
+# Fields that older configs hold but nothing reads any more (the dataset fixes them).
+REMOVED = {"data.velocity_threshold", "data.seen_fraction", "data.heldout_fraction",
+           "data.split_seed"}  # fmt: skip
+
+
+def _same(field: str, old, new, new_config) -> bool:
+    if old == new and type(old) is type(new):
+        return True
+    if old is _ABSENT and field in IMPLIED and new == IMPLIED[field]:
+        return True
+    if new is _ABSENT and field in REMOVED:
+        return True
+    # "auto" computes in what it resolves to on this backend (float32 on a CPU).
+    return field == "model.dtype" and old == model.compute_dtype(new_config)
+
 
 def _show(value) -> str:
     return "(absent)" if value is _ABSENT else json.dumps(value)
@@ -474,7 +503,7 @@ def config_changes(config: ml_collections.ConfigDict, workdir) -> dict[str, dict
     changes, refused = {}, []
     for field in sorted(set(flat_old) | set(flat_new)):
         a, b = flat_old.get(field, _ABSENT), flat_new.get(field, _ABSENT)
-        if a == b and type(a) is type(b):
+        if _same(field, a, b, config):
             continue
         safe = field in RESUMABLE or (
             field == "train.epochs" and _constant_rate(old) and _constant_rate(new)

@@ -17,6 +17,7 @@ import time
 import numpy as np
 
 from slapjax import files
+from slapjax import model as model_lib
 from slapjax.evaluators import finetune as fine_tuning  # `finetune` is evaluate's flag
 from slapjax.evaluators import grounding, localization, maps, rephrasing
 from slapjax.evaluators.methods import ClipNN, Slap
@@ -84,7 +85,7 @@ def evaluate(
     clip_path = clip or config.clip.init
     say(f"CLIP-NN with the pretrained CLIP {clip_path!r}")
     try:
-        clip_nn = ClipNN(clip_path, config.model.dtype)
+        clip_nn = ClipNN(clip_path, model_lib.compute_dtype(config))
     except Exception as e:  # noqa: BLE001 -- named in the error raised
         raise EvalError(f"CLIP-NN: {e}") from e
     methods["clip_nn"] = clip_nn

@@ -285,7 +285,7 @@ def export_run(
         "workdir": str(workdir),
         "step": int(step),
         "clip_preset": str(config.clip.get("preset", "")),
-        "trained_compute_dtype": str(config.model.dtype),
+        "trained_compute_dtype": str(run.clip_config.dtype),
     }
 
     from safetensors.numpy import save_file
