@@ -38,6 +38,9 @@ def get_config(arg=None):
         takes="",  # comma-separated takes ("" = all): one demonstration
         train_on_heldout_images=False,  # True: train on every image (per-scene fine-tuning)
         worker_count=4,  # grain worker processes
+        cache="none",  # "none" (grain) | "host" | "device": decoded once (slapjax.data_cache)
+        cache_budget_gb=8.0,  # per device ("host": host memory); replicated if a copy fits,
+        # else sharded over the batch axes, else refused at start
     )
 
     c.clip = dict(

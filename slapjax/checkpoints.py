@@ -430,11 +430,13 @@ RESUMABLE = {
     "mesh.data": "the mesh only places the state: a step restores onto any mesh shape",
     "mesh.fsdp": "the mesh only places the state: a step restores onto any mesh shape",
     "mesh.min_shard_bytes": "which arrays are split over 'fsdp': placement, not numbers",
+    "data.cache_budget_gb": "placement only; the cache's saved state refuses another layout",
 }
 # Why some tempting changes are refused.
 NOT_RESUMABLE = {
     "data.worker_count": "the saved loader state is per worker and each worker batches its "
     "own records, so the batches depend on the count",
+    "data.cache": "each loader draws its batches in its own order",
     "train.epochs": "the learning rate of every step depends on the total step count unless "
     "optim.schedule is 'constant' with optim.warmup_fraction 0",
 }
@@ -467,6 +469,7 @@ IMPLIED = {
     "mesh.fsdp": 1,
     "mesh.min_shard_bytes": 2**20,
     "data.cache": "none",
+    "data.cache_budget_gb": 8.0,
 }
 # Fields that older configs hold but nothing reads any more (the dataset fixes them).
 REMOVED = {"data.velocity_threshold", "data.seen_fraction", "data.heldout_fraction",

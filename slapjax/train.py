@@ -49,7 +49,7 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
-from slapjax import checkpoints, files, input_pipeline, model, sharding, text_cache
+from slapjax import checkpoints, data_cache, files, input_pipeline, model, sharding, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax.checkpoints import merge_params
@@ -305,6 +305,13 @@ def train_and_evaluate(
     local_batch = batch_size // n_proc
     # Fine-tuning on one demonstration uses all of its images (None: any block).
     train_heldout = None if config.data.train_on_heldout_images else False
+    # Mesh (data, fsdp): the batch over both axes, the state by the fsdp rule (replicated
+    # when mesh.fsdp is 1: data parallelism). See slapjax.sharding.
+    try:
+        mesh = sharding.make_mesh(config)
+    except sharding.MeshError as e:
+        raise TrainingError(str(e)) from None
+    cache_mode = config.data.get("cache", "none")
     if cached_images:
         batches = input_pipeline.make_eval_loader(
             data_dir,
@@ -315,6 +322,14 @@ def train_and_evaluate(
         examples = embed_all_images(params["clip"], clip_config, batches)
         train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
         steps_per_epoch = train_iter.n * n_proc // batch_size
+    elif cache_mode != "none":
+        try:  # the decoded images in host memory or on the devices (slapjax.data_cache)
+            train_iter = data_cache.from_config(
+                config, mesh=mesh, data_axis=sharding.BATCH_AXES, heldout=train_heldout, say=say
+            )
+        except ValueError as e:  # over data.cache_budget_gb, or too few examples
+            raise TrainingError(str(e)) from None
+        steps_per_epoch = train_iter.steps_per_epoch
     else:
         loader = input_pipeline.make_train_loader(
             data_dir,
@@ -352,12 +367,6 @@ def train_and_evaluate(
     )
 
     # --- sharding ------------------------------------------------------------
-    # Mesh (data, fsdp): the batch over both axes, the state by the fsdp rule (replicated
-    # when mesh.fsdp is 1: data parallelism). See slapjax.sharding.
-    try:
-        mesh = sharding.make_mesh(config)
-    except sharding.MeshError as e:
-        raise TrainingError(str(e)) from None
     replicated = sharding.replicated(mesh)
     data_sharding = sharding.batch_sharding(mesh, accum)
     state_sharding = sharding.state_shardings(mesh, state, config)
@@ -492,8 +501,11 @@ def train_and_evaluate(
     param_norm = jax.jit(optax.global_norm)
     try:
         for step in range(start, end):
-            batch = device_batch(next(train_iter), use_heldout=train_heldout is None)
-            state, metrics = update(state, shard(batch), rng)
+            if isinstance(train_iter, data_cache.DeviceCache):  # already on the devices
+                batch = data_cache.step_batch(next(train_iter), use_heldout=train_heldout is None)
+            else:
+                batch = shard(device_batch(next(train_iter), use_heldout=train_heldout is None))
+            state, metrics = update(state, batch, rng)
             pending.append((step + 1, metrics))
             done = step + 1
             if done % config.train.log_every == 0 or done == end:
