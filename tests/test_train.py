@@ -290,3 +290,20 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
         )
         > 0
     )
+
+
+def test_bfloat16_trains_like_float32_with_float32_parameters(tfds_dir, tmp_path):
+    # 200 steps of the tiny recipe from the same seed; the final loss is the mean of the
+    # last 20 logged steps (single steps are noisy: each batch holds a few images).
+    common = ("train.epochs=1000", "train.checkpoint_every=1000", "train.eval_every=0")
+    final = {}
+    for dtype in ("float32", "bfloat16"):
+        config = smoke_config(tfds_dir, *common, f"model.dtype={dtype}")
+        workdir = str(tmp_path / dtype)
+        train.train_and_evaluate(config, workdir, stop_after=200, progress=False)
+        run_losses = losses(workdir)
+        assert len(run_losses) == 200
+        final[dtype] = float(np.mean(run_losses[-20:]))
+        _, _, params = checkpoints.load_params(workdir)
+        assert {np.asarray(p).dtype for p in jax.tree.leaves(params)} == {np.dtype("float32")}
+    assert final["bfloat16"] == pytest.approx(final["float32"], rel=0.05), final
