@@ -118,20 +118,25 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
         if not (isinstance(v, list) and len(v) == 3 and all(_is_number(x) for x in v)):
             problems.append(f"{path}: {where} must be 3 finite numbers, got {v!r}")
 
-    frames = scene["frames"]
-    if not isinstance(frames, list):
-        problems.append(f"{path}: field 'frames' must be a list")
-        frames = []
+    def entries(field, required):
+        """(where, entry) for each entry of list `field` that is an object with `required`."""
+        items = scene[field]
+        if not isinstance(items, list):
+            problems.append(f"{path}: field {field!r} must be a list")
+            return
+        for i, entry in enumerate(items):
+            where = f"{field}[{i}]"
+            if not isinstance(entry, dict):
+                problems.append(f"{path}: {where} must be an object")
+                continue
+            missing = [key for key in required if key not in entry]
+            if missing:
+                problems.append(f"{path}: {where} is missing {', '.join(missing)}")
+                continue
+            yield where, entry
+
     seen_index = set()
-    for i, f in enumerate(frames):
-        where = f"frames[{i}]"
-        if not isinstance(f, dict):
-            problems.append(f"{path}: {where} must be an object")
-            continue
-        missing = [k for k in ("index", "file", "position", "yaw") if k not in f]
-        if missing:
-            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
-            continue
+    for where, f in entries("frames", ("index", "file", "position", "yaw")):
         if not isinstance(f["index"], int) or isinstance(f["index"], bool) or f["index"] < 0:
             problems.append(
                 f"{path}: {where}.index must be a non-negative integer, got {f['index']!r}"
@@ -159,20 +164,8 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
                 f"{path}: {where}.task must be a task id string or null, got {f['task']!r}"
             )
 
-    tasks = scene["tasks"]
-    if not isinstance(tasks, list):
-        problems.append(f"{path}: field 'tasks' must be a list")
-        tasks = []
     ids = set()
-    for k, t in enumerate(tasks):
-        where = f"tasks[{k}]"
-        if not isinstance(t, dict):
-            problems.append(f"{path}: {where} must be an object")
-            continue
-        missing = [key for key in ("id", "description", "mean", "sigma") if key not in t]
-        if missing:
-            problems.append(f"{path}: {where} is missing {', '.join(missing)}")
-            continue
+    for where, t in entries("tasks", ("id", "description", "mean", "sigma")):
         if not isinstance(t["id"], str) or not t["id"]:
             problems.append(f"{path}: {where}.id must be a non-empty string, got {t['id']!r}")
         elif t["id"] in ids:
