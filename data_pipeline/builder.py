@@ -1,6 +1,7 @@
+# Over 500 lines: the builder and the one place that rectifies every target (regions, modes).
 """TFDS dataset of pre-rectified SLAP examples, built from prepared scenes.
 
-    python -m data_pipeline build --data DATA_DIR [--seed 0] [--out TFDS_DIR]
+    python -m data_pipeline build --data DATA_DIR [--seed 0] [--max-modes 3] [--out TFDS_DIR]
     python -m data_pipeline build --data DATA_DIR1 DATA_DIR2 ... --out TFDS_DIR
     build(data_dir, out=None, seed=0, ...) -> the dataset folder
 
@@ -30,9 +31,18 @@ moved into that image's egocentric frame (docs/conventions.md, "Pairs"):
   task_mask      bool [T]         real target (False: padding)
   active_target  int32            target slot of the task being done in this
                                   image, -1 if none
+  target_modes   float32 [T, K, 5] per task slot, per mode: (weight, mean x,
+                                  y, z, sigma), the mean in this image's ego
+                                  frame like target_mean; by decreasing weight
+  target_mode_mask  bool [T, K]   real mode (False: padding)
 
 T is the largest number of tasks of any take; padded slots have mean 0,
-sigma 1 (a harmless finite value), task_index -1 and both flags False. The
+sigma 1 (a harmless finite value), task_index -1 and both flags False. K is
+the build's `max_modes` (default 3, recorded as "num_modes" in tasks.json
+and the metadata); a task's modes are its scene.json `modes` (a scene
+without them: its one region, weight 1), and more than K of them is an error
+naming the scene. Padding modes have weight 0 and the slot's target mean and
+sigma (so a padded slot's modes are all weight 0, mean 0, sigma 1). The
 one split, `train`, holds every example; the trainer selects by the flags,
 whose seeded draw `data_pipeline.splits` describes.
 
@@ -44,8 +54,11 @@ would give. A take prepared in two of them is an error naming both; TFDS_DIR
 
 `tasks.json` (`slapjax.input_pipeline.TASK_TABLE`), written inside the dataset
 folder (so it appears with the dataset, atomically), is the side table of task
-texts (its fields: `data_pipeline.splits`). The split parameters are also in
-the dataset's metadata (metadata.json).
+texts (its fields: `data_pipeline.splits`), plus "num_modes" (K) and each
+task's world-frame "modes" ([{weight, mean, sigma}], as in scene.json). The
+split parameters are also in the dataset's metadata (metadata.json).
+`max_modes` is not part of the config name: building another K into the same
+TFDS_DIR needs --overwrite.
 """
 
 from __future__ import annotations
@@ -69,7 +82,7 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
-from data_pipeline.scene import SceneError, load_scenes, missing_folders
+from data_pipeline.scene import SceneError, load_scenes, missing_folders, task_modes
 from data_pipeline.splits import (
     DEFAULT_HELDOUT_FRACTION,
     DEFAULT_SEEN_FRACTION,
@@ -139,6 +152,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
         seed: int = 0,
         seen_fraction: float = DEFAULT_SEEN_FRACTION,
         heldout_fraction: float = DEFAULT_HELDOUT_FRACTION,
+        max_modes: int = regions.MAX_MODES,
         **kwargs,
     ):
         if not 0.0 <= seen_fraction <= 1.0:
@@ -147,14 +161,19 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             raise ValueError(f"heldout_fraction must be in [0, 1), got {heldout_fraction}")
         if not isinstance(seed, int) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-        # The feature shapes (T, S) depend on the scenes, and `_info` runs inside
+        if isinstance(max_modes, bool) or not isinstance(max_modes, int) or max_modes < 1:
+            raise ValueError(f"max_modes must be a positive integer, got {max_modes!r}")
+        # The feature shapes (T, S, K) depend on the scenes, and `_info` runs inside
         # the base constructor, so the plan is made first.
+        scenes = load_scenes(scenes_dir)
+        _check_num_modes(scenes, max_modes)
         self._plan = make_plan(
-            load_scenes(scenes_dir),
+            scenes,
             seed=seed,
             seen_fraction=seen_fraction,
             heldout_fraction=heldout_fraction,
         )
+        self._max_modes = max_modes
         config = SlapConfig(
             name=config_name(seed, seen_fraction, heldout_fraction),
             description=(
@@ -171,7 +190,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             super().__init__(config=config, **kwargs)
 
     def _info(self) -> tfds.core.DatasetInfo:
-        T, S = self._plan.num_targets, self._plan.image_size
+        T, S, K = self._plan.num_targets, self._plan.image_size, self._max_modes
         cfg = self.builder_config
         features = tfds.features.FeaturesDict(
             {
@@ -190,6 +209,8 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 "task_seen": tfds.features.Tensor(shape=(T,), dtype=np.bool_),
                 "task_mask": tfds.features.Tensor(shape=(T,), dtype=np.bool_),
                 "active_target": tfds.features.Scalar(np.int32),
+                "target_modes": tfds.features.Tensor(shape=(T, K, 5), dtype=np.float32),
+                "target_mode_mask": tfds.features.Tensor(shape=(T, K), dtype=np.bool_),
             }
         )
         metadata = tfds.core.MetadataDict(
@@ -197,6 +218,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             seen_fraction=cfg.seen_fraction,
             heldout_fraction=cfg.heldout_fraction,
             num_targets=T,
+            num_modes=K,
             image_size=S,
             num_kitchens=len(self._plan.kitchens),
             num_takes=len(self._plan.scenes),
@@ -217,7 +239,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
         # the whole dataset is written, so the table appears with the data.
         path = pathlib.Path(os.fspath(self.data_path)) / TASK_TABLE
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self._plan.table, indent=1))
+        tmp.write_text(json.dumps(_task_table(self._plan, self._max_modes), indent=1))
         tmp.rename(path)
         return {"train": self._generate_examples()}
 
@@ -231,6 +253,9 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             means = np.array([t["mean"] for t in tasks], np.float64)
             sigmas = np.array([t["sigma"] for t in tasks], np.float64)
             slot = {t["id"]: k for k, t in enumerate(tasks)}
+            world_modes = _world_modes(tasks, self._max_modes)
+            mode_mask = np.zeros((T, self._max_modes), bool)
+            mode_mask[:K] = world_modes[3]
             task_index = np.full(T, -1, np.int32)
             task_index[:K] = plan.task_indices[take_index]
             task_seen = np.zeros(T, bool)
@@ -245,6 +270,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 target_mean[:K] = mean_ego
                 target_sigma = np.full(T, _PAD_SIGMA, np.float32)
                 target_sigma[:K] = sigma_ego
+                target_modes = _ego_modes(world_modes, target_mean, target_sigma, frame)
                 active = frame.get("task")
                 if active is not None and active not in slot:
                     # prepare may drop a task (too few still frames) yet keep its label.
@@ -268,6 +294,8 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                         "task_seen": task_seen,
                         "task_mask": task_mask,
                         "active_target": slot.get(active, -1),
+                        "target_modes": target_modes,
+                        "target_mode_mask": mode_mask,
                     },
                 )
         if unknown:
@@ -276,6 +304,73 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 "their active_target is -1",
                 unknown,
             )
+
+
+def _check_num_modes(scenes: list[dict], max_modes: int) -> None:
+    """Refuses scenes whose tasks have more modes than the build's K, naming each."""
+    problems = [
+        f"{scene['_dir'] / 'scene.json'}: tasks[{k}].modes (task {task['id']!r}) has "
+        f"{len(task['modes'])} modes, "
+        f"more than max_modes={max_modes}; build with --max-modes {len(task['modes'])} "
+        "or prepare with a smaller --max-modes"
+        for scene in scenes
+        for k, task in enumerate(scene["tasks"])
+        if len(task.get("modes", ())) > max_modes
+    ]
+    if problems:
+        raise SceneError(problems)
+
+
+def _world_modes(tasks: list[dict], max_modes: int):
+    """A take's modes, world frame, padded to K: weights [N, K], means [N, K, 3], sigmas
+    [N, K], mask [N, K] for its N tasks; padding modes take the task's own region."""
+    n = len(tasks)
+    weights = np.zeros((n, max_modes), np.float64)
+    means = np.repeat(np.array([t["mean"] for t in tasks], np.float64)[:, None], max_modes, 1)
+    sigmas = np.repeat(np.array([t["sigma"] for t in tasks], np.float64)[:, None], max_modes, 1)
+    mask = np.zeros((n, max_modes), bool)
+    for k, task in enumerate(tasks):
+        for j, mode in enumerate(task_modes(task)):
+            weights[k, j] = mode["weight"]
+            means[k, j] = mode["mean"]
+            sigmas[k, j] = mode["sigma"]
+            mask[k, j] = True
+    return weights, means, sigmas, mask
+
+
+def _ego_modes(world, target_mean, target_sigma, frame) -> np.ndarray:
+    """float32 [T, K, 5] `target_modes` of one image: (weight, mean_ego xyz, sigma) per mode.
+
+    The means move into the image's frame as the single target does (`region_to_ego`); the
+    padding modes (and every mode of a padded slot) copy the slot's target_mean/target_sigma.
+    """
+    weights, means, sigmas, mask = world
+    n = len(mask)
+    origin = np.array(frame["position"], np.float64)
+    mean_ego, sigma_ego = regions.region_to_ego(means, sigmas, origin, frame["yaw"])
+    out = np.zeros((len(target_mean), mask.shape[1], 5), np.float32)
+    out[:, :, 1:4] = target_mean[:, None]
+    out[:, :, 4] = target_sigma[:, None]
+    out[:n, :, 0] = np.where(mask, weights, 0.0)
+    out[:n, :, 1:4] = np.where(mask[..., None], mean_ego, out[:n, :, 1:4])
+    out[:n, :, 4] = np.where(mask, sigma_ego, out[:n, :, 4])
+    return out
+
+
+def _task_table(plan, max_modes: int) -> dict:
+    """tasks.json: the plan's table with "num_modes" (after num_targets) and every task's
+    world-frame "modes"."""
+    modes = [task_modes(t) for scene in plan.scenes for t in scene["tasks"]]
+    tasks = [
+        dict(entry, modes=[{k: m[k] for k in ("weight", "mean", "sigma")} for m in task])
+        for entry, task in zip(plan.table["tasks"], modes, strict=True)
+    ]
+    table = {}
+    for key, value in plan.table.items():
+        table[key] = tasks if key == "tasks" else value
+        if key == "num_targets":
+            table["num_modes"] = max_modes
+    return table
 
 
 # ----------------------------------------------------------------------------
@@ -311,6 +406,7 @@ def build(
     seed: int = 0,
     seen_fraction: float = DEFAULT_SEEN_FRACTION,
     heldout_fraction: float = DEFAULT_HELDOUT_FRACTION,
+    max_modes: int = regions.MAX_MODES,
     overwrite: bool = False,
 ) -> pathlib.Path:
     """Builds the dataset of `data_dir/scenes/`; returns its folder.
@@ -343,6 +439,7 @@ def build(
         seed=seed,
         seen_fraction=seen_fraction,
         heldout_fraction=heldout_fraction,
+        max_modes=max_modes,
     )
     first = SlapScenes(data_dir=out_dir, **kwargs)
     path = pathlib.Path(os.fspath(first.data_path))
@@ -387,6 +484,7 @@ def summary_line(path) -> str:
         f"wrote {path}: {num} examples, {len(table['kitchens'])} kitchens, "
         f"{len(table['takes'])} takes ({heldout} with a held-out block), "
         f"{len(table['tasks'])} tasks, T={table['num_targets']}"
+        + (f", K={table['num_modes']}" if "num_modes" in table else "")
     )
 
 
@@ -413,6 +511,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="split seed")
     parser.add_argument("--seen-fraction", type=float, default=DEFAULT_SEEN_FRACTION)
     parser.add_argument("--heldout-fraction", type=float, default=DEFAULT_HELDOUT_FRACTION)
+    parser.add_argument(
+        "--max-modes",
+        type=int,
+        default=regions.MAX_MODES,
+        metavar="K",
+        help="mode slots per task in target_modes (default %(default)s); at least the "
+        "scenes' largest number of modes per task (prepare --max-modes)",
+    )
     parser.add_argument("--overwrite", action="store_true", help="rebuild an existing dataset")
     args = parser.parse_args(argv)
     # TFDS's progress bars only on a terminal: piped stderr keeps just the lines.
@@ -424,6 +530,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             seed=args.seed,
             seen_fraction=args.seen_fraction,
             heldout_fraction=args.heldout_fraction,
+            max_modes=args.max_modes,
             overwrite=args.overwrite,
         )
     except SceneError as e:

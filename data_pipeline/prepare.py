@@ -4,13 +4,15 @@
         [--scenario-filter cooking] [--takes NAME ...] [--rephrasings FILE] \\
         [--image-size 224] [--frame-stride N | --sample-fps F] \\
         [--min-still-frames 10] [--velocity-threshold 0.1] [--video auto|full|448] \\
-        [--jobs N] [--shard i/n]
+        [--mode-radius 0.5] [--max-modes 3] [--jobs N] [--shard i/n]
 
     summary = prepare(root, out, PrepareOptions(image_size=224), takes=None)
 
 It reads takes.json and the keystep train/val files, matches each annotation
 to its take (by take_uid, then by name), selects the takes and prepares each
-one (`data_pipeline.take_to_scene`: still frames, one region per task) into
+one (`data_pipeline.take_to_scene`: still frames, one region per task and
+its modes, the places it is done in: visits of one segment each, merged within
+`--mode-radius` m, at most `--max-modes`) into
 `DATA_DIR/scenes/<take_name>/` = `scene.json` (schema: `data_pipeline.scene`)
 + `frames/<index:06d>.jpg`.
 
@@ -390,6 +392,22 @@ def _parser() -> argparse.ArgumentParser:
         "and --image-size <= 448",
     )
     p.add_argument(
+        "--mode-radius",
+        type=float,
+        default=defaults.mode_radius,
+        metavar="M",
+        help="a task's visits (one per segment) whose centres lie within M metres on the "
+        "ground plane are one mode of its region (default %(default)s)",
+    )
+    p.add_argument(
+        "--max-modes",
+        type=int,
+        default=defaults.max_modes,
+        metavar="K",
+        help="at most K modes per task: past K the lightest is merged into the nearest "
+        "(default %(default)s)",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=defaults.jobs,
@@ -416,6 +434,8 @@ def main(argv=None) -> int:
             video=args.video,
             scenario_filter=args.scenario_filter,
             rephrasings=args.rephrasings,
+            mode_radius=args.mode_radius,
+            max_modes=args.max_modes,
             jobs=args.jobs,
             shard=cli.parse_shard(args.shard),
         )

@@ -40,6 +40,16 @@ scene.json (every position in the world frame, metres, +z up):
                            several tasks)
       num_still_frames     int, still frames the region was fitted to
       segments             [[start_s, end_s], ...] clipped to the video
+      modes                the places the task is done in, by decreasing
+                           weight (`slapjax.regions.fit_modes`; optional:
+                           older scenes lack it, and then the task's one
+                           region is its one mode):
+          weight           float > 0, the mode's share of the still frames
+                           (the weights sum to 1)
+          mean             [x, y, z] the mode's region mean
+          sigma            float m > 0, its ground-plane sigma
+          segments         [[start_s, end_s], ...] the task's segments whose
+                           still frames formed the mode
   dropped_tasks            [{id, description, reason, num_still_frames}]
   stats                    counts: video_frames, timesync_frames, frames
                            (= the smaller two), frames_without_pose,
@@ -49,7 +59,8 @@ scene.json (every position in the world frame, metres, +z up):
 What the builder needs is checked (`check_scene`): the fields take_name,
 take_uid, kitchen, image_size, frames and tasks; per frame index, file (a
 path inside the scene folder), position and yaw; per task id, description,
-mean and sigma (rephrasings optional). Every other field is informative.
+mean and sigma (rephrasings and modes optional; modes, when present, as
+above). Every other field is informative.
 """
 
 from __future__ import annotations
@@ -181,6 +192,57 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
             problems.append(
                 f"{path}: {where}.sigma must be a positive finite number, got {t['sigma']!r}"
             )
+        if "modes" in t:
+            problems.extend(check_modes(t["modes"], f"{path}: {where}.modes"))
+    return problems
+
+
+def task_modes(task: dict) -> list[dict]:
+    """A checked task's modes, [{weight, mean, sigma, ...}]: its `modes`, or (an older scene
+    without them) its one region as the one mode, of weight 1."""
+    if "modes" in task:
+        return task["modes"]
+    return [{"weight": 1.0, "mean": task["mean"], "sigma": task["sigma"], "segments": []}]
+
+
+# How far a scene's mode weights may sum from 1.
+_WEIGHT_SUM_TOL = 1e-6
+
+
+def check_modes(modes, where: str) -> list[str]:
+    """Problems with one task's `modes` list, each starting with `where` (file and field)."""
+    if not isinstance(modes, list) or not modes:
+        return [f"{where} must be a non-empty list of modes, got {modes!r}"]
+    problems, total = [], 0.0
+    for k, mode in enumerate(modes):
+        at = f"{where}[{k}]"
+        if not isinstance(mode, dict):
+            problems.append(f"{at} must be an object")
+            continue
+        missing = [key for key in ("weight", "mean", "sigma") if key not in mode]
+        if missing:
+            problems.append(f"{at} is missing {', '.join(missing)}")
+            continue
+        w, mean, sigma = mode["weight"], mode["mean"], mode["sigma"]
+        if _is_number(w) and w > 0:
+            total += w
+        else:
+            problems.append(f"{at}.weight must be a positive finite number, got {w!r}")
+        if not (isinstance(mean, list) and len(mean) == 3 and all(_is_number(x) for x in mean)):
+            problems.append(f"{at}.mean must be 3 finite numbers, got {mean!r}")
+        if not (_is_number(sigma) and sigma > 0):
+            problems.append(f"{at}.sigma must be a positive finite number, got {sigma!r}")
+        segments = mode.get("segments", [])
+        if not (
+            isinstance(segments, list)
+            and all(
+                isinstance(g, list) and len(g) == 2 and all(_is_number(x) for x in g)
+                for g in segments
+            )
+        ):
+            problems.append(f"{at}.segments must be a list of [start_s, end_s], got {segments!r}")
+    if not problems and abs(total - 1.0) > _WEIGHT_SUM_TOL:
+        problems.append(f"{where}: the weights sum to {total!r}, not 1 (within 1e-6)")
     return problems
 
 

@@ -20,7 +20,8 @@ folder) is the side table of task texts: {"kitchens": [...],
 pose_source, num_images, heldout_frames: [first, last] frame indices or null,
 tasks: [global task indices]}], "tasks": [{index, take_name, take_index,
 kitchen, task_id, description, rephrasings, seen, mean (world), sigma}],
-plus the split parameters and T ("num_targets").
+plus the split parameters and T ("num_targets"). The builder adds K
+("num_modes") and each task's world-frame modes ([{weight, mean, sigma}]).
 """
 
 from __future__ import annotations

@@ -22,7 +22,15 @@ are pooled. Segments are clipped to the video, [0, num_frames / fps]; a frame
 at time t = index / fps is in a segment when start <= t <= end. A task's
 region is fitted to the camera positions of *all* still frames in its
 segments, before sub-sampling; a task with fewer than `min_still_frames`
-such frames is dropped (listed in `dropped_tasks`). The description is the
+such frames is dropped (listed in `dropped_tasks`). The same frames are also
+fitted as a mixture (`slapjax.regions.fit_modes`, the task's `modes`): each
+segment's still frames are one visit (a frame inside two of the task's
+overlapping segments counts once, for the segment that starts first; a
+segment with no still frame is no visit); visits whose centres lie within
+`mode_radius` m of each other on the ground plane are one mode, fitted as
+the single region is, weighing its share of the frames; past `max_modes`
+the lightest mode is merged into the nearest. The single region (`mean`,
+`sigma`) is unchanged by this. The description is the
 keystep name; its rephrasings are the distinct annotator descriptions of its
 segments followed by the rephrasings table's entries for the description
 (a JSON object: description -> list of strings).
@@ -36,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import tempfile
@@ -66,6 +75,8 @@ class PrepareOptions:
     rephrasings: str | os.PathLike | None = None  # JSON: description -> [rephrasings]
     jobs: int = 1  # takes prepared at once, each in its own process
     shard: tuple[int, int] = (1, 1)  # (i, n): only the takes i, i + n, i + 2n, ... (1-based)
+    mode_radius: float = regions.MODE_RADIUS  # m: visits closer than this are one mode
+    max_modes: int = regions.MAX_MODES  # modes per task, at most
 
     def stride(self, fps: float) -> int:
         if self.frame_stride is not None:
@@ -88,6 +99,14 @@ class PrepareOptions:
         i, n = self.shard
         if not 1 <= i <= n:
             raise ValueError(f"--shard {i}/{n}: need 1 <= i <= n")
+        radius = self.mode_radius
+        if isinstance(radius, bool) or not isinstance(radius, (int, float)) or not radius >= 0:
+            raise ValueError(f"--mode-radius must be a number >= 0 (metres), got {radius!r}")
+        if not math.isfinite(radius):
+            raise ValueError(f"--mode-radius must be finite, got {radius!r}")
+        m = self.max_modes
+        if isinstance(m, bool) or not isinstance(m, int) or m < 1:
+            raise ValueError(f"--max-modes must be a positive integer, got {m!r}")
 
 
 def clip_resize(image: Image.Image, size: int) -> Image.Image:
@@ -305,9 +324,30 @@ def _tasks(segments, still, kept, fps, position, options, rephrasings):
                 "frames": [int(i) for i in kept if inside[i]],
                 "num_still_frames": count,
                 "segments": clipped,
+                "modes": _modes(clipped, times, still, position, options),
             }
         )
     return tasks, dropped
+
+
+def _modes(clipped, times, still, position, options) -> list[dict]:
+    """The task's modes (scene.json `modes`): one visit per segment with a still frame.
+
+    A still frame inside several of the segments belongs to the first (they come by start), so
+    the visits share out exactly the frames the single region is fitted to.
+    """
+    free = still.copy()
+    visits, visit_segments = [], []
+    for s, e in clipped:
+        mine = free & (times >= s) & (times <= e)
+        free &= ~mine
+        if mine.any():
+            visits.append(position[mine])
+            visit_segments.append([s, e])
+    fitted = regions.fit_modes(visits, radius=options.mode_radius, max_modes=options.max_modes)
+    return [
+        dict(mode.to_json(), segments=[visit_segments[v] for v in mode.visits]) for mode in fitted
+    ]
 
 
 def _rephrasings(description, segs, table) -> list[str]:

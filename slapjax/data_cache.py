@@ -58,7 +58,8 @@ from slapjax import input_pipeline, train_step
 from slapjax.selection import Selection
 
 MODES = ("none", "host", "device")
-# What the train step reads (train_step.device_batch) and what the tests join on.
+# What the train step reads (train_step.device_batch) and what the tests join on; plus
+# `input_pipeline.MODE_FEATURES` when the dataset has them (`features`).
 FEATURES = (
     "image",
     "target_mean",
@@ -71,6 +72,12 @@ FEATURES = (
 )
 
 
+def features(data_dir) -> tuple[str, ...]:
+    """The features cached for the dataset: FEATURES, and the mixture targets if it has them."""
+    modes = input_pipeline.MODE_FEATURES if input_pipeline.has_modes(data_dir) else ()
+    return FEATURES + tuple(modes)
+
+
 class CacheBudgetError(ValueError):
     """The decoded training set does not fit data.cache_budget_gb."""
 
@@ -81,12 +88,14 @@ class CacheBudgetError(ValueError):
 
 
 def example_bytes(data_dir) -> int:
-    """Decoded bytes of one cached example, from tasks.json (image size, task slots)."""
+    """Decoded bytes of one cached example, from tasks.json (image size, task and mode slots)."""
     table = input_pipeline.load_task_table(data_dir)
     size, slots = int(table["image_size"]), int(table["num_targets"])
-    # image uint8; per slot: mean 3 x f32, sigma f32, task i32, mask and seen bool; heldout
-    # bool and example_index i32.
-    return size * size * 3 + slots * (12 + 4 + 4 + 1 + 1) + 1 + 4
+    # Datasets with mixture targets record K; older ones have none.
+    modes = int(table.get("num_modes", 0)) if input_pipeline.has_modes(data_dir) else 0
+    # image uint8; per slot: mean 3 x f32, sigma f32, task i32, mask and seen bool, and per
+    # mode 5 x f32 and a bool mask; heldout bool and example_index i32.
+    return size * size * 3 + slots * (12 + 4 + 4 + 1 + 1 + modes * 21) + 1 + 4
 
 
 def placement(mode: str, total: int, budget_gb: float, shards: int) -> str:
@@ -361,7 +370,10 @@ def step_batch(batch: dict, *, use_heldout: bool = False) -> dict:
     """`train_step.device_batch` for either kind of batch; device arrays stay on the device."""
     if not isinstance(batch["image"], jax.Array):
         return train_step.device_batch(batch, use_heldout=use_heldout)
-    out = {k: batch[k] for k in (*train_step.PAIR_FIELDS, "image")}
+    optional = input_pipeline.MODE_FEATURES
+    out = {k: batch[k] for k in (*train_step.PAIR_FIELDS, "image") if k not in optional}
+    # The mixture targets travel when the dataset has them (older datasets do not).
+    out.update({k: batch[k] for k in optional if k in batch})
     out["pair_mask"] = _pair_mask(
         batch["task_mask"], batch["task_seen"], batch["heldout"], use_heldout=bool(use_heldout)
     )
@@ -404,7 +416,7 @@ def make_cached_loader(
         )
     total = len(indices) * example_bytes(data_dir)
     decode = functools.partial(
-        input_pipeline.decode_examples, data_dir, features=FEATURES, threads=threads
+        input_pipeline.decode_examples, data_dir, features=features(data_dir), threads=threads
     )
     if mode == "host":
         placement(mode, total, budget_gb, 1)
@@ -469,6 +481,7 @@ def from_config(
 __all__ = [
     "MODES",
     "FEATURES",
+    "features",
     "CacheBudgetError",
     "EpochOrder",
     "HostCache",

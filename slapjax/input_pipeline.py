@@ -15,7 +15,10 @@ Batches hold every numeric feature of the dataset, with a leading batch dim:
 `kitchen_index`, `take_index`, `frame_index`, `active_target` int32 [B],
 `position` float32 [B, 3], `yaw` float32 [B], `heldout` bool [B],
 `target_mean` float32 [B, T, 3], `target_sigma` float32 [B, T],
-`task_index` int32 [B, T], `task_seen`, `task_mask` bool [B, T], plus
+`task_index` int32 [B, T], `task_seen`, `task_mask` bool [B, T], and, when
+the dataset has them (`has_modes`; datasets built before mixture regions do
+not, and their batches stay as they were), `target_modes` float32
+[B, T, K, 5] and `target_mode_mask` bool [B, T, K] (`MODE_FEATURES`), plus
 `example_index` int32 [B] (the record's position in the dataset, -1 for
 padding) and `valid` bool [B] (False only for evaluation padding). The
 string features (`kitchen`, `take_name`) are left out, so a batch can go to
@@ -89,6 +92,10 @@ _DTYPES = {
     "example_index": np.int32,
     "valid": np.bool_,
 }
+# Features only some datasets have: the mixture targets (data_pipeline.builder), in batches
+# exactly when the dataset has them.
+MODE_FEATURES = ("target_modes", "target_mode_mask")
+_OPTIONAL_DTYPES = {"target_modes": np.float32, "target_mode_mask": np.bool_}
 
 
 # ----------------------------------------------------------------------------
@@ -141,6 +148,12 @@ def load_task_table(data_dir) -> dict:
         raise FileNotFoundError(f"{path}: unreadable task table: {e}") from e
 
 
+def has_modes(data_dir) -> bool:
+    """Whether the dataset has the mixture targets `MODE_FEATURES` (built with modes)."""
+    builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
+    return all(k in builder.info.features for k in MODE_FEATURES)
+
+
 def data_source(data_dir, *, decode_images: bool = True):
     """The TFDS random-access source of the `train` split (all examples)."""
     builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
@@ -166,7 +179,7 @@ def _metadata_columns(path: str, stamp: float) -> dict[str, np.ndarray]:
         if key in _STRING_FEATURES:
             columns[key] = np.array([v.decode() if isinstance(v, bytes) else v for v in values])
         else:
-            columns[key] = np.asarray(values, _DTYPES[key])
+            columns[key] = np.asarray(values, {**_DTYPES, **_OPTIONAL_DTYPES}[key])
     return columns
 
 
@@ -294,10 +307,14 @@ class _ToArrays(grain.MapTransform):
     def map(self, example):
         if example is None:
             return dict(self.pad)
-        return {
+        out = {
             key: np.asarray(example[key], dtype) if key != "valid" else np.True_
             for key, dtype in _DTYPES.items()
         }
+        for key, dtype in _OPTIONAL_DTYPES.items():
+            if key in example:
+                out[key] = np.asarray(example[key], dtype)
+        return out
 
 
 def _padding_row(source, index: int) -> dict:
@@ -309,6 +326,8 @@ def _padding_row(source, index: int) -> dict:
     row["task_index"] = np.full_like(row["task_index"], -1)
     # sigma 1 rather than 0 keeps any unmasked arithmetic on padding finite.
     row["target_sigma"] = np.ones_like(row["target_sigma"])
+    if "target_modes" in row:  # weight 0, the slot's mean 0 and sigma 1, as padded slots are
+        row["target_modes"][..., 4] = 1.0
     return row
 
 
@@ -457,16 +476,20 @@ def decode_examples(
 ) -> dict[str, np.ndarray]:
     """The records `indices`, decoded, as one array per feature, in the order given.
 
-    `features` (default: every numeric feature of a batch but `valid`) names the columns kept.
+    `features` (default: every numeric feature of a batch but `valid`, `MODE_FEATURES` when the
+    dataset has them) names the columns kept.
     The JPEG decode runs in `threads` threads, `chunk` records each (the decoders release the
     GIL); the arrays are allocated once and each thread fills its own rows.
     """
     indices = np.asarray(indices, np.int64)
-    keys = tuple(features or (k for k in _DTYPES if k != "valid"))
     source = data_source(data_dir)
     if not len(indices):
         raise ValueError(f"{dataset_dir(data_dir)}: no examples to decode")
     first = _ToArrays().map(dict(source[int(indices[0])], example_index=int(indices[0])))
+    keys = tuple(features or (k for k in first if k != "valid"))
+    missing = [k for k in keys if k not in first]
+    if missing:
+        raise KeyError(f"{dataset_dir(data_dir)}: the dataset has no features {missing}")
     out = {k: np.empty((len(indices), *first[k].shape), first[k].dtype) for k in keys}
 
     def fill(start: int) -> None:

@@ -71,9 +71,9 @@ def test_features_are_the_grain_loaders(tfds_dir, mode):
     rows = next(iter(ip.make_eval_loader(tfds_dir, batch_size=64, **ONE)))
     by_index = {int(j): i for i, j in enumerate(rows["example_index"]) if rows["valid"][i]}
     batch = next(loader(tfds_dir, mode, heldout=None))
-    assert set(batch) == set(dc.FEATURES)
+    assert set(batch) == set(dc.features(tfds_dir)) == {*dc.FEATURES, *ip.MODE_FEATURES}
     at = [by_index[int(j)] for j in np.asarray(batch["example_index"])]
-    for key in dc.FEATURES:
+    for key in dc.features(tfds_dir):
         np.testing.assert_array_equal(np.asarray(batch[key]), rows[key][at], err_msg=key)
     host = {k: np.asarray(v) for k, v in batch.items()}
     for use_heldout in (False, True):

@@ -33,7 +33,7 @@ def take(it, n):
 
 def test_batch_fields(tfds_dir):
     table = ip.load_task_table(tfds_dir)
-    T, S = table["num_targets"], table["image_size"]
+    T, S, K = table["num_targets"], table["image_size"], table["num_modes"]
     batch = next(iter(ip.make_train_loader(tfds_dir, batch_size=4, seed=0, **ONE)))
     expected = {
         "image": (np.uint8, (4, S, S, 3)),
@@ -49,6 +49,8 @@ def test_batch_fields(tfds_dir):
         "task_seen": (np.bool_, (4, T)),
         "task_mask": (np.bool_, (4, T)),
         "active_target": (np.int32, (4,)),
+        "target_modes": (np.float32, (4, T, K, 5)),
+        "target_mode_mask": (np.bool_, (4, T, K)),
         "example_index": (np.int32, (4,)),
         "valid": (np.bool_, (4,)),
     }
