@@ -78,7 +78,8 @@ def build_take(kitchen, kitchen_index, take_index, activity, seed, fps, traj_rat
     The take is number `take_index` of kitchen number `kitchen_index`.
     """
     rng = np.random.default_rng([seed, kitchen_index, take_index, 7])
-    steps = motion.draw_steps(activity, rng, keystep_range)
+    kinds = {station.kind for station in kitchen.stations.values()}
+    steps = motion.draw_steps(activity, rng, keystep_range, stations=kinds)
     plan = motion.plan_take(kitchen, steps, rng)
     num_frames = int(np.floor(plan.duration * fps))
     t_frames = np.arange(num_frames) / fps
@@ -104,8 +105,10 @@ def build_take(kitchen, kitchen_index, take_index, activity, seed, fps, traj_rat
     segments = []
     for start, end, step in plan.segments:
         keystep = step.keystep
-        # The annotator's free text varies per instance: one of the rephrasings.
-        text = keystep.rephrasings[int(rng.integers(len(keystep.rephrasings)))]
+        # The annotator's free text varies per instance: one of the rephrasings that fit
+        # where it is done (a two-station step's text names this station or none).
+        texts = keystep.rephrasings_at(kitchen.stations[step.station].kind)
+        text = texts[int(rng.integers(len(texts)))]
         segments.append(
             writer.Segment(
                 float(start),
@@ -137,13 +140,16 @@ def build_take(kitchen, kitchen_index, take_index, activity, seed, fps, traj_rat
 
 
 def _take_truth(plan, spec, activity, steps):
+    visits = motion.visits_by_keystep(steps)
     return {
         "take_uid": spec.take_uid,
         "activity": activity,
         "scenario": spec.task_name,
         "head_height": round(plan.head_height, 4),
         "duration_s": round(len(spec.frame_device_time_ns) / spec.fps, 4),
-        "keysteps": {str(s.keystep.unique_id): s.station for s in steps},
+        # The station of each keystep's first visit; `modes`: every station it is done at.
+        "keysteps": {str(uid): stations[0] for uid, stations in visits.items()},
+        "modes": {str(uid): stations for uid, stations in visits.items()},
         "segments": [
             {
                 "start": start,
@@ -188,6 +194,7 @@ def ground_truth(kitchens, truths, *, seed, image_size, fps, traj_rate) -> dict:
                 "name": keystep.name,
                 "description": keystep.description,
                 "kind": keystep.kind,
+                "stations": list(keystep.stations),
             }
             for keystep in language.KEYSTEPS
         },

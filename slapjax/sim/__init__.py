@@ -24,7 +24,12 @@ frame_aligned_videos}/):
     schema_version, seed, image_size, fps, trajectory_rate_hz
     camera: {model: "pinhole", fov_deg: 90, K: 3x3 for image_size,
              T_device_rgb: 4x4 (upright RGB axes x right, y down, z forward)}
-    keysteps: {str(step_unique_id): {name (short label), description (= step_name), kind}}
+    keysteps: {str(step_unique_id): {name (short label), description (= step_name), kind,
+                                     stations: [kind] or [kind, second kind]}}
+               `stations`: the station kinds the keystep may be done at (its first is `kind`);
+               a take does a two-station keystep at both (two segments, other steps between
+               them) or at one of them. Files written before `stations` existed lack it:
+               read it as [kind] (`GroundTruth.keystep_stations`).
     kitchens: {"<university_name>/<physical_setting_uid>" (e.g. "synth/1001"): {
       index: int, layout: "L" | "U" | "galley" | "island" | "L+island"
       room: {size: [Lx, Ly, H]}        the room is [0, Lx] x [0, Ly] x [0, H]
@@ -49,14 +54,20 @@ frame_aligned_videos}/):
                   origin + ((i + .5) r, (j + .5) r); occupied = inside the footprint of a
                   box reaching below 1.2 m (wall cabinets and hoods don't block)
       takes: {take_name: {take_uid, activity, scenario, head_height, duration_s,
-                          keysteps: {str(step_unique_id): station name},
+                          keysteps: {str(step_unique_id): station name (of its first visit)},
+                          modes: {str(step_unique_id): [station names, distinct, in order of
+                                  first visit]}  one entry for a one-place task, two when a
+                                  two-station keystep was done at both; every segment's
+                                  station is one of them (older files lack `modes`: read
+                                  `GroundTruth.take_modes`, which derives it from segments)
                           segments: [{start, end (s from the first frame),
                                       step_unique_id, station}],
                           stands: [{start, end, station, spot: [x, y]}]}}}}
 
 Python API:
   * `ground_truth.load(root) -> GroundTruth` (kitchens as `world.Kitchen`,
-    head heights, keysteps);
+    head heights, keysteps; `keystep_stations(id)`, `take_modes(kitchen, take)` and
+    `mode_spots(kitchen, take)` for the tasks done in more than one place);
   * `render.render_view(kitchen, T_world_rgb, image_size) -> uint8 [H, W, 3]`;
   * `Kitchen.occupancy()`, `Kitchen.walkable()`, `Kitchen.stations[name].stand`.
 """

@@ -32,7 +32,49 @@ class GroundTruth:
     raw: dict  # the file's JSON
     kitchens: dict  # kitchen key ("<university>/<setting uid>") -> world.Kitchen
     heights: dict  # kitchen key -> mean head height of its takes (m)
-    keysteps: dict  # str(step_unique_id) -> {"name", "description", "kind"}
+    keysteps: dict  # str(step_unique_id) -> {"name", "description", "kind", "stations"}
+
+    def keystep_stations(self, step_unique_id) -> list[str]:
+        """The station kinds keystep `step_unique_id` may be done at (one or two)."""
+        entry = self.keysteps[str(step_unique_id)]
+        return list(entry.get("stations") or [entry["kind"]])
+
+    def take(self, kitchen: str, take: str) -> dict:
+        """The JSON entry of take `take` in kitchen `kitchen`; GroundTruthError names a miss."""
+        try:
+            return self.raw["kitchens"][kitchen]["takes"][take]
+        except KeyError as e:
+            raise GroundTruthError(f"{self.path}: no take {take!r} in kitchen {kitchen!r}") from e
+
+    def take_modes(self, kitchen: str, take: str) -> dict[str, list[str]]:
+        """{str(step_unique_id): [the stations the take did it at, in order of first visit]}.
+
+        Read from the take's `modes`; files written before it existed give the same
+        from the take's segments.
+        """
+        entry = self.take(kitchen, take)
+        if "modes" in entry:
+            return {uid: list(stations) for uid, stations in entry["modes"].items()}
+        out: dict[str, list[str]] = {}
+        for segment in entry.get("segments", []):
+            stations = out.setdefault(str(segment["step_unique_id"]), [])
+            if segment["station"] not in stations:
+                stations.append(segment["station"])
+        return out
+
+    def mode_spots(self, kitchen: str, take: str) -> dict[str, np.ndarray]:
+        """{str(step_unique_id): [M, 3] standing spots of its modes (x, y, head height)}.
+
+        One row per station of `take_modes`, in the same order: the true centres of a
+        task's modes (world frame; z is the take's head height).
+        """
+        entry = self.take(kitchen, take)
+        height = float(entry.get("head_height", self.heights[kitchen]))
+        stations = self.kitchens[kitchen].stations
+        return {
+            uid: np.array([[*stations[name].stand[:2], height] for name in names], np.float64)
+            for uid, names in self.take_modes(kitchen, take).items()
+        }
 
 
 def find(location: str) -> str | None:

@@ -1,5 +1,7 @@
 """Words of the synthetic kitchens: station kinds, keysteps, activities, captions.
 
+(Over 500 lines because the keystep grammar below is one table of data.)
+
 Every keystep is bound to one station kind and is written from a small grammar
 (verb synonyms x object synonyms x location phrases). Its description is the
 first choice of each; its rephrasings mix the synonyms and sentence frames
@@ -8,6 +10,12 @@ on the burner"). The words tie a keystep to its station's use (pan, skillet,
 heat -> stove; wash, rinse -> sink), and every station kind has many keysteps,
 so a keystep held out of training still shares vocabulary with seen keysteps
 of the same station.
+
+A few keysteps per activity may be done at either of two stations (`TWO_STATIONS`:
+plates from the cabinet or off the table, a bowl from the cupboard or the dish
+rack by the sink, scraps into the bin or down the sink, ...). Their description
+names no place ("Get the plates"); each rephrasing names one of the two places
+or none, and `Keystep.rephrasing_stations` says which.
 
 Captions (for CLIP pretraining) describe what a frame shows -- the stations in
 view, their colours, where they are in the image and what each is used for --
@@ -334,6 +342,30 @@ _STEPS = [
 ]
 # fmt: on
 
+# Keysteps a person does at either of two stations: name -> (second station kind, the
+# location phrases there). Each activity has one to three of them (`_check_activities`).
+TWO_STATIONS = {
+    "Get the plates": ("table", ("from the table", "off the dining table")),
+    "Get a bowl": ("sink", ("from the dish rack by the sink", "from the drying rack at the sink")),
+    "Throw away the vegetable scraps": (
+        "sink",
+        ("down the sink", "into the waste disposal of the sink"),
+    ),
+    "Get the spices": ("counter", ("from the spice rack on the counter", "from the worktop")),
+    "Get a mug": (
+        "coffee_machine",
+        ("from the top of the coffee machine", "from the cup rack by the espresso machine"),
+    ),
+    "Get the sugar": (
+        "coffee_machine",
+        ("from beside the coffee machine", "from the tray by the espresso machine"),
+    ),
+    "Get the olive oil": (
+        "counter",
+        ("from the counter", "from beside the cutting board"),
+    ),
+}
+
 # Sentence frames for rephrasings: {v} verb, {o} object, {l} location.
 _FRAMES = (
     "{v} {o} {l}",
@@ -355,6 +387,16 @@ class Keystep:
     description: str
     rephrasings: tuple[str, ...]
     activities: tuple[str, ...]
+    stations: tuple[str, ...]  # the station kinds it may be done at; the first is `kind`
+    rephrasing_stations: tuple[str | None, ...]  # the kind each rephrasing names, or None
+
+    def rephrasings_at(self, station_kind: str) -> tuple[str, ...]:
+        """The rephrasings that fit the step done at `station_kind` (name it or no place)."""
+        return tuple(
+            r
+            for r, s in zip(self.rephrasings, self.rephrasing_stations, strict=True)
+            if s is None or s == station_kind
+        )
 
 
 def _sentence(text: str) -> str:
@@ -371,27 +413,44 @@ def _stable_rng(*parts) -> np.random.Generator:
 def _build_keysteps(n_rephrasings: int = 6) -> tuple[Keystep, ...]:
     out = []
     for i, (kind, name, verbs, objects, locs, activities) in enumerate(_STEPS):
-        locs = locs if locs is not None else _LOC[kind]
-        description = _sentence(f"{verbs[0]} {objects[0]} {locs[0]}")
+        places = {kind: locs if locs is not None else _LOC[kind]}
+        if name in TWO_STATIONS:
+            second, second_locs = TWO_STATIONS[name]
+            places[second] = second_locs
+        stations = tuple(places)
+        # A two-station step's description names neither place.
+        where = f" {places[kind][0]}" if len(stations) == 1 else ""
+        description = _sentence(f"{verbs[0]} {objects[0]}{where}")
         rng = _stable_rng("keystep", name)
-        seen, drawn = {description.lower()}, []
+        seen, drawn, named = {description.lower()}, [], []
         # Draw combinations until there are enough distinct ones; the grammar
-        # always has many more than needed (>= 3 x 3 x 1 x 8).
+        # always has many more than needed (>= 3 x 3 x 1 x 8). A two-station
+        # step's rephrasings take their places from its stations in turn.
         for _ in range(500):
             frame = _FRAMES[rng.integers(len(_FRAMES))]
-            sentence = _sentence(
-                frame.format(
-                    v=verbs[rng.integers(len(verbs))],
-                    o=objects[rng.integers(len(objects))],
-                    l=locs[rng.integers(len(locs))],
-                )
-            )
+            verb = verbs[rng.integers(len(verbs))]
+            obj = objects[rng.integers(len(objects))]
+            station = stations[len(drawn) % len(stations)]
+            loc = places[station][rng.integers(len(places[station]))]
+            sentence = _sentence(frame.format(v=verb, o=obj, l=loc))
             if sentence.lower() not in seen:
                 seen.add(sentence.lower())
                 drawn.append(sentence)
+                named.append(station if "{l}" in frame and loc else None)
             if len(drawn) == n_rephrasings:
                 break
-        out.append(Keystep(10000 + i, kind, name, description, tuple(drawn), tuple(activities)))
+        out.append(
+            Keystep(
+                10000 + i,
+                kind,
+                name,
+                description,
+                tuple(drawn),
+                tuple(activities),
+                stations,
+                tuple(named),
+            )
+        )
     return tuple(out)
 
 
@@ -468,6 +527,13 @@ def _check_activities() -> None:
         for name in recipe:
             if name not in KEYSTEP_BY_NAME:
                 raise AssertionError(f"activity {key!r} names unknown keystep {name!r}")
+        two = [name for name in recipe if len(KEYSTEP_BY_NAME[name].stations) == 2]
+        if not 1 <= len(two) <= 3:
+            raise AssertionError(f"activity {key!r} has {len(two)} two-station keysteps: {two}")
+    for name, (second, _) in TWO_STATIONS.items():
+        keystep = KEYSTEP_BY_NAME.get(name)
+        if keystep is None or second not in STATION_KINDS or second == keystep.kind:
+            raise AssertionError(f"TWO_STATIONS[{name!r}]: bad keystep or station {second!r}")
 
 
 _check_activities()

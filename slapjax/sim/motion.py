@@ -12,10 +12,16 @@ Everything is sampled on a fine internal clock (`RATE` Hz): camera centre,
 yaw, pitch, roll; `camera_poses(t)` interpolates them at any times. Keystep
 segments cover only the standing time (minus a margin at both ends), so a
 task's still frames lie on its station's spot.
+
+`draw_steps` picks the keysteps and where each is done: a two-station keystep
+(`language.TWO_STATIONS`) is usually done at both of its stations, at two
+stands with other steps between them, so its still frames form two clusters
+(its region is a two-mode mixture); otherwise at either one.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import heapq
 
@@ -26,6 +32,7 @@ from slapjax.sim import furniture, language, world
 
 RATE = 200.0  # Hz, the internal clock
 SEGMENT_MARGIN = 0.25  # s trimmed from each end of a stand to make its segments
+BOTH_STATIONS_P = 0.85  # a drawn two-station keystep is done at both stations this often
 
 # Head pitch (radians, down) while working at each kind of station.
 _PITCH = {
@@ -359,10 +366,20 @@ def plan_take(kitchen: world.Kitchen, steps: list[Step], rng: np.random.Generato
     return Plan(t, pos3, yaw_s, pitch_s, roll, segments, stands, head)
 
 
-def draw_steps(activity: str, rng: np.random.Generator, n_range=(6, 12)) -> list[Step]:
-    """An ordered subset of the activity's recipe, one or two steps repeated later on.
+def draw_steps(
+    activity: str, rng: np.random.Generator, n_range=(6, 12), stations=None
+) -> list[Step]:
+    """An ordered subset of the activity's recipe, one or two steps done again later on.
 
-    The number of steps (repeats included) is drawn from `n_range` (inclusive).
+    The number of steps (repeats included) is drawn from `n_range` (inclusive;
+    a step or two more when the range is tiny and several drawn steps are done twice).
+    A drawn two-station keystep (`language.TWO_STATIONS`) is done at both of its
+    stations with probability `BOTH_STATIONS_P` (two segments, the second visit
+    not right after the first; these second visits take the place of the repeats),
+    otherwise once at either station. `stations`: the station kinds the kitchen
+    has (None: all); a keystep whose second station is missing is done at its
+    first, one whose stations are all missing is left out. A repeat is done at
+    the same station as its first time.
     """
     if activity not in language.ACTIVITIES:
         raise ValueError(
@@ -372,16 +389,66 @@ def draw_steps(activity: str, rng: np.random.Generator, n_range=(6, 12)) -> list
     if not 3 <= lo <= hi:
         raise ValueError(f"keystep range must satisfy 3 <= min <= max, got {n_range}")
     _, recipe = language.ACTIVITIES[activity]
+    present = set(language.STATION_KINDS if stations is None else stations)
     n_total = int(rng.integers(lo, hi + 1))
     n_rep = 1 if n_total < 8 else int(rng.integers(1, 3))
-    n_unique = min(n_total - n_rep, len(recipe))
-    seq = [int(i) for i in np.sort(rng.choice(len(recipe), size=n_unique, replace=False))]
-    for _ in range(n_rep):
-        # Repeat a step later on (stir again, wash hands again), never right after itself.
-        j = int(rng.integers(0, len(seq) - 1))
-        seq.insert(int(rng.integers(j + 2, len(seq) + 1)), seq[j])
-    out = []
+    # Steps whose stations the kitchen lacks are left out.
+    doable = [
+        i for i, name in enumerate(recipe) if set(language.KEYSTEP_BY_NAME[name].stations) & present
+    ]
+    if len(doable) < 2:
+        raise ValueError(
+            f"activity {activity!r} needs stations the kitchen lacks; it has {sorted(present)}"
+        )
+    n_unique = min(n_total - n_rep, len(doable))
+    seq = [int(i) for i in np.sort(rng.choice(doable, size=n_unique, replace=False))]
+    # Where each drawn step is done, in visit order (two stations: done at both).
+    where = {}
     for i in seq:
         keystep = language.KEYSTEP_BY_NAME[recipe[i]]
-        out.append(Step(keystep, keystep.kind, i + 1))
+        usable = [s for s in keystep.stations if s in present]
+        if len(usable) == 2:
+            if rng.random() < 0.5:
+                usable = usable[::-1]
+            both = rng.random() < BOTH_STATIONS_P
+            where[i] = usable if both else usable[:1]
+        else:
+            where[i] = usable
+    # Second visits count as repeats; with more of them than repeats, drop other steps.
+    twice = [i for i in seq if len(where[i]) == 2]
+    singles = [i for i in seq if len(where[i]) == 1]
+    n_drop = min(max(len(twice) - n_rep, 0), max(len(seq) - 3, 0), len(singles))
+    for i in rng.choice(singles, size=n_drop, replace=False) if n_drop else ():
+        seq.remove(int(i))
+    n_rep = max(n_rep - len(twice), 0)
+    # (recipe index, station) in order.
+    out = [(i, where[i][0]) for i in seq]
+    for _ in range(n_rep):
+        # Repeat a step later on (stir again, wash hands again), never right after itself.
+        counts = collections.Counter(i for i, _ in out)
+        choices = [
+            j for j in range(len(out) - 1) if counts[out[j][0]] == 1 and len(where[out[j][0]]) == 1
+        ]
+        if not choices:
+            break
+        j = choices[int(rng.integers(len(choices)))]
+        out.insert(int(rng.integers(j + 2, len(out) + 1)), out[j])
+    for i in twice:
+        # The other station's visit, anywhere but right before or after the first.
+        j = next(k for k, (step, _) in enumerate(out) if step == i)
+        slots = [p for p in range(len(out) + 1) if p not in (j, j + 1)]
+        out.insert(slots[int(rng.integers(len(slots)))], (i, where[i][1]))
+    steps = []
+    for i, station in out:
+        steps.append(Step(language.KEYSTEP_BY_NAME[recipe[i]], station, i + 1))
+    return steps
+
+
+def visits_by_keystep(steps: list[Step]) -> dict[int, list[str]]:
+    """{step_unique_id: [the distinct stations it is done at, in order of first visit]}."""
+    out: dict[int, list[str]] = {}
+    for step in steps:
+        stations = out.setdefault(step.keystep.unique_id, [])
+        if step.station not in stations:
+            stations.append(step.station)
     return out
