@@ -55,6 +55,9 @@ def get_config(arg=None):
         head_width=512,  # 1024 -> 512 -> 512 -> 512 -> 4: ~1.05M parameters
         head_depth=4,
         sigma_min=0.01,  # m; softplus(sigma) + sigma_min keeps sigma > 0
+        # K Gaussians per task region (a mixture, trained with the mixture Wasserstein loss);
+        # 1 = the paper's single region. May not change on resume (the head's shape).
+        modes=1,
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

@@ -437,6 +437,7 @@ NOT_RESUMABLE = {
     "data.worker_count": "the saved loader state is per worker and each worker batches its "
     "own records, so the batches depend on the count",
     "data.cache": "each loader draws its batches in its own order",
+    "model.modes": "the head's out layer has K*5 outputs: the parameters differ",
     "train.epochs": "the learning rate of every step depends on the total step count unless "
     "optim.schedule is 'constant' with optim.warmup_fraction 0",
 }
@@ -470,6 +471,7 @@ IMPLIED = {
     "mesh.min_shard_bytes": 2**20,
     "data.cache": "none",
     "data.cache_budget_gb": 8.0,
+    "model.modes": 1,
 }
 # Fields that older configs hold but nothing reads any more (the dataset fixes them).
 REMOVED = {"data.velocity_threshold", "data.seen_fraction", "data.heldout_fraction",

@@ -161,6 +161,10 @@ NUMBERS = {
     "model.head_width": _count(1),
     "model.head_depth": _count(2),
     "model.sigma_min": _real(lambda v: v > 0, "a number > 0"),
+    "model.modes": (
+        _count(1)[0],
+        "an int >= 1 (mixture components per task region; 1 = the paper's single Gaussian)",
+    ),
     "data.worker_count": _count(0),
     "train.accum_steps": _count(1),
     "mesh.data": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),

@@ -7,6 +7,11 @@
 mu is the 3D mean of the task region in the image's egocentric frame (x
 forward, y left, z up, metres) and sigma > 0 its ground-plane spread (metres).
 
+With `model.modes` = K > 1 the region is a mixture of K such Gaussians: the head
+answers (logits [.., K], mu [.., K, 3], sigma [.., K]) and the mixture weights are
+softmax(logits); `mixture_outputs` gives (weights, mu, sigma) for every K (K = 1:
+weight 1 on a length-1 mode axis). K = 1 is the paper's head, unchanged.
+
 Both embeddings are L2-normalised before the head: CLIP is trained on cosine
 similarities, so the norms carry no meaning and vary between checkpoints.
 
@@ -39,14 +44,18 @@ EMBEDDING_EPS = 1e-6
 
 
 class AffordanceHead(nn.Module):
-    """A_theta: [e_v, e_l] -> (mu [.., 3], sigma [..]).
+    """A_theta: [e_v, e_l] -> (mu [.., 3], sigma [..]), or a K-mode mixture.
 
     `depth` Dense layers; every hidden layer is Dense -> LayerNorm -> GELU.
+    `modes` = 1: the last Dense ("out") has 4 outputs (mu xyz, sigma before the softplus).
+    `modes` = K > 1: it has K * 5 outputs, read as [.., K, 5] per mode (logit, mu x, y, z,
+    sigma before the softplus), and the head returns (logits, mu, sigma).
     """
 
     width: int = 512
     depth: int = 4
     sigma_min: float = 0.01
+    modes: int = 1
     # The compute dtype; parameters, LayerNorm statistics and the outputs stay float32.
     dtype: str = "float32"
 
@@ -54,10 +63,13 @@ class AffordanceHead(nn.Module):
     def __call__(self, e_v, e_l):
         """e_v: [B, Dv] image embeddings; e_l: [B, T, Dl] text embeddings per pair.
 
-        Returns mu [B, T, 3] and sigma [B, T].
+        Returns mu [B, T, 3] and sigma [B, T]; with `modes` = K > 1, logits [B, T, K],
+        mu [B, T, K, 3] and sigma [B, T, K] (all float32).
         """
         if self.depth < 2:
             raise ValueError(f"head depth must be >= 2, got {self.depth}")
+        if not isinstance(self.modes, int) or self.modes < 1:
+            raise ValueError(f"head modes must be an int >= 1, got {self.modes!r}")
         # First layer split over the concatenation (see the module docstring);
         # only one of the two parts carries the bias.
         # float32: the modules' own defaults (the dtype of the inputs), exactly as before.
@@ -74,10 +86,22 @@ class AffordanceHead(nn.Module):
         for i in range(1, self.depth - 1):
             h = dense(self.width, name=f"dense_{i}")(h)
             h = nn.gelu(norm(name=f"norm_{i}")(h))
-        out = dense(4, name="out")(h).astype(jnp.float32)
-        mu = out[..., :3]
-        sigma = nn.softplus(out[..., 3]) + self.sigma_min
-        return mu, sigma
+        if self.modes == 1:  # the paper's head, exactly
+            out = dense(4, name="out")(h).astype(jnp.float32)
+            mu = out[..., :3]
+            sigma = nn.softplus(out[..., 3]) + self.sigma_min
+            return mu, sigma
+        out = dense(self.modes * 5, name="out")(h).astype(jnp.float32)
+        out = out.reshape(out.shape[:-1] + (self.modes, 5))
+        logits = out[..., 0]
+        mu = out[..., 1:4]
+        sigma = nn.softplus(out[..., 4]) + self.sigma_min
+        return logits, mu, sigma
+
+
+def config_modes(config) -> int:
+    """`config.model.modes`, K; run folders written before the field existed are K = 1."""
+    return int(config.model.get("modes", 1))
 
 
 def head_from_config(config) -> AffordanceHead:
@@ -86,7 +110,37 @@ def head_from_config(config) -> AffordanceHead:
         depth=config.model.head_depth,
         sigma_min=config.model.sigma_min,
         dtype=compute_dtype(config),
+        modes=config_modes(config),
     )
+
+
+def mixture_outputs(head_outputs, modes: int):
+    """The head's outputs as a mixture for every K: (weights [.., K], mu [.., K, 3],
+    sigma [.., K]).
+
+    K = 1: `head_outputs` = (mu [.., 3], sigma [..]), one mode of weight 1. K > 1:
+    (logits, mu, sigma), weights = softmax(logits) (computed in float32).
+    """
+    if modes == 1:
+        mu, sigma = head_outputs
+        mu, sigma = jnp.asarray(mu), jnp.asarray(sigma)
+        return jnp.ones(sigma.shape + (1,), sigma.dtype), mu[..., None, :], sigma[..., None]
+    logits, mu, sigma = head_outputs
+    weights = jax.nn.softmax(jnp.asarray(logits, jnp.float32), axis=-1)
+    return weights, jnp.asarray(mu), jnp.asarray(sigma)
+
+
+def moment_matched(weights, mu, sigma):
+    """The one region (mean [.., 3], sigma [..]) with a mixture's mean and ground-plane spread.
+
+    mean = sum_k w_k mu_k; sigma = sqrt(sum_k w_k (sigma_k^2 + |mu_k,xy - mean_xy|^2 / 2)),
+    the isotropic per-axis sigma of the mixture's horizontal second moment (as `fit_region`
+    fits one region to pooled positions).
+    """
+    weights, mu, sigma = jnp.asarray(weights), jnp.asarray(mu), jnp.asarray(sigma)
+    mean = jnp.sum(weights[..., None] * mu, axis=-2)
+    spread = jnp.sum((mu[..., :2] - mean[..., None, :2]) ** 2, axis=-1) / 2.0
+    return mean, jnp.sqrt(jnp.sum(weights * (sigma**2 + spread), axis=-1))
 
 
 # `model.dtype`: "auto" computes in bfloat16 on an accelerator and in float32 on a CPU (where
@@ -145,7 +199,8 @@ def text_embeddings(clip_params, clip_config, token_ids):
 
 
 def predict(params, clip_config, head: AffordanceHead, images_uint8, e_l):
-    """Regions for every (image, text) pair: mu [B, T, 3], sigma [B, T].
+    """Regions for every (image, text) pair: mu [B, T, 3], sigma [B, T] (the head's outputs:
+    (logits, mu, sigma) with a mode axis when `head.modes` > 1).
 
     e_l: [B, T, D] normalised text embeddings (from the cache) per image.
     """

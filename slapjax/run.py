@@ -4,6 +4,12 @@
     mu, sigma = run.predict(images_uint8, ["turn on the stove", "wash the dishes"])
     # mu [B, T, 3] in each image's egocentric frame (x forward, y left, z up), sigma [B, T]
 
+A mixture run (`model.modes` = K > 1) answers the same way from `predict` (each
+mixture's moment-matched region) and its modes from `predict_modes`:
+
+    weights, mu, sigma = run.predict_modes(images_uint8, texts)
+    # weights [B, T, K] (sum to 1), mu [B, T, K, 3], sigma [B, T, K]; K = 1: weight 1
+
 Every image is paired with every string (the head's pair grid), so one call
 answers "where are these T tasks, seen from these B images". Text embeddings
 are cached per distinct string (`text_cache.Strings`): E_L is frozen, so a
@@ -60,18 +66,32 @@ class Run:
         self.clip_config = clip_config
         self.params = params
         self.head = model_lib.head_from_config(config)
+        self.modes = self.head.modes  # K: mixture components per task region (1: one region)
         self.image_size = int(clip_config.vision.image_size)
         self._texts = text_cache.Strings(params["clip"], clip_config)
+        modes = self.modes
 
-        def _predict(params, images, e_l):
+        def _outputs(params, images, e_l):
             e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
             # The same T strings for every image: broadcast to the [B, T, D] pair grid.
             e_l = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
             return self.head.apply({"params": params["head"]}, e_v, e_l)
 
-        self._predict = jax.jit(_predict)
-        # One text per image: the head on a [P, 1] grid.
-        self._pairs = jax.jit(lambda p, v, t: self.head.apply({"params": p}, v, t[:, None, :]))
+        def _pair_outputs(p, v, t):  # one text per image: the head on a [P, 1] grid
+            return self.head.apply({"params": p}, v, t[:, None, :])
+
+        def _regions(fn):  # (mu, sigma): the head's own for K = 1, moment-matched for K > 1
+            if modes == 1:
+                return fn
+            return lambda *a: model_lib.moment_matched(*model_lib.mixture_outputs(fn(*a), modes))
+
+        def _modes(fn):
+            return lambda *a: model_lib.mixture_outputs(fn(*a), modes)
+
+        self._predict = jax.jit(_regions(_outputs))
+        self._predict_modes = jax.jit(_modes(_outputs))
+        self._pairs = jax.jit(_regions(_pair_outputs))
+        self._pairs_modes = jax.jit(_modes(_pair_outputs))
 
     @classmethod
     def from_workdir(cls, workdir: str, step: int | None = None) -> Run:
@@ -96,8 +116,23 @@ class Run:
         """Regions of every text for every image: mu [B, T, 3] (ego, metres), sigma [B, T].
 
         images_uint8: [B, H, W, 3] uint8 (resized to the tower's size if needed),
-        or one [H, W, 3] image (then B = 1).
+        or one [H, W, 3] image (then B = 1). A mixture run (K > 1) answers each mixture's
+        moment-matched region (`model.moment_matched`); its modes are `predict_modes`.
         """
+        mu, sigma = self._predict(self.params, *self._inputs(images_uint8, texts))
+        return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
+
+    def predict_modes(self, images_uint8, texts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The mixture of every text for every image: weights [B, T, K] (summing to 1),
+        mu [B, T, K, 3] (ego, metres), sigma [B, T, K]; for every K (K = 1: weight 1).
+
+        The inputs as `predict`'s.
+        """
+        out = self._predict_modes(self.params, *self._inputs(images_uint8, texts))
+        return tuple(np.asarray(x, np.float32) for x in out)
+
+    def _inputs(self, images_uint8, texts):
+        """(images [B, H, W, 3], e_l [T, D]) on the device, checked."""
         images = np.asarray(images_uint8)
         if images.ndim == 3:
             images = images[None]
@@ -110,24 +145,33 @@ class Run:
         if len(texts) == 0:
             raise ValueError("predict needs at least one task string")
         e_l = self.text_embeddings(texts)  # refuses an empty task, naming texts[i]
-        mu, sigma = self._predict(self.params, jnp.asarray(images), jnp.asarray(e_l))
-        return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
+        return jnp.asarray(images), jnp.asarray(e_l)
 
     def pairs(self, e_v, e_l) -> tuple[np.ndarray, np.ndarray]:
         """The head on P (image [P, D], text [P, D]) embedding pairs -> mu [P, 3], sigma [P].
 
-        For evaluation, which embeds every image once and pairs it with chosen texts.
+        For evaluation, which embeds every image once and pairs it with chosen texts. A
+        mixture run answers the moment-matched regions, as `predict` does.
         """
-        mus, sigmas = [], []
+        return self._chunked(self._pairs, e_v, e_l, ((3,), ()))
+
+    def pairs_modes(self, e_v, e_l) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`pairs`' mixtures: weights [P, K], mu [P, K, 3], sigma [P, K] (K = 1: weight 1)."""
+        k = self.modes
+        return self._chunked(self._pairs_modes, e_v, e_l, ((k,), (k, 3), (k,)))
+
+    def _chunked(self, fn, e_v, e_l, shapes):
+        """`fn`'s outputs on the pairs, PAIR_CHUNK at a time (each call padded to it, so it
+        compiles once); `shapes` are the outputs' shapes per pair, for P = 0."""
+        parts = [[] for _ in shapes]
         for start in range(0, len(e_v), self.PAIR_CHUNK):
             v = e_v[start : start + self.PAIR_CHUNK]
             t = e_l[start : start + self.PAIR_CHUNK]
             pad = self.PAIR_CHUNK - len(v)
             v = np.pad(v, ((0, pad), (0, 0)))
             t = np.pad(t, ((0, pad), (0, 0)))
-            mu, sigma = self._pairs(self.params["head"], v, t)
-            mus.append(np.asarray(mu)[: len(v) - pad, 0])
-            sigmas.append(np.asarray(sigma)[: len(v) - pad, 0])
-        if not mus:
-            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-        return np.concatenate(mus), np.concatenate(sigmas)
+            for part, out in zip(parts, fn(self.params["head"], v, t), strict=True):
+                part.append(np.asarray(out)[: len(v) - pad, 0])
+        if not parts[0]:
+            return tuple(np.zeros((0, *shape), np.float32) for shape in shapes)
+        return tuple(np.concatenate(part) for part in parts)

@@ -56,6 +56,7 @@ from slapjax.checkpoints import merge_params
 from slapjax.clip import CheckpointError
 from slapjax.selection import Selection
 from slapjax.train_step import (
+    MODE_FIELDS,
     TextTables,
     TrainingError,
     TrainState,
@@ -165,12 +166,14 @@ class CachedImages:
 
 
 def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]:
+    """Every example's fields the step reads, its target mixture (when the dataset has one)
+    and its image embedding."""
     fn = jax.jit(lambda p, im: model.image_embeddings(p, clip_config, im))
     keep = ("target_mean", "target_sigma", "task_index", "task_mask", "task_seen", "heldout")
     out = {k: [] for k in (*keep, "image_emb")}
     for batch in tqdm(batches, desc="image embeddings (E_V frozen)"):
-        for k in keep:
-            out[k].append(np.asarray(batch[k]))
+        for k in (*keep, *(k for k in MODE_FIELDS if k in batch)):
+            out.setdefault(k, []).append(np.asarray(batch[k]))
         out["image_emb"].append(np.asarray(fn(clip_params, batch["image"])))
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -264,9 +267,15 @@ def train_and_evaluate(
     if config.init_from:
         # Fine-tuning: every parameter (and the CLIP architecture) from that run.
         try:
-            _, clip_config, params = checkpoints.load_params(config.init_from)
+            parent, clip_config, params = checkpoints.load_params(config.init_from)
         except checkpoints.RunError as e:
             raise TrainingError(str(e)) from e
+        if model.config_modes(parent) != head.modes:
+            raise TrainingError(
+                f"init_from {config.init_from!r} has a head of model.modes="
+                f"{model.config_modes(parent)}, this config model.modes={head.modes}: fine-tune "
+                "with the parent's recipe (e.g. parent=synthetic_modes for a mixture run)"
+            )
         clip_config = clip_config.replace(**model.clip_options(config))
         if clip_config.scan_layers:
             params = {**params, "clip": clip_lib.stack_layers(params["clip"], clip_config)}
@@ -283,9 +292,20 @@ def train_and_evaluate(
         f"{how}, scan_layers={clip_config.scan_layers}, remat={clip_config.remat}"
     )
     try:
-        tasks = input_pipeline.load_task_table(data_dir)["tasks"]
+        task_table = input_pipeline.load_task_table(data_dir)
     except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
         raise TrainingError(str(e)) from None
+    tasks = task_table["tasks"]
+    if head.modes > 1:
+        found = task_table.get("num_modes")
+        say(
+            f"head: a mixture of {head.modes} modes per task, trained on "
+            + (
+                f"the dataset's target mixtures (up to {found} modes)"
+                if found
+                else "each task's single region as one mode (the dataset has no target_modes)"
+            )
+        )
     text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))

@@ -9,8 +9,10 @@ Pure functions over parameter pytrees, jitted by the loop in `slapjax.train`:
   learning rates, warm-up and schedule from `config.optim`.
 * `pair_loss` / `make_loss` / `make_update`: the Fréchet distance between each
   predicted region and its rectified target, averaged over the real pairs of a
-  batch; `update(state, batch, rng) -> (state, metrics)`.
-* `make_predict` / `evaluate_batches`: the held-out d_F by pair kind.
+  batch; `update(state, batch, rng) -> (state, metrics)`. With `model.modes` = K > 1
+  the distance is the mixture Wasserstein distance MW2 (`regions.mixture_wasserstein`)
+  between the predicted mixture and the target's (`target_mixture`), averaged the same way.
+* `make_predict` / `evaluate_batches`: the held-out d_F (MW2 for K > 1) by pair kind.
 
 The text tower never runs here: its embeddings are cached (`TextTables`,
 built from `slapjax.text_cache`) and gathered by task index.
@@ -79,6 +81,9 @@ def effective_rules(config) -> tuple:
 
 
 PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
+# The target mixtures, in datasets built with them: target_modes [B, T, K_max, 5] (weight,
+# mean x, y, z, sigma per mode) and target_mode_mask [B, T, K_max]. Read only when K > 1.
+MODE_FIELDS = ("target_modes", "target_mode_mask")
 
 
 def pair_mask(batch: dict, eval_pairs: str | None = None, use_heldout: bool = False) -> np.ndarray:
@@ -106,7 +111,7 @@ def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: boo
     mask = pair_mask(batch, eval_pairs, use_heldout)
     out = {k: np.asarray(batch[k]) for k in PAIR_FIELDS}
     out["pair_mask"] = mask
-    for key in ("image", "image_emb"):
+    for key in ("image", "image_emb", *MODE_FIELDS):
         if key in batch:
             out[key] = np.asarray(batch[key])
     return out
@@ -229,16 +234,56 @@ def lookup_text(text: TextTables, task_index, rng, rephrase: bool, choice=None):
     return text.embeddings[string]
 
 
-def pair_loss(mu, sigma, batch):
-    """Mean Fréchet distance over the valid pairs, and the number of pairs."""
-    d = regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+def target_mixture(batch, xp=jnp):
+    """Each pair's target as a mixture: (weights [B, T, K_max], means [B, T, K_max, 3],
+    sigmas [B, T, K_max]), in `xp` (jnp for the loss, np for evaluation).
+
+    From `target_modes` (masked modes get weight 0; the real ones are renormalised to sum to
+    1) when the batch has it, else the single target (`target_mean`, `target_sigma`) as one
+    mode. A pair with no real mode (a padding task slot) gets its single target as its one
+    mode too, so that every distance is finite before the pair mask drops it.
+    """
+    mean, sigma = xp.asarray(batch["target_mean"]), xp.asarray(batch["target_sigma"])
+    if "target_modes" not in batch:
+        return xp.ones(sigma.shape + (1,), sigma.dtype), mean[..., None, :], sigma[..., None]
+    modes = xp.asarray(batch["target_modes"])
+    weights = modes[..., 0]
+    if "target_mode_mask" in batch:
+        weights = xp.where(xp.asarray(batch["target_mode_mask"], bool), weights, 0.0)
+    weights = xp.maximum(weights, 0.0)
+    total = xp.sum(weights, axis=-1, keepdims=True)
+    empty = ~(total > 0)  # "not >": NaN totals fall back too
+    first = (xp.arange(weights.shape[-1]) == 0).astype(weights.dtype)
+    weights = xp.where(empty, first, weights / xp.where(empty, 1.0, total))
+    means = xp.where(empty[..., None], mean[..., None, :], modes[..., 1:4])
+    sigmas = xp.where(empty, sigma[..., None], modes[..., 4])
+    return weights, means, sigmas
+
+
+def pair_distances(outputs, batch, modes: int = 1):
+    """The distance [B, T] of each pair's predicted region (the head's `outputs`) to its
+    target: d_F to (target_mean, target_sigma) for K = 1 (whatever else the batch holds),
+    MW2 between the predicted and the target mixture (`target_mixture`) for K > 1."""
+    if modes == 1:
+        mu, sigma = outputs
+        return regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+    weights, mu, sigma = model.mixture_outputs(outputs, modes)
+    return regions.mixture_wasserstein(weights, mu, sigma, *target_mixture(batch))
+
+
+def pair_loss(outputs, batch, modes: int = 1):
+    """Mean distance (`pair_distances`) over the valid pairs, and the number of pairs."""
+    d = pair_distances(outputs, batch, modes)
     m = batch["pair_mask"].astype(jnp.float32)
     count = jnp.sum(m)
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
 
 
 def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
-    """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count)."""
+    """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
+
+    d_F is MW2 when `head.modes` > 1 (`pair_distances`).
+    """
 
     def loss_fn(train_params, state: TrainState, batch, rng):
         params = merge_params(train_params, state.frozen)
@@ -247,8 +292,8 @@ def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
-        mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
-        return pair_loss(mu, sigma, batch)
+        outputs = head.apply({"params": params["head"]}, e_v, e_l)
+        return pair_loss(outputs, batch, head.modes)
 
     return loss_fn
 
@@ -264,8 +309,8 @@ def make_sum_loss(clip_config, head, *, cached_images: bool):
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
-        mu, sigma = head.apply({"params": params["head"]}, e_v, e_l)
-        d = regions.frechet_distance(mu, sigma, batch["target_mean"], batch["target_sigma"])
+        outputs = head.apply({"params": params["head"]}, e_v, e_l)
+        d = pair_distances(outputs, batch, head.modes)
         m = batch["pair_mask"].astype(jnp.float32)
         return jnp.sum(d * m), jnp.sum(m)
 
@@ -332,7 +377,8 @@ def make_update(
 
 
 def make_predict(clip_config, head, *, cached_images: bool):
-    """Jitted (params, text tables, batch) -> (mu, sigma), with the description text."""
+    """Jitted (params, text tables, batch) -> the head's outputs, with the description text:
+    (mu, sigma), or (logits, mu, sigma) when `head.modes` > 1."""
 
     def predict(params, text: TextTables, batch):
         if cached_images:
@@ -346,13 +392,25 @@ def make_predict(clip_config, head, *, cached_images: bool):
 
 
 def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen")) -> dict:
-    """Mean d_F (metres) and pair counts over `batches`, for each kind of pairs."""
+    """Mean d_F (metres) and pair counts over `batches`, for each kind of pairs.
+
+    A mixture head (`predict` answers (logits, mu, sigma): K > 1) is scored by MW2 to each
+    pair's target mixture (`target_mixture`, numpy float64 `regions.mixture_wasserstein_np`)
+    under the same keys, `eval/{kind}_dF`, so that logs and result files keep their names.
+    """
     total = dict.fromkeys(pair_kinds, 0.0)
     count = dict.fromkeys(pair_kinds, 0)
     for batch in batches:
         b = device_batch(batch, eval_pairs="all")
-        mu, sigma = predict(params, text, b)
-        d = np.asarray(regions.frechet_distance(mu, sigma, b["target_mean"], b["target_sigma"]))
+        outputs = predict(params, text, b)
+        if len(outputs) == 2:  # one region per pair (K = 1): today's d_F
+            mu, sigma = outputs
+            d = regions.frechet_distance(mu, sigma, b["target_mean"], b["target_sigma"])
+            d = np.asarray(d)
+        else:
+            logits, mu, sigma = (np.asarray(x) for x in outputs)
+            weights = np.asarray(model.mixture_outputs(outputs, logits.shape[-1])[0])
+            d = regions.mixture_wasserstein_np(weights, mu, sigma, *target_mixture(b, np))
         for kind in pair_kinds:
             m = pair_mask(batch, kind)
             total[kind] += float((d * m).sum())
