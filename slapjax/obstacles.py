@@ -17,6 +17,14 @@ and hence the hull, contains the whole disc rather than an inscribed polygon
 that would cut a sliver off every region. Hull and union are computed by
 scipy (ConvexHull) and shapely (buffer, unary_union), not by hand.
 
+Mixture regions (a run with `model.modes` = K > 1): every mode of every task
+is a region of its own, and the obstacle bounds them all: the discs of the
+modes with weight >= MODE_MIN_WEIGHT (0.05: a mode lighter than that is a
+component the model all but switched off; each task keeps its heaviest mode
+whatever its weight, so no task drops out) go into the hull and the union.
+`task_obstacle` takes mu [T, K, 3], sigma [T, K] and weights [T, K] for them;
+with [T, 3] and [T] (one region per task) it is exactly the unimodal algorithm.
+
 Everything here takes (mu, sigma) arrays and is pure geometry; `from_image`
 wraps a `slapjax.run.Run` for the whole algorithm from one image. Polygons
 are in the egocentric frame of the image (x forward, y left) unless a camera
@@ -35,6 +43,7 @@ from slapjax import geometry
 
 SIGMA_BOUND = 2.0  # standard deviations; about 86% of an isotropic 2D Gaussian's mass
 NUM_POINTS = 48  # polygon vertices per bounded region
+MODE_MIN_WEIGHT = 0.05  # lighter modes of a mixture are left out of the obstacle (module doc)
 
 
 def _check_regions(mu, sigma) -> tuple[np.ndarray, np.ndarray]:
@@ -49,6 +58,32 @@ def _check_regions(mu, sigma) -> tuple[np.ndarray, np.ndarray]:
     if not (np.all(np.isfinite(mu)) and np.all(np.isfinite(sigma)) and np.all(sigma > 0)):
         raise ValueError(f"regions must be finite with sigma > 0, got mu={mu}, sigma={sigma}")
     return mu[:, :2], sigma
+
+
+def flatten_modes(mu, sigma, weights, min_weight: float = MODE_MIN_WEIGHT):
+    """The discs of a mixture prediction: (mu [N, 2], sigma [N], task [N], weight [N]).
+
+    mu [T, K, 2|3], sigma [T, K], weights [T, K]: the modes with weight >= min_weight, and
+    each task's heaviest mode whatever its weight, in task order then mode order.
+    """
+    mu = np.asarray(mu, np.float64)
+    sigma = np.asarray(sigma, np.float64)
+    weights = np.asarray(weights, np.float64)
+    if mu.ndim != 3 or mu.shape[2] not in (2, 3):
+        raise ValueError(f"mixture mu must be [T, K, 2] or [T, K, 3], got {mu.shape}")
+    if sigma.shape != mu.shape[:2] or weights.shape != mu.shape[:2]:
+        raise ValueError(
+            f"mixture sigma and weights must be [T, K] = {list(mu.shape[:2])}, got "
+            f"{list(sigma.shape)} and {list(weights.shape)}"
+        )
+    if mu.shape[0] == 0 or mu.shape[1] == 0:
+        raise ValueError("a task obstacle needs at least one region")
+    if not np.all(np.isfinite(weights)):
+        raise ValueError(f"mode weights must be finite, got {weights}")
+    keep = weights >= min_weight
+    keep[np.arange(len(weights)), np.argmax(weights, axis=1)] = True
+    task = np.nonzero(keep)[0]
+    return mu[keep], sigma[keep], task, weights[keep]
 
 
 def discretize(mu, sigma, sigma_bound: float = SIGMA_BOUND, num_points: int = NUM_POINTS):
@@ -87,6 +122,8 @@ class TaskObstacle:
     sigma_bound: float
     origin: np.ndarray | None = None  # camera centre [3] in the world (None: ego only)
     yaw: float | None = None
+    tasks: np.ndarray | None = None  # [T'] the task of each region (a mixture: several per task)
+    weights: np.ndarray | None = None  # [T'] each region's mode weight (1 for one region a task)
 
     # -- shapes --------------------------------------------------------------
 
@@ -153,11 +190,21 @@ def task_obstacle(
     num_points: int = NUM_POINTS,
     origin=None,
     yaw=None,
+    weights=None,
+    min_weight: float = MODE_MIN_WEIGHT,
 ) -> TaskObstacle:
     """Algorithm 1 from predicted regions: mu [T, 2|3] (ego), sigma [T] -> TaskObstacle.
 
+    A mixture: mu [T, K, 2|3], sigma [T, K] and `weights` [T, K]; every mode with weight
+    >= min_weight (and each task's heaviest) is a bounded region (`flatten_modes`).
     Pass the image's camera pose (origin [3], yaw) to get world-frame shapes too.
     """
+    if np.ndim(mu) == 3:
+        if weights is None:
+            raise ValueError("a mixture's task obstacle (mu [T, K, 3]) needs weights [T, K]")
+        mu, sigma, tasks, kept = flatten_modes(mu, sigma, weights, min_weight)
+    else:
+        tasks, kept = None, None
     centres, sig = _check_regions(mu, sigma)
     points = discretize(centres, sig, sigma_bound, num_points)
     return TaskObstacle(
@@ -168,6 +215,8 @@ def task_obstacle(
         sigma_bound=float(sigma_bound),
         origin=None if origin is None else np.asarray(origin, np.float64),
         yaw=None if yaw is None else float(yaw),
+        tasks=np.arange(len(centres)) if tasks is None else tasks,
+        weights=np.ones(len(centres)) if kept is None else kept,
     )
 
 
@@ -179,12 +228,21 @@ def from_image(
     num_points: int = NUM_POINTS,
     origin=None,
     yaw=None,
+    min_weight: float = MODE_MIN_WEIGHT,
 ) -> TaskObstacle:
     """Algorithm 1 end to end: one image [H, W, 3] and a task set -> TaskObstacle.
 
-    `model` is a `slapjax.run.Run` (anything with `predict(images, texts)`).
+    `model` is a `slapjax.run.Run` (anything with `predict(images, texts)`); one with
+    `modes` > 1 answers with `predict_modes(images, texts)` -> (weights [B, T, K],
+    mu [B, T, K, 3], sigma [B, T, K]) and the obstacle bounds every mode (`min_weight`).
     """
     if not tasks:
         raise ValueError("from_image needs at least one task")
-    mu, sigma = model.predict(np.asarray(image_uint8)[None], list(tasks))
+    images = np.asarray(image_uint8)[None]
+    if int(getattr(model, "modes", 1)) > 1:
+        w, mu, sigma = model.predict_modes(images, list(tasks))
+        return task_obstacle(
+            mu[0], sigma[0], sigma_bound, num_points, origin, yaw, w[0], min_weight
+        )
+    mu, sigma = model.predict(images, list(tasks))
     return task_obstacle(mu[0], sigma[0], sigma_bound, num_points, origin=origin, yaw=yaw)

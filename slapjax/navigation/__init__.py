@@ -35,16 +35,31 @@ A task obstacle (`slapjax.obstacles`, built by `task_obstacles`) can be passed
 as a region to avoid: the cells within the robot radius (plus margin) of it are
 blocked.
 
-The package: grid, planner, episodes (views, episodes, starts, summary),
-task_obstacles, plots, report (navigation.json and .md), cli (the command);
-`navigate(workdir, ...)` runs it all and returns the episodes and the summary.
+Mixture regions (`modes`): a run with model.modes = K > 1 goes to the nearest
+(by path length) reachable mode of weight >= 0.2, and its task obstacle bounds
+every mode of weight >= 0.05. A task whose take did it at two or more stations
+(the ground truth's takes[].modes) succeeds at any of them (within 0.3 m of
+where the person stood there). `--mixture-workdir RUN2` navigates a second run
+on the same episodes (same tasks, starts and views) and navigation.json gains
+`modes` (success and SPL of both runs on multi-station and on single-station
+tasks, with paired counts and McNemar's exact test) and `mixture` (the second
+run's summary and episodes). A unimodal run alone on kitchens without
+multi-station tasks navigates and reports exactly as before.
+
+The package: grid, planner, episodes (views, episodes, starts, summary), modes
+(mixture goals, true stations, the comparison), task_obstacles, plots, report
+(navigation.json and .md), cli (the command); `navigate(workdir, ...)` runs it
+all and returns the episodes and the summary.
 """
 
 from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from slapjax import input_pipeline
+from slapjax.navigation import modes
 from slapjax.navigation.episodes import (
     CAMERA_HEIGHT,
     CAMERA_PITCH,
@@ -82,6 +97,7 @@ from slapjax.navigation.task_obstacles import (
 from slapjax.run import Run
 from slapjax.selection import Selection
 from slapjax.sim import ground_truth
+from slapjax.sim.render import render_view
 
 __all__ = [
     "CAMERA_HEIGHT",
@@ -102,6 +118,7 @@ __all__ = [
     "grid_from_boxes",
     "grid_from_kitchen",
     "grid_from_occupancy",
+    "modes",
     "navigate",
     "nearest_keystep_tasks",
     "obstacle_demo",
@@ -130,12 +147,42 @@ def _synthetic_root(config) -> str:
     )
 
 
-def _command(workdir, episodes, seed, out, root, plots, radius, start) -> str:
+def _command(workdir, episodes, seed, out, root, plots, radius, start, mixture=None) -> str:
     """The command line that runs what a `navigate(...)` call ran (for the report)."""
     flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
     flags += [f"--out {out}"] + ([f"--root {root}"] if root else [])
     flags += [f"--plots {plots}", f"--radius {radius:g}", f"--start {start}"]
+    flags += [f"--mixture-workdir {mixture}"] if mixture else []
     return "python -m slapjax navigate " + " ".join(flags)
+
+
+def _unseen_tasks(config) -> tuple[dict, list[str], list[dict]]:
+    """(task table, held-in kitchens, their unseen task-table rows) of a run's dataset."""
+    table = input_pipeline.load_task_table(config.data.dir)
+    held_in = sorted(set(Selection.from_config(config).kitchens_of(table)))
+    tasks = [t for t in table["tasks"] if not t["seen"] and t["kitchen"] in held_in]
+    return table, held_in, tasks
+
+
+def _same_tasks(a: list[dict], b: list[dict]) -> bool:
+    def key(t):
+        return (t["index"], t["kitchen"], t.get("take_name"), str(t["task_id"]), t["description"])
+
+    return [key(t) for t in a] == [key(t) for t in b]
+
+
+class _Views:
+    """The renderer, remembering each view: a second run navigates the same episodes from
+    the same images without rendering them again."""
+
+    def __init__(self):
+        self.images = {}
+
+    def __call__(self, kitchen, T, size):
+        key = (kitchen.key, np.asarray(T, np.float64).tobytes(), int(size))
+        if key not in self.images:
+            self.images[key] = render_view(kitchen, T, size)
+        return self.images[key]
 
 
 def navigate(
@@ -150,6 +197,7 @@ def navigate(
     start: str = "station",
     command: str | None = None,
     progress: bool = True,
+    mixture: str | None = None,
 ) -> tuple[list[Episode], dict]:
     """Navigation episodes of the trained run in `workdir`: (episodes, summary).
 
@@ -159,6 +207,11 @@ def navigate(
     navigation.json and navigation.md there, with `plots` episode figures and
     the task-obstacle figure; `command` is the command line the report names
     (default: the flags equivalent to this call).
+
+    `mixture`: a second run folder (normally the mixture run) navigated on the same
+    episodes; it must have the same unseen tasks in the same held-in kitchens. Then,
+    and when some episode's task is a multi-station one, the summary gains "modes"
+    (`modes.compare`; navigation.json's top-level `modes`).
     """
     if episodes < 1:
         raise NavigationError(f"--episodes must be >= 1, got {episodes}")
@@ -168,55 +221,100 @@ def navigate(
         truth = ground_truth.load(root or _synthetic_root(config))
     except ground_truth.GroundTruthError as e:
         raise NavigationError(f"{e}; navigation needs the synthetic kitchens") from e
-    table = input_pipeline.load_task_table(config.data.dir)
-    held_in = sorted(set(Selection.from_config(config).kitchens_of(table)))
-    tasks = [t for t in table["tasks"] if not t["seen"] and t["kitchen"] in held_in]
+    table, held_in, tasks = _unseen_tasks(config)
     if not tasks:
         raise NavigationError(f"{config.data.dir}: no unseen task in a held-in kitchen ({held_in})")
+    mix_run = None
+    if mixture is not None:
+        mix_run = Run.from_workdir(mixture)
+        _, mix_held_in, mix_tasks = _unseen_tasks(mix_run.config)
+        if mix_held_in != held_in or not _same_tasks(tasks, mix_tasks):
+            raise NavigationError(
+                f"--mixture-workdir {mixture}: its held-in kitchens and unseen tasks "
+                f"({len(mix_held_in)} kitchens, {len(mix_tasks)} tasks, from "
+                f"{mix_run.config.data.dir}) are not those of --workdir {workdir} "
+                f"({len(held_in)}, {len(tasks)}, from {config.data.dir}); compare runs trained "
+                "on the same dataset and selection"
+            )
+    # Multi-station tasks: their take did them at two or more stations (ground truth).
+    true_modes = {}
+    for t in tasks:
+        if t["kitchen"] in truth.kitchens:
+            stations = modes.true_stations(truth.raw, truth.kitchens, t)
+            if len(stations) > 1:
+                true_modes[t["index"]] = stations
     image_size = int(config.data.image_size)
     if out is not None:
         os.makedirs(out, exist_ok=True)
-    result = run_episodes(
-        run,
-        truth.kitchens,
-        truth.heights,
-        tasks,
-        episodes=episodes,
-        seed=seed,
-        image_size=image_size,
-        radius=radius,
-        keep_images=plots if out is not None else 0,
-        progress=progress,
-        start_mode=start,
-    )
+    views = _Views() if mix_run is not None else None
+
+    def episodes_of(model):
+        return run_episodes(
+            model,
+            truth.kitchens,
+            truth.heights,
+            tasks,
+            episodes=episodes,
+            seed=seed,
+            image_size=image_size,
+            radius=radius,
+            render=views,
+            keep_images=plots if out is not None else 0,
+            progress=progress,
+            start_mode=start,
+            true_modes=true_modes,
+        )
+
+    result = episodes_of(run)
+    mix_result = None if mix_run is None else episodes_of(mix_run)
     summary = summarize(result)
+    modes_entry = None
+    if mix_run is not None or any(e.true_modes is not None for e in result):
+        info = {"unimodal": {"workdir": workdir, "modes": modes.num_modes(run)}}
+        if mix_run is not None:
+            info["mixture"] = {"workdir": mixture, "modes": modes.num_modes(mix_run)}
+        modes_entry = modes.compare(result, mix_result, info)
+        summary["modes"] = modes_entry
     if out is None:
         return result, summary
 
     figures = []
-    for i, e in enumerate(result[:plots]):
-        kitchen = truth.kitchens[e.kitchen]
-        p = os.path.join(out, f"episode_{i:02d}.png")
-        plot_episode(e, kitchen, grid_from_kitchen(kitchen, radius=radius), p)
-        figures.append(p)
+    for i in range(min(plots, len(result))):
+        for suffix, eps in (("", result), ("_mixture", mix_result)):
+            if eps is None:
+                continue
+            kitchen = truth.kitchens[eps[i].kitchen]
+            p = os.path.join(out, f"episode_{i:02d}{suffix}.png")
+            plot_episode(eps[i], kitchen, grid_from_kitchen(kitchen, radius=radius), p)
+            figures.append(p)
     # The task obstacle in the first held-in kitchen with a stove task and a sink task.
-    demo = None
+    demos = {}
     found = demo_tasks([k for k in held_in if k in truth.kitchens], table["tasks"], truth.keysteps)
     if found is not None:
         key, nearest = found
-        demo = obstacle_demo(
-            run,
-            truth.kitchens[key],
-            nearest,
-            image_size=image_size,
-            height=truth.heights.get(key, CAMERA_HEIGHT),
-            radius=radius,
-        )
-        p = os.path.join(out, "task_obstacle.png")
-        plot_obstacle(demo, truth.kitchens[key], p, ", and ".join(t for t, _ in TASK_SET))
-        figures.append(p)
+        stations = [true_modes.get(t["index"]) for t in nearest]
+        centres = [None if s is None else np.stack([c for _, c in s]) for s in stations]
+        for suffix, model in (("", run), ("_mixture", mix_run)):
+            if model is None:
+                continue
+            demo = obstacle_demo(
+                model,
+                truth.kitchens[key],
+                nearest,
+                image_size=image_size,
+                height=truth.heights.get(key, CAMERA_HEIGHT),
+                radius=radius,
+                render=views,
+                true_modes=centres,
+            )
+            p = os.path.join(out, f"task_obstacle{suffix}.png")
+            plot_obstacle(demo, truth.kitchens[key], p, ", and ".join(t for t, _ in TASK_SET))
+            figures.append(p)
+            demos[suffix] = demo
+    demo = demos.get("")
     setup = {
-        "command": command or _command(workdir, episodes, seed, out, root, plots, radius, start),
+        "command": command
+        or _command(workdir, episodes, seed, out, root, plots, radius, start, mixture),
         "workdir": workdir,
         "step": run.step,
         "seed": seed,
@@ -228,5 +326,19 @@ def navigate(
         "success_radius": SUCCESS_RADIUS,
         "task_obstacle": None if demo is None else demo_summary(demo),
     }
-    write_report(out, summary, [e.summary() for e in result], setup, figures)
+    mixture_entry = None
+    if mix_run is not None:
+        setup["task_obstacle_mixture"] = (
+            demo_summary(demos["_mixture"]) if "_mixture" in demos else None
+        )
+        mixture_entry = {
+            "workdir": mixture,
+            "step": mix_run.step,
+            "modes": modes.num_modes(mix_run),
+            "summary": summarize(mix_result),
+            "episodes": [e.summary() for e in mix_result],
+        }
+    plain = {k: v for k, v in summary.items() if k != "modes"}
+    rows = [e.summary() for e in result]
+    write_report(out, plain, rows, setup, figures, modes=modes_entry, mixture=mixture_entry)
     return result, summary

@@ -34,6 +34,18 @@ def main(argv=None) -> int:
         "the demonstrations' still frames do (default), or anywhere on the "
         "free floor with any heading",
     )
+    parser.add_argument(
+        "--mixture-workdir",
+        default=None,
+        metavar="DIR",
+        help="a second run folder, normally the mixture run (model.modes > 1, e.g. "
+        "runs/synthetic_modes), navigated on the same episodes (same tasks, starts and "
+        "views) as --workdir's run; it must have the same unseen tasks in the same held-in "
+        "kitchens. navigation.json gains `modes` (success and SPL of --workdir's run as "
+        "'unimodal' and this one as 'mixture', on multi-station and on single-station "
+        "tasks, paired) and `mixture` (its summary and episodes); its figures are "
+        "*_mixture.png",
+    )
     args = parser.parse_args(argv)
     # The run folder holds its experiment's config: --exp only names the default folder.
     workdir = args.workdir or os.path.join("runs", args.exp)
@@ -50,6 +62,7 @@ def main(argv=None) -> int:
             radius=args.radius,
             start=args.start,
             command=command,
+            mixture=args.mixture_workdir,
         )
     except (
         navigation.NavigationError,

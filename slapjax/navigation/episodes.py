@@ -5,6 +5,10 @@ a slight downward pitch, as the training frames are), the model predicts the
 task's region, the goal is the reachable cell nearest the predicted mean, and
 the planner finds a path to it. Success, SPL and the other metrics are
 defined in `slapjax.navigation`'s docstring; `summarize` computes them.
+
+A mixture run predicts several modes: the goal is the nearest reachable heavy one
+(`modes.choose_goal`). A task done at several stations (`true_modes`) succeeds at
+any of them (`modes`' docstring).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from slapjax import geometry, obstacles
+from slapjax.navigation import modes
 from slapjax.navigation.grid import ROBOT_RADIUS, NavigationError, grid_from_kitchen
 from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
 from slapjax.sim import ground_truth, motion
@@ -55,11 +60,25 @@ class Episode:
     collision: bool
     clearance: float
     image: np.ndarray | None = None
+    # A mixture run's modes (weights [K], means [K, 2] world, sigmas [K]) and the one it
+    # went to; None for a unimodal run (pred_mean and pred_sigma are its one region).
+    pred_modes: tuple | None = None
+    goal_mode: int | None = None
+    # A multi-station task: its stations and their true centres [M, 2] (None: one station,
+    # the task table's region true_mean / true_sigma).
+    true_stations: tuple | None = None
+    true_modes: np.ndarray | None = None
+
+    def pred_error(self) -> float:
+        """Distance from the predicted mean navigated to, to the (nearest) true centre."""
+        if self.true_modes is None:
+            return float(np.linalg.norm(self.pred_mean - self.true_mean))
+        return float(np.min(np.linalg.norm(self.true_modes - self.pred_mean, axis=-1)))
 
     def summary(self) -> dict:
-        """The episode's row of navigation.json."""
+        """The episode's row of navigation.json (mode keys only for mixtures / multi-station)."""
         p = self.plan.length if self.plan.reachable else None
-        return {
+        row = {
             "kitchen": self.kitchen,
             "task_index": self.task_index,
             "task": self.task,
@@ -69,7 +88,7 @@ class Episode:
             "true_sigma": round(self.true_sigma, 4),
             "pred_mean": np.round(self.pred_mean, 3).tolist(),
             "pred_sigma": round(self.pred_sigma, 4),
-            "pred_error": round(float(np.linalg.norm(self.pred_mean - self.true_mean)), 4),
+            "pred_error": round(self.pred_error(), 4),
             "goal_in_region": self.goal_in_region,
             "reachable": self.plan.reachable,
             "reason": self.plan.reason,
@@ -81,6 +100,21 @@ class Episode:
             "collision": self.collision,
             "clearance": round(self.clearance, 4),
         }
+        if self.pred_modes is not None:
+            w, m, sg = self.pred_modes
+            row["pred_modes"] = [
+                {
+                    "weight": round(float(a), 4),
+                    "mean": np.round(b, 3).tolist(),
+                    "sigma": round(float(c), 4),
+                }
+                for a, b, c in zip(w, m, sg, strict=True)
+            ]
+            row["goal_mode"] = self.goal_mode
+        if self.true_modes is not None:
+            row["true_stations"] = list(self.true_stations)
+            row["true_modes"] = np.round(self.true_modes, 3).tolist()
+        return row
 
 
 def spl_term(success: bool, path_length, shortest: float) -> float:
@@ -109,48 +143,65 @@ def run_episode(
     sigma_bound: float = obstacles.SIGMA_BOUND,
     render=None,
     keep_image: bool = False,
+    true_modes=None,
+    min_weight: float = modes.MIN_WEIGHT,
 ) -> Episode:
-    """One episode: view -> predicted region -> goal -> path -> checks.
+    """One episode: view -> predicted region(s) -> goal -> path -> checks.
 
     `render(kitchen, T_world_rgb, image_size) -> uint8 [S, S, 3]` defaults to the
-    synthetic renderer; `model` is anything with `predict(images, texts)`.
+    synthetic renderer; `model` is anything with `predict(images, texts)` (and with
+    `modes` > 1, `predict_modes`). true_modes: a multi-station task's [(station, centre
+    [2])] (two or more); the episode then succeeds at any of them.
     """
     render = render_view if render is None else render
     T = robot_camera(start_xy, start_yaw, camera_height)
     image = render(kitchen, T, image_size)
     origin, yaw = geometry.ego_frame(T)
-    mu, sigma = model.predict(np.asarray(image)[None], [task])
-    pred_mean = geometry.ego_to_world(np.asarray(mu[0, 0], np.float64), origin, yaw)[:2]
-    pred_sigma = float(sigma[0, 0])
+    weights, mu, sigma = modes.predicted_modes(model, image, [task])
+    means = np.stack(
+        [geometry.ego_to_world(np.asarray(m, np.float64), origin, yaw)[:2] for m in mu[0]]
+    )
     true_mean = np.asarray(true_mean, np.float64)[:2]
 
-    # The goal: the reachable cell nearest the predicted mean (inside the region when one is).
-    found = planner.nearest_reachable(start_xy, pred_mean)
+    # The goal: the reachable cell nearest the predicted mean (inside the region when one is)
+    # of the nearest reachable heavy mode.
+    found = modes.choose_goal(planner, start_xy, means, weights[0], min_weight)
+    k_goal = int(np.argmax(weights[0])) if found is None else found[0]
+    pred_mean, pred_sigma = means[k_goal], float(sigma[0, k_goal])
     if found is None:
         plan = PlanResult(False, planner.start_problem(start_xy) or "no reachable cell")
         goal_in_region = False
     else:
-        goal, d_goal = found
+        _, goal, d_goal = found
         goal_in_region = d_goal <= sigma_bound * pred_sigma
         plan = planner.plan(start_xy, goal)
 
-    r_succ = success_radius(true_sigma)
-    shortest = planner.shortest_to_disc(start_xy, true_mean, r_succ)
-    best = planner.nearest_reachable(start_xy, true_mean, within=r_succ)
+    # The truth: the task table's region, or each true station's disc.
+    if true_modes is None:
+        targets = [(true_mean, success_radius(true_sigma))]
+    else:
+        targets = [(np.asarray(c, np.float64)[:2], SUCCESS_RADIUS) for _, c in true_modes]
+    lengths = [planner.shortest_to_disc(start_xy, c, r) for c, r in targets]
+    nearest = int(np.argmin(lengths))
+    shortest = lengths[nearest]
+    centre, r_succ = targets[nearest]
+    best = planner.nearest_reachable(start_xy, centre, within=r_succ)
     shortest_path = None
     if best is not None:
         # The cell of the disc nearest in path length, not in straight line.
         dist = planner.distances_from(start_xy)
-        d = np.linalg.norm(planner.grid.centres() - true_mean, axis=-1)
+        d = np.linalg.norm(planner.grid.centres() - centre, axis=-1)
         k = np.unravel_index(int(np.argmin(np.where(d <= r_succ, dist, np.inf))), d.shape)
         shortest_path = planner.plan(start_xy, planner.grid.centre(k)).path
 
     if plan.reachable:
-        final = float(np.linalg.norm(plan.path[-1] - true_mean))
+        ends = [float(np.linalg.norm(plan.path[-1] - c)) for c, _ in targets]
+        final = min(ends)
+        success = any(e <= r for e, (_, r) in zip(ends, targets, strict=True))
         collision = collides(plan.path, planner.grid)
         clearance = path_clearance(plan.path, planner.grid)
     else:
-        final, collision, clearance = float("inf"), False, float("nan")
+        final, collision, clearance, success = float("inf"), False, float("nan"), False
     return Episode(
         kitchen=kitchen.key,
         task_index=int(task_index),
@@ -166,24 +217,46 @@ def run_episode(
         shortest=shortest,
         shortest_path=shortest_path,
         final_distance=final,
-        success=bool(plan.reachable and final <= r_succ),
+        success=bool(success),
         collision=bool(collision),
         clearance=clearance,
         image=np.asarray(image) if keep_image else None,
+        pred_modes=None if modes.num_modes(model) == 1 else (weights[0], means, sigma[0]),
+        goal_mode=None if modes.num_modes(model) == 1 else k_goal,
+        true_stations=None if true_modes is None else tuple(n for n, _ in true_modes),
+        true_modes=None if true_modes is None else np.stack([t[0] for t in targets]),
     )
 
 
+def _far_from(xy, targets) -> bool:
+    """Whether `xy` is at least MIN_START_DISTANCE from every target [M, 2|3] (or one [2|3])."""
+    targets = np.asarray(targets, np.float64)
+    rows = targets[None] if targets.ndim == 1 else targets
+    return all(np.linalg.norm(xy - t[:2]) >= MIN_START_DISTANCE for t in rows)
+
+
+def _connected(planner: Planner, xy, targets, r_succ: float) -> bool:
+    """Whether some target's success disc is reachable from `xy`."""
+    targets = np.asarray(targets, np.float64)
+    rows = targets[None] if targets.ndim == 1 else targets
+    return any(np.isfinite(planner.shortest_to_disc(xy, t, r_succ)) for t in rows)
+
+
 def sample_start(planner: Planner, true_mean, r_succ: float, rng, tries: int = 200):
-    """A random passable cell centre connected to the true region and away from it, and a yaw."""
+    """A random passable cell centre connected to the true region and away from it, and a yaw.
+
+    true_mean: one centre [2|3], or a multi-station task's centres [M, 2|3] (away from all,
+    connected to one).
+    """
     ok = np.argwhere(planner.grid.passable)
     if len(ok) == 0:
         return None
     for _ in range(tries):
         cell = tuple(ok[int(rng.integers(len(ok)))])
         xy = planner.grid.centre(cell)
-        if np.linalg.norm(xy - np.asarray(true_mean)[:2]) < MIN_START_DISTANCE:
+        if not _far_from(xy, true_mean):
             continue
-        if np.isfinite(planner.shortest_to_disc(xy, true_mean, r_succ)):
+        if _connected(planner, xy, true_mean, r_succ):
             return xy, float(rng.uniform(-np.pi, np.pi))
     return None
 
@@ -203,18 +276,19 @@ def sample_station_start(
     these are the views the model was trained on; a random pose on the open
     floor (`sample_start`) shows the room from places no demonstration stood.
     The spot and heading are jittered so that episodes do not repeat views.
+    true_mean: as `sample_start`'s.
     """
     names = list(kitchen.stations)
     for i in rng.permutation(len(names)):
         station = kitchen.stations[names[int(i)]]
         xy = np.asarray(station.stand, np.float64)[:2] + rng.uniform(-jitter, jitter, 2)
-        if np.linalg.norm(xy - np.asarray(true_mean)[:2]) < MIN_START_DISTANCE:
+        if not _far_from(xy, true_mean):
             continue
         found = planner.nearest_reachable(xy, xy, within=0.2)
         if found is None:
             continue
         xy = np.asarray(found[0], np.float64)
-        if np.isfinite(planner.shortest_to_disc(xy, true_mean, r_succ)):
+        if _connected(planner, xy, true_mean, r_succ):
             return xy, station.facing_yaw() + float(rng.uniform(-yaw_jitter, yaw_jitter))
     return None
 
@@ -233,11 +307,16 @@ def run_episodes(
     keep_images: int = 0,
     progress: bool = True,
     start_mode: str = "station",
+    true_modes: dict | None = None,
+    min_weight: float = modes.MIN_WEIGHT,
 ) -> list[Episode]:
     """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
 
     `start_mode`: "station" starts at another station's standing spot facing it
     (`sample_station_start`), "free" anywhere on the free floor with any heading.
+    true_modes: {task index: [(station, centre [2])]} (`modes.true_stations`); a task with
+    two or more is a multi-station task (its starts keep away from all of its stations).
+    The episodes (tasks, starts) depend on the seed and the tasks only, not on the model.
     """
     if start_mode not in START_MODES:
         raise NavigationError(f"start mode must be one of {START_MODES}, got {start_mode!r}")
@@ -261,11 +340,16 @@ def run_episodes(
         if kitchen.key not in planners:
             planners[kitchen.key] = Planner(grid_from_kitchen(kitchen, radius=radius))
         planner = planners[kitchen.key]
-        r_succ = success_radius(t["sigma"])
-        if start_mode == "station":
-            start = sample_station_start(planner, kitchen, t["mean"], r_succ, rng)
+        stations = (true_modes or {}).get(t["index"])
+        stations = stations if stations is not None and len(stations) > 1 else None
+        if stations is None:
+            r_succ, targets = success_radius(t["sigma"]), t["mean"]
         else:
-            start = sample_start(planner, t["mean"], r_succ, rng)
+            r_succ, targets = SUCCESS_RADIUS, np.stack([c for _, c in stations])
+        if start_mode == "station":
+            start = sample_station_start(planner, kitchen, targets, r_succ, rng)
+        else:
+            start = sample_start(planner, targets, r_succ, rng)
         if start is None:
             continue
         out.append(
@@ -283,6 +367,8 @@ def run_episodes(
                 camera_height=heights.get(kitchen.key, CAMERA_HEIGHT),
                 render=render,
                 keep_image=len(out) < keep_images,
+                true_modes=stations,
+                min_weight=min_weight,
             )
         )
         bar.update(1)

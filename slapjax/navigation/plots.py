@@ -2,7 +2,9 @@
 
 Both draw the kitchen from above with `slapjax.sim.draw.draw_kitchen`, under a
 grey layer of the cells the robot's inflated footprint keeps it out of, with
-the robot's own view beside the map.
+the robot's own view beside the map. A mixture run's episode draws every
+predicted mode with its weight as a label (the one it went to in red, the others
+in purple); a multi-station task draws every true station's success disc.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from slapjax import files
-from slapjax.navigation.episodes import Episode, success_radius
+from slapjax.navigation.episodes import SUCCESS_RADIUS, Episode, success_radius
 from slapjax.navigation.grid import Grid
 from slapjax.sim.draw import draw_kitchen
 
@@ -72,6 +74,25 @@ def _view(fig, image):
     iax.axis("off")
 
 
+def _draw_modes(ax, e: Episode):
+    """Every predicted mode: 1σ and 2σ discs, its mean, its weight; the goal's mode in red."""
+    weights, means, sigmas = e.pred_modes
+    labelled = set()
+    for k, (w, m, s) in enumerate(zip(weights, means, sigmas, strict=True)):
+        goal = k == e.goal_mode
+        colour = "tab:red" if goal else "tab:purple"
+        which = "the goal's mode" if goal else "other modes"
+        for n, a in ((1, 0.25), (2, 0.12)):
+            label = "_" if (goal, n) in labelled else f"predicted {n}σ ({which})"
+            labelled.add((goal, n))
+            _circle(ax, m, n * s, color=colour, alpha=a * (0.4 + 0.6 * float(w)), label=label)
+        ax.plot(*m, "x", color=colour, ms=8, mew=2)
+        ax.annotate(
+            f"w={float(w):.2f}", m, xytext=(5, 4), textcoords="offset points", fontsize=7,
+            color=colour,
+        )  # fmt: skip
+
+
 def plot_episode(e: Episode, kitchen, grid: Grid, path: str) -> None:
     """The map of one episode (paths, goal, true and predicted regions, start) and its view."""
     fig, ax = _figure()
@@ -83,21 +104,33 @@ def plot_episode(e: Episode, kitchen, grid: Grid, path: str) -> None:
     if e.plan.reachable:
         ax.plot(*e.plan.path.T, "-", color="tab:blue", lw=2, label="robot path")
         ax.plot(*e.plan.goal, "s", color="tab:blue", ms=6, label="goal")
-    _circle(
-        ax,
-        e.true_mean,
-        success_radius(e.true_sigma),
-        fill=False,
-        ec="tab:green",
-        lw=1.5,
-        label="success disc (true)",
-    )
-    ax.plot(*e.true_mean, "*", color="tab:green", ms=10)
-    for k, a in ((1, 0.25), (2, 0.12)):
+    if e.true_modes is None:
         _circle(
-            ax, e.pred_mean, k * e.pred_sigma, color="tab:red", alpha=a, label=f"predicted {k}σ"
+            ax,
+            e.true_mean,
+            success_radius(e.true_sigma),
+            fill=False,
+            ec="tab:green",
+            lw=1.5,
+            label="success disc (true)",
         )
-    ax.plot(*e.pred_mean, "x", color="tab:red", ms=8, mew=2)
+        ax.plot(*e.true_mean, "*", color="tab:green", ms=10)
+    else:
+        for i, (name, c) in enumerate(zip(e.true_stations, e.true_modes, strict=True)):
+            label = f"success discs (true, {len(e.true_modes)} stations)" if i == 0 else "_"
+            _circle(ax, c, SUCCESS_RADIUS, fill=False, ec="tab:green", lw=1.5, label=label)
+            ax.plot(*c, "*", color="tab:green", ms=10)
+            ax.annotate(
+                name, c, xytext=(4, -10), textcoords="offset points", fontsize=7, color="tab:green"
+            )
+    if e.pred_modes is None:
+        for k, a in ((1, 0.25), (2, 0.12)):
+            _circle(
+                ax, e.pred_mean, k * e.pred_sigma, color="tab:red", alpha=a, label=f"predicted {k}σ"
+            )
+        ax.plot(*e.pred_mean, "x", color="tab:red", ms=8, mew=2)
+    else:
+        _draw_modes(ax, e)
     _robot(ax, e.start, e.start_yaw, "start")
     verdict = "success" if e.success else "miss"
     ax.set_title(
@@ -122,21 +155,27 @@ def plot_obstacle(demo: dict, kitchen, path: str, title: str) -> None:
         ax.plot(*np.asarray(poly.exterior.coords).T, color="tab:red", lw=1, label="_")
     ax.plot([], [], color="tab:red", lw=1, label="bounded regions (union)")
     ax.plot([], [], "x", color="tab:red", ms=7, mew=2, label="predicted means")
-    for i, (m, s) in enumerate(demo["true"]):
-        _circle(
-            ax,
-            m,
-            success_radius(s),
-            fill=False,
-            ec="tab:green",
-            lw=1.5,
-            label="true region (success disc)" if i == 0 else "_",
+    true_modes = demo.get("true_modes") or [None] * len(demo["true"])
+    for i, ((m, s), stations) in enumerate(zip(demo["true"], true_modes, strict=True)):
+        # A multi-station task: every station's disc instead of the task table's one region.
+        discs = (
+            [(m, success_radius(s))]
+            if stations is None
+            else [(c, SUCCESS_RADIUS) for c in stations]
         )
-        ax.plot(*m, "*", color="tab:green", ms=9)
-    for c, text in zip(obs.to_world(obs.centres), demo["texts"], strict=True):
+        for j, (c, r) in enumerate(discs):
+            label = "true region (success disc)" if i == 0 and j == 0 else "_"
+            _circle(ax, c, r, fill=False, ec="tab:green", lw=1.5, label=label)
+            ax.plot(*c, "*", color="tab:green", ms=9)
+    mixture = demo.get("modes", 1) > 1
+    tasks = range(len(obs.centres)) if obs.tasks is None else obs.tasks
+    for i, (c, t) in enumerate(zip(obs.to_world(obs.centres), tasks, strict=True)):
         ax.plot(*c, "x", color="tab:red", ms=8, mew=2)
+        label = f"“{demo['texts'][int(t)]}”"
+        if mixture:
+            label += f" w={float(obs.weights[i]):.2f}"
         ax.annotate(
-            f"“{text}”", c, xytext=(4, 4), textcoords="offset points", fontsize=7, color="tab:red"
+            label, c, xytext=(4, 4), textcoords="offset points", fontsize=7, color="tab:red"
         )
     if demo["direct"] is not None:
         ax.plot(*demo["direct"].path.T, ":", color="0.3", lw=1.5, label="path ignoring it")

@@ -4,6 +4,7 @@ The paper's task set ("preheat the oil", "wash the dishes") is matched by
 keywords to the kitchen's keysteps of the right station kind; the model
 predicts their regions from one robot view, `slapjax.obstacles` bounds them
 into a task obstacle, and the planner routes around it as a region to avoid.
+A mixture run's obstacle bounds every mode of every task (`slapjax.obstacles`).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import numpy as np
 import shapely
 
 from slapjax import geometry, obstacles
+from slapjax.navigation import modes
 from slapjax.navigation.episodes import robot_camera
 from slapjax.navigation.grid import ROBOT_RADIUS, NavigationError, grid_from_kitchen
 from slapjax.navigation.planner import Planner, collides
@@ -91,6 +93,7 @@ def obstacle_demo(
     render=None,
     texts=None,
     sigma_bound: float = obstacles.SIGMA_BOUND,
+    true_modes=None,
 ) -> dict:
     """A task obstacle from a robot view in `kitchen`, and a path that goes around it.
 
@@ -99,7 +102,9 @@ def obstacle_demo(
     open-floor start cell, facing the midpoint of the tasks' true regions. The path:
     among random goals, the one whose direct path crosses the obstacle most, planned
     again with the obstacle as a region to avoid (from the nearest cell outside it
-    when the robot stands inside it).
+    when the robot stands inside it). true_modes: per task of `nearest`, its true
+    stations' centres [M, 2] when it is a multi-station task, else None (drawn instead of
+    the task table's region).
     """
     render = render_view if render is None else render
     texts = [t["description"] for t in nearest] if texts is None else list(texts)
@@ -134,7 +139,7 @@ def obstacle_demo(
             best = (crossing, direct, around)
     if best is not None and best[0] <= 0:
         best = None  # no path crosses it: nothing to go around
-    return {
+    out = {
         "texts": texts,
         "true": [(np.asarray(t["mean"])[:2], float(t["sigma"])) for t in nearest],
         "obstacle": obstacle,
@@ -150,11 +155,17 @@ def obstacle_demo(
         if best is None
         else bool(shapely.LineString(best[2].path).intersects(obstacle.polygon_world)),
     }
+    if modes.num_modes(model) > 1:
+        out["modes"] = modes.num_modes(model)
+    if true_modes is not None and any(m is not None for m in true_modes):
+        out["true_modes"] = [None if m is None else np.asarray(m, np.float64) for m in true_modes]
+    return out
 
 
 def demo_summary(demo: dict, task_set=TASK_SET) -> dict:
-    """The demo's entry in navigation.json (setup.task_obstacle)."""
-    return {
+    """The demo's entry in navigation.json (setup.task_obstacle); a mixture's also names its
+    regions' tasks and weights."""
+    out = {
         "task_set": [t for t, _ in task_set],
         "texts": demo["texts"],
         "collision": demo["collision"],
@@ -162,3 +173,11 @@ def demo_summary(demo: dict, task_set=TASK_SET) -> dict:
         "hull_world": np.round(demo["obstacle"].hull_world, 3).tolist(),
         "area_m2": round(demo["obstacle"].area, 3),
     }
+    if demo.get("modes", 1) > 1:
+        obs = demo["obstacle"]
+        out["modes"] = demo["modes"]
+        out["regions"] = [
+            {"task": int(t), "weight": round(float(w), 4), "radius": round(float(r), 4)}
+            for t, w, r in zip(obs.tasks, obs.weights, obs.radii, strict=True)
+        ]
+    return out
