@@ -2,14 +2,17 @@
 
     make eval EXP=synthetic
     python -m slapjax eval --exp synthetic [--workdir runs/synthetic] \
-        [--frozen runs/synthetic_ev_frozen] [--finetune runs/synthetic_ft]
+        [--frozen runs/synthetic_ev_frozen] [--finetune runs/synthetic_ft] \
+        [--modes runs/synthetic_modes]
 
 writes `report.md`, `report.json` and PNG plots into the run's workdir. The
 run's own `config.json` says which data, kitchens and pretrained CLIP it used;
 `--frozen` (default `<workdir>_ev_frozen`) is the E_V-frozen ablation run and
 `--finetune` (default `<workdir>_ft`) a folder of per-scene fine-tuning runs
 (any run below it whose `init_from` is set; its `data.takes` is the
-demonstration and `model.train_vision` tells head-only from all).
+demonstration and `model.train_vision` tells head-only from all). `--modes`
+(default `<workdir>_modes`) is a mixture run (`model.modes` > 1) that the
+section on tasks done in more than one place compares with this run.
 
 Sets and rules (each also stated in the report):
 
@@ -34,6 +37,11 @@ Sets and rules (each also stated in the report):
   task's description and rephrasings are predicted; the spread is the RMS
   horizontal distance of the predicted positions to their mean,
   sqrt(var_x + var_y); the table is its mean over pairs.
+* Tasks done in more than one place (`evaluators.modes`): on the test pairs
+  whose task has more than one true mode (`target_modes`), MW2 to the true
+  mixture, coverage of the true modes, the dead-mean rate, and a paired t-test
+  over tasks of the mixture run against this one; on the single-mode pairs,
+  Table I's cells for both runs and the relative change.
 * Per-scene fine-tuning: for each demonstration take, its kitchen's pairs of
   (a) the demonstration's unseen tasks on all of its images (the paper's
   Table III: same activity, tasks not in the demonstration's training pairs)
@@ -128,6 +136,11 @@ def main(argv=None) -> int:
         help="folder of fine-tuning runs (default: <workdir>_ft if it exists; 'none': skip)",
     )
     parser.add_argument(
+        "--modes",
+        default=None,
+        help="mixture run, model.modes > 1 (default: <workdir>_modes if it exists; 'none': skip)",
+    )
+    parser.add_argument(
         "--clip", default=None, help="pretrained CLIP for CLIP-NN (default: the run's clip.init)"
     )
     parser.add_argument("--ground-truth", default=None, help="synth_ground_truth.json for the maps")
@@ -149,6 +162,7 @@ def main(argv=None) -> int:
             workdir,
             frozen=default(args.frozen, "_ev_frozen"),
             finetune=default(args.finetune, "_ft"),
+            modes=default(args.modes, "_modes"),
             clip=args.clip,
             ground_truth=args.ground_truth,
             data_dir=args.data,

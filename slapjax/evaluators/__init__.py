@@ -7,6 +7,7 @@
     localization  task localization (Table I): d_F per cell, per kitchen, paired t-tests
     rephrasing    rephrasing stability: spread of the predictions over phrasings
     finetune      per-scene fine-tuning on one demonstration (Table III)
+    modes         tasks done in more than one place: K = 1 against a mixture run
     maps          top-down maps of a few images' predictions over the kitchen
     report        evaluate(): every section, then report.json and report.md
 

@@ -4,8 +4,12 @@ One map for the first test take (SLAP vs CLIP-NN) and, with fine-tuning runs,
 one for the first demonstration (the base run vs its fine-tunings). Each map
 has up to three panels, one camera each: the query image above, and below
 the kitchen (from the synthetic ground truth when there is one), the take's
-path, the camera and per task the true region and the predictions. Maps add
-no numbers to the report; they show what the tables measure.
+path, the camera and per task the true region and the predictions. A
+mixture run's (model.modes > 1) predictions are drawn mode by mode, each a
+disc as opaque as it is heavy and labelled with its weight, and a task done
+in more than one place shows its true modes too; `modes_map` draws the
+modes section's map. Maps add no numbers to the report; they show what the
+tables measure.
 """
 
 from __future__ import annotations
@@ -24,8 +28,16 @@ from slapjax.sim import draw as sim_draw
 from slapjax.sim import ground_truth as sim_ground_truth
 
 # Line style per method: the truth solid, the predictions dashed or dotted.
-STYLES = {"truth": "-", "slap": "--", "clip_nn": ":", "base": "-.", "head": ":", "all": "--"}
-MARKERS = {"truth": "o", "slap": "x", "clip_nn": "+"}
+STYLES = {
+    "truth": "-",
+    "slap": "--",
+    "clip_nn": ":",
+    "base": "-.",
+    "head": ":",
+    "all": "--",
+    "slap_modes": "-.",
+}
+MARKERS = {"truth": "o", "slap": "x", "clip_nn": "+", "slap_modes": "*"}
 
 
 def default_ground_truth(config) -> str | None:
@@ -104,10 +116,17 @@ def map_panels(
             for name, p in preds.items():
                 mu = p.mu[r, t]
                 pred[name] = (geometry.ego_to_world(mu, o, yaw), p.sigma[r, t])
+                if p.weights is not None:  # a mixture run: every mode beside its moments
+                    pred[name] += (
+                        world_modes(p.weights[r, t], p.mode_mu[r, t], p.mode_sigma[r, t], o, yaw),
+                    )
             split = "seen" if task["seen"] else "unseen"
-            tasks.append(
-                {"label": f"[{split}] {task['description']}", "truth": truth, "pred": pred}
-            )
+            entry = {"label": f"[{split}] {task['description']}", "truth": truth, "pred": pred}
+            if len(task.get("modes", ())) > 1:  # a task done in more than one place
+                entry["truth_modes"] = [
+                    (m["weight"], np.asarray(m["mean"]), m["sigma"]) for m in task["modes"]
+                ]
+            tasks.append(entry)
         frame = int(records.meta["frame_index"][r])
         held = "held-out" if records.meta["heldout"][r] else "seen"
         held = "demo" if demo else held
@@ -123,11 +142,45 @@ def map_panels(
     return panels
 
 
-def draw(path: str, title: str, kitchen, trajectory, panels: list[dict]) -> None:
+def world_modes(weights, mu_ego, sigma, origin, yaw, min_weight: float = 0.01) -> list:
+    """[(weight, mean_world [3], sigma)] of one pair's predicted modes, lighter ones left out."""
+    keep = np.isfinite(weights) & (weights >= min_weight)
+    mu = geometry.ego_to_world(mu_ego, origin, yaw)
+    return [(float(weights[k]), mu[k], float(sigma[k])) for k in np.flatnonzero(keep)]
+
+
+def _draw_modes(ax, modes, colour, style: str, filled: bool) -> None:
+    """Every mode as a disc of radius sigma, more opaque the heavier, labelled with its weight."""
+    from matplotlib.patches import Circle
+
+    for w, mu, sigma in modes:
+        radius = max(float(sigma), 0.03)
+        if filled:
+            ax.add_patch(Circle(mu[:2], radius, color=colour, alpha=0.1 + 0.5 * w, lw=0))
+        ax.add_patch(Circle(mu[:2], radius, fill=False, color=colour, ls=style, lw=0.6 + 2 * w))
+        ax.text(
+            mu[0] + radius,
+            mu[1] + radius,
+            f"{w:.2f}",
+            color=colour,
+            fontsize=7,
+            ha="left",
+            va="bottom",
+            fontweight="bold" if filled else "normal",
+        )
+
+
+def draw(
+    path: str, title: str, kitchen, trajectory, panels: list[dict], labels: dict | None = None
+) -> None:
     """Top-down map: the kitchen (a world.Kitchen, or None), the take's path, and the panels.
 
     panels: [{"origin", "yaw", "thumb" (uint8 image or None), "tasks": [{"label",
-    "truth": (mu_world, sigma), "pred": {method: (mu_world, sigma)}}]}].
+    "truth": (mu_world, sigma), "pred": {method: (mu_world, sigma)}}]}]. A mixture
+    prediction is (mu_world, sigma, [(weight, mu_world, sigma), ...]): its modes are
+    drawn as discs by weight and its moments as a marker; a task's optional
+    "truth_modes" (same list) are drawn as thin circles with their weights.
+    `labels`: legend names of methods (default: common.METHOD_LABELS).
     """
     from matplotlib.patches import Circle
 
@@ -155,10 +208,16 @@ def draw(path: str, title: str, kitchen, trajectory, panels: list[dict]) -> None
         ax.arrow(o[0], o[1], 0.5 * np.cos(yaw), 0.5 * np.sin(yaw), width=0.02, color="k", zorder=5)
         for j, task in enumerate(panel["tasks"]):
             c = task_colours(j % 10)
-            for method, (mu, sigma) in [("truth", task["truth"]), *task["pred"].items()]:
+            if task.get("truth_modes"):
+                _draw_modes(ax, task["truth_modes"], c, "-", filled=False)
+            for method, (mu, sigma, *modes) in [("truth", task["truth"]), *task["pred"].items()]:
                 if not np.all(np.isfinite(mu)):
                     continue
                 style = STYLES.get(method, "-")
+                if modes:
+                    _draw_modes(ax, modes[0], c, style, filled=True)
+                    ax.plot(mu[0], mu[1], MARKERS.get(method, "x"), color=c, ms=6)
+                    continue
                 radius = max(float(sigma), 0.03)
                 ax.add_patch(Circle(mu[:2], radius, fill=False, color=c, ls=style, lw=1.8))
                 ax.plot(mu[0], mu[1], MARKERS.get(method, "x"), color=c, ms=6)
@@ -168,8 +227,10 @@ def draw(path: str, title: str, kitchen, trajectory, panels: list[dict]) -> None
                     ax.plot([t_mu[0], mu[0]], [t_mu[1], mu[1]], style, color=c, lw=0.8, alpha=0.7)
             ax.plot([], [], "-", color=c, label=task["label"][:56])
         for method in ["truth", *panel["tasks"][0]["pred"]] if panel["tasks"] else []:
-            name = "true region" if method == "truth" else METHOD_LABELS.get(method, method)
+            name = {**METHOD_LABELS, **(labels or {}), "truth": "true region"}.get(method, method)
             ax.plot([], [], STYLES.get(method, "-"), color="k", label=name)
+        if any(len(p) > 2 for task in panel["tasks"] for p in task["pred"].values()):
+            ax.plot([], [], "o", color="k", alpha=0.4, label="predicted mode (label: its weight)")
         ax.set_aspect("equal")
         ax.autoscale_view()
         ax.set_xlabel("x (m, world)")
@@ -219,6 +280,42 @@ def plot(ctx: Context, report: dict) -> dict:
     return {"maps": maps}
 
 
+def modes_map(ctx: Context, preds: dict, entry: dict) -> dict | None:
+    """The map of the test take with the most multi-mode tasks: K = 1 against the mixture.
+
+    `preds`: {"slap": ..., "slap_modes": ...} (the modes section's); `entry`: its report
+    entry. None when no test take has a task with more than one true mode.
+    """
+    records = ctx.records
+    multi = (records.mode_counts() > 1) & records.meta["task_mask"] & ctx.test_rows[:, None]
+    if not multi.any():
+        return None
+    per_take: dict[str, set] = {}
+    for r, t in zip(*np.nonzero(multi), strict=True):
+        per_take.setdefault(str(records.meta["take_name"][r]), set()).add(
+            int(records.meta["task_index"][r, t])
+        )
+    take = max(sorted(per_take), key=lambda k: len(per_take[k]))
+    rows, _ = pick_map_examples(records, take)
+    slots = [int(t) for t in np.flatnonzero(multi[rows[0]])][:3]
+    kitchen = str(records.meta["kitchen"][rows[0]])
+    gt = sim_ground_truth.load(entry["ground_truth"]) if entry.get("ground_truth") else None
+    panels = map_panels(records, preds, take, rows, slots, thumbnails(records, rows))
+    traj = records.meta["position"][records.rows(takes=[take])]
+    name = f"map_modes_{take}.png".replace("/", "_")
+    kitchen_gt = gt.kitchens.get(kitchen) if gt else None
+    what = " vs ".join(entry["runs"][k]["label"] for k in preds)
+    draw(
+        os.path.join(ctx.workdir, name),
+        f"{kitchen}: tasks done in more than one place, {what}",
+        kitchen_gt,
+        traj,
+        panels,
+        labels={k: entry["runs"][k]["label"] for k in preds},
+    )
+    return {"file": name, "kitchen": kitchen, "take": take}
+
+
 def markdown(r: dict) -> list[str]:
     out = [
         "## Maps",
@@ -228,6 +325,8 @@ def markdown(r: dict) -> list[str]:
         "circle of radius σ) and the predictions (dashed/dotted).",
         "",
     ]
+    if r.get("modes", {}).get("runs", {}).get("slap", {}).get("modes", 1) > 1:
+        out += ["The run is a mixture: each predicted mode is a disc labelled with its weight.", ""]
     for m in r["plots"]["maps"]:
         out += [f"![{m['take']}]({m['file']})", ""]
     if not r.get("ground_truth"):

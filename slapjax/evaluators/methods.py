@@ -29,6 +29,16 @@ class Prediction:
     mu: np.ndarray  # [N, T, 3]
     sigma: np.ndarray  # [N, T]
     score: np.ndarray | None = None  # [N, T] grounding score (higher = more likely here)
+    # A mixture run's modes (model.modes = K > 1; None for K = 1), whose moments mu/sigma are:
+    weights: np.ndarray | None = None  # [N, T, K]
+    mode_mu: np.ndarray | None = None  # [N, T, K, 3]
+    mode_sigma: np.ndarray | None = None  # [N, T, K]
+
+    def modes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights [N, T, K], mu [N, T, K, 3], sigma [N, T, K]); K = 1 for a single region."""
+        if self.weights is None:
+            return np.ones(self.sigma.shape + (1,)), self.mu[:, :, None], self.sigma[..., None]
+        return self.weights, self.mode_mu, self.mode_sigma
 
 
 def d_f(pred: Prediction, records: Records) -> np.ndarray:
@@ -45,12 +55,16 @@ def _pair_grid(records: Records, rows: np.ndarray):
     return mask, ri, ti, records.meta["task_index"][ri, ti]
 
 
+def _fill(mask, ri, ti, values) -> np.ndarray:
+    """[N, T, ...] float32 grid holding `values` [P, ...] at pairs (ri, ti), NaN elsewhere."""
+    values = np.asarray(values)
+    out = np.full((*mask.shape, *values.shape[1:]), np.nan, np.float32)
+    out[ri, ti] = values
+    return out
+
+
 def _scatter(mask, ri, ti, mu_p, sigma_p):
-    n, t = mask.shape
-    mu = np.full((n, t, 3), np.nan, np.float32)
-    sigma = np.full((n, t), np.nan, np.float32)
-    mu[ri, ti], sigma[ri, ti] = mu_p, sigma_p
-    return mu, sigma
+    return _fill(mask, ri, ti, mu_p), _fill(mask, ri, ti, sigma_p)
 
 
 class Slap:
@@ -66,6 +80,11 @@ class Slap:
         except RunError as e:
             raise EvalError(str(e)) from e
 
+    @property
+    def modes(self) -> int:
+        """K, the number of modes the run's head predicts (model.modes)."""
+        return int(self.run.modes)
+
     def grid(self, emb: Embeddings, records: Records, rows: np.ndarray) -> Prediction:
         """Predictions for every real target of the records in `rows`, from task descriptions."""
         run = self.run
@@ -74,8 +93,14 @@ class Slap:
             run.params["clip"], run.clip_config, [t["description"] for t in records.tasks]
         )
         mask, ri, ti, tasks = _pair_grid(records, rows)
+        # A mixture run's pairs are its moment-matched regions, what the other sections score.
         mu, sigma = _scatter(mask, ri, ti, *run.pairs(e_img[ri], task_emb[tasks]))
-        return Prediction(mu, sigma, -viewer_distance(mu, sigma))
+        if self.modes == 1:
+            return Prediction(mu, sigma, -viewer_distance(mu, sigma))
+        w, mode_mu, mode_sigma = (
+            _fill(mask, ri, ti, a) for a in run.pairs_modes(e_img[ri], task_emb[tasks])
+        )
+        return Prediction(mu, sigma, -viewer_distance(mu, sigma), w, mode_mu, mode_sigma)
 
     def phrasings(self, emb: Embeddings, records: Records, ri, ti, strings):
         """Positions [P, R, 3] predicted for pairs (ri, ti) under each of R strings per pair."""

@@ -61,6 +61,34 @@ class Records:
         """[N] bool: the records a `Selection` keeps."""
         return selection.rows(self.meta["kitchen"], self.meta["take_name"])
 
+    @property
+    def has_modes(self) -> bool:
+        """Whether the dataset holds the tasks' modes (`target_modes`; older ones do not)."""
+        return "target_modes" in self.meta
+
+    def true_modes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every pair's true mixture: (weights [N, T, K], mu [N, T, K, 3], sigma, mask [N, T, K]).
+
+        From `target_modes` / `target_mode_mask` (rectified like `target_mean`) when
+        the dataset has them; otherwise each target is its one mode (K = 1).
+        Padding modes have weight 0.
+        """
+        if not self.has_modes:
+            mean, sigma = self.meta["target_mean"], self.meta["target_sigma"]
+            return (
+                np.ones(sigma.shape + (1,)),
+                np.asarray(mean, np.float64)[:, :, None],
+                np.asarray(sigma, np.float64)[:, :, None],
+                np.ones(sigma.shape + (1,), bool),
+            )
+        modes = np.asarray(self.meta["target_modes"], np.float64)
+        mask = np.asarray(self.meta["target_mode_mask"], bool)
+        return np.where(mask, modes[..., 0], 0.0), modes[..., 1:4], modes[..., 4], mask
+
+    def mode_counts(self) -> np.ndarray:
+        """[N, T] number of true modes of every pair (1 for datasets without modes)."""
+        return self.true_modes()[3].sum(-1)
+
     def mask(self, rows) -> np.ndarray:
         """[N] bool from record indices."""
         m = np.zeros(self.n, bool)
@@ -161,3 +189,5 @@ class Context:
     finetune_dir: str | None = None
     ground_truth: str | None = None  # the --ground-truth flag
     say: Callable[[str], None] = print
+    modes_dir: str | None = None  # the --modes flag: a mixture run (model.modes > 1)
+    cache: dict = dataclasses.field(default_factory=dict)  # what compute leaves for plot

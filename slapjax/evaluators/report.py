@@ -20,13 +20,14 @@ from slapjax import files
 from slapjax import model as model_lib
 from slapjax.evaluators import finetune as fine_tuning  # `finetune` is evaluate's flag
 from slapjax.evaluators import grounding, localization, maps, rephrasing
+from slapjax.evaluators import modes as multimode  # `modes` is evaluate's flag
 from slapjax.evaluators.methods import ClipNN, Slap
 from slapjax.evaluators.records import Context, Embeddings, EvalError, Records
 from slapjax.selection import Selection
 
 # In report order. Each has compute(ctx, report) -> {key: entry},
 # plot(ctx, report) -> {plot name: file(s)} and markdown(report) -> lines.
-SECTIONS = (grounding, localization, rephrasing, fine_tuning, maps)
+SECTIONS = (grounding, localization, rephrasing, fine_tuning, multimode, maps)
 
 
 def evaluate(
@@ -36,6 +37,7 @@ def evaluate(
     finetune: str | None = None,
     clip: str | None = None,
     ground_truth: str | None = None,
+    modes: str | None = None,
     data_dir: str | None = None,
     seed: int = 0,
     batch_size: int = 64,
@@ -46,7 +48,8 @@ def evaluate(
     `frozen`: the E_V-frozen run; `finetune`: a folder of fine-tuning runs;
     `clip`: the pretrained CLIP for CLIP-NN (default: the run's clip.init);
     `ground_truth`: synth_ground_truth.json for maps (default: found next to
-    the synthetic data, if any); `data_dir`: overrides the run's data.dir.
+    the synthetic data, if any); `modes`: a mixture run (model.modes > 1) the
+    modes section compares with this one; `data_dir`: overrides the run's data.dir.
     Returns the report dict (what report.json holds).
     """
     t0 = time.time()
@@ -106,6 +109,7 @@ def evaluate(
         finetune_dir=finetune,
         ground_truth=ground_truth,
         say=say,
+        modes_dir=modes,
     )
     for section in SECTIONS:
         report.update(section.compute(ctx, report))
