@@ -347,7 +347,7 @@ def test_broken_exports_name_the_bad_file(run, tmp_path):
 
 
 def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, monkeypatch):
-    def wrong(params, clip_config, head, images, tasks):
+    def wrong(params, clip_config, head, images, tasks, modes=1):
         n, t, d = len(images), len(tasks), clip_config.projection_dim
         zeros = dict(e_v=(n, d), e_l=(t, d), mean=(n, t, 3), sigma=(n, t))
         return {k: np.zeros(shape, np.float32) for k, shape in zeros.items()}

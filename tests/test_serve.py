@@ -459,9 +459,7 @@ def test_a_bounded_text_cache_evicts_and_still_answers(export, predictor):
 
 
 def test_mixture_exports_answer_modes():
-    assert answers.head_modes({}) == 1 and answers.head_modes({"modes": 3}) == 3
-    with pytest.raises(ValueError, match="positive integer"):
-        answers.head_modes({"modes": 0})
+    # (head.json's "modes" is read by the predictor: tests/test_modes_export.py.)
     # K = 2: two modes 2 m apart on the y axis, equal weights; a third with weight 0 (padding).
     weight = np.array([[0.5, 0.5, 0.0]])
     mean = np.array([[[1.0, 1.0, 0.2], [1.0, -1.0, 0.4], [9.0, 9.0, 9.0]]])
@@ -480,6 +478,10 @@ def test_mixture_exports_answer_modes():
     answer = answers.task_obstacle(["get a plate"], (weight, mean, sigma), sigma_bound=2.0)
     expected = obstacles.task_obstacle(mean[0, :2], sigma[0, :2], sigma_bound=2.0)
     np.testing.assert_allclose(answer["polygon"], expected.hull)
+    # Modes are listed heaviest first (ties in the head's order).
+    (region,) = answers.regions(["x"], (weight[:, [2, 1, 0]] + [[0.1, 0, -0.1]], mean, sigma))
+    assert [m["weight"] for m in region["modes"]] == pytest.approx([0.5, 0.4, 0.1])
+    assert region["modes"][0]["mean"] == [1.0, -1.0, 0.4]
 
 
 def test_batcher_waits_only_for_requests_on_their_way():

@@ -8,6 +8,15 @@
     from slapjax.export.torch_predictor import SlapPredictor   # torch only, no JAX
     predictor = SlapPredictor.from_export("runs/smoke/export")
     mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+    modes = predictor.predict_mixture(images, tasks)  # [b][t]: [(weight, mean, sigma), ...]
+
+A run trained with `model.modes` = K > 1 (mixture regions) exports a head with K weighted
+regions per (image, task): head.json says `"modes": K` and `"mode_layout"`; `predict` then
+answers each mixture's moment-matched region, `predict_modes` every mode (tensors, head
+order) and `predict_mixture` the lists of (weight, mean, sigma), heaviest first; the predict
+command and the service add `"modes": [{"weight", "mean", "sigma"}, ...]` to each region.
+One-mode exports (K = 1, and every export before mixtures, whose head.json has no "modes")
+are written and answered exactly as before.
 
 The export folder:
 
@@ -15,7 +24,8 @@ The export folder:
                        trained vision tower and the frozen text tower, plus the CLIP tokenizer
                        (tokenizer.json, tokenizer_config.json)
     head.safetensors   the affordance head A_theta, torch layout (Linear weight [out, in])
-    head.json          its layers, sizes, activation, LayerNorm epsilon and output convention
+    head.json          its layers, sizes, activation, LayerNorm epsilon, output convention and
+                       (mixtures only) its number of modes and their layout
     preprocess.json    image size, mean, std, resize mode, text cleaning, embedding normalisation
     manifest.json      size and sha256 of every file above, checked on load
     README.md          the same, for people

@@ -1,17 +1,25 @@
 """`python -m slapjax predict`: where to stand for a task, from one image, with an export.
 
     python -m slapjax predict --export runs/smoke/export --image kitchen.jpg \\
-        --task "turn on the stove" --task "wash the dishes" [--out plot.png]
+        --task "turn on the stove" --task "wash the dishes" [--out plot.png] [--json a.json]
 
 Runs the torch predictor (no JAX), prints each task's region in the viewer's egocentric
 frame (x forward, y left, z up; metres) and writes a top-down plot around the viewer: the
 image as the model saw it (centre crop) beside the floor map with each task's mean and its
-1-sigma and 2-sigma circles.
+1-sigma and 2-sigma circles. `--json FILE` also writes the answer as the service gives it:
+{"image", "export", "frame", "regions": [{"task", "mean": [x, y, z], "sigma"}, ...]}.
+
+A mixture export (head.json "modes": K > 1) has K weighted regions per task: each task's
+line is then the mixture's moment-matched region, followed by one line per mode (heaviest
+first, with its weight); the plot draws every mode (its circles shaded by weight, labelled
+with it) and marks the moment-matched mean with an x; in the JSON each region also carries
+"modes": [{"weight", "mean", "sigma"}, ...], heaviest first. A one-mode export prints,
+plots and writes exactly what it did before mixtures.
 
 Every bad input is one line on stderr and exit status 2, checked before the model loads
 where it can be, and nothing is written: an empty or blank --task (its number named), an
---out that cannot be written (a folder, under a file, an unknown plot format, no write
-permission), an image that cannot be read, a decompression bomb (more pixels than
+--out or --json that cannot be written (a folder, under a file, an unknown plot format, no
+write permission), an image that cannot be read, a decompression bomb (more pixels than
 PIL.Image.MAX_IMAGE_PIXELS; PIL itself only warns below twice that, here it is refused
 before decoding), a --device this machine does not have, a broken export, and a region the
 model answers with NaN or infinity.
@@ -45,19 +53,42 @@ class InputError(Exception):
 
 def describe(task: str, mean, sigma: float) -> str:
     """One line a person can read: ahead/left distances, range, bearing, height, spread."""
+    return f"{task!r}: {place(mean, sigma)}"
+
+
+def place(mean, sigma: float) -> str:
+    """Where to stand, in words: ahead/left distances, range, bearing, height, spread."""
     x, y, z = (float(v) for v in mean)
     side = "left" if y >= 0 else "right"
     bearing = math.degrees(math.atan2(y, x))
     turn = f"{abs(bearing):.0f} deg {'left' if bearing >= 0 else 'right'}"
     return (
-        f"{task!r}: stand {x:+.2f} m forward, {abs(y):.2f} m {side} "
+        f"stand {x:+.2f} m forward, {abs(y):.2f} m {side} "
         f"({math.hypot(x, y):.2f} m away, {turn}); head {z:+.2f} m from the camera height; "
         f"sigma {sigma:.2f} m"
     )
 
 
-def plot(path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, title: str) -> None:
-    """Image crop and top-down map (right to the right, forward up), written atomically."""
+def describe_region(region: dict) -> list[str]:
+    """A region of the JSON answer as lines: its own, then one per mode for a mixture."""
+    if "modes" not in region:
+        return [describe(region["task"], region["mean"], region["sigma"])]
+    lines = [f"{describe(region['task'], region['mean'], region['sigma'])} (moment-matched)"]
+    for k, mode in enumerate(region["modes"], 1):
+        lines.append(
+            f"    mode {k}, weight {mode['weight']:.2f}: {place(mode['mean'], mode['sigma'])}"
+        )
+    return lines
+
+
+def plot(
+    path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, title: str, modes=None
+) -> None:
+    """Image crop and top-down map (right to the right, forward up), written atomically.
+
+    `modes`: for a mixture, each task's list of {"weight", "mean", "sigma"} (the JSON
+    answer's); every mode is drawn and `means` (the moment-matched ones) marked with an x.
+    """
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
 
@@ -70,11 +101,28 @@ def plot(path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, ti
     colours = [f"C{i % 10}" for i in range(len(tasks))]
     # Plot coordinates: u = -y (to the viewer's right), v = x (forward).
     us, vs = -means[:, 1], means[:, 0]
-    for task, u, v, s, c in zip(tasks, us, vs, sigmas, colours, strict=True):
-        ax.add_patch(Circle((u, v), s, color=c, alpha=0.25, lw=0))
-        ax.add_patch(Circle((u, v), 2 * s, fill=False, ec=c, ls="--", lw=1))
-        ax.plot([u], [v], "o", color=c, ms=6, label=f"{task} (sigma {s:.2f} m)")
-    reach = max([1.0, *(np.hypot(us, vs) + 2.2 * sigmas)]) + 0.3
+    if modes is None:
+        for task, u, v, s, c in zip(tasks, us, vs, sigmas, colours, strict=True):
+            ax.add_patch(Circle((u, v), s, color=c, alpha=0.25, lw=0))
+            ax.add_patch(Circle((u, v), 2 * s, fill=False, ec=c, ls="--", lw=1))
+            ax.plot([u], [v], "o", color=c, ms=6, label=f"{task} (sigma {s:.2f} m)")
+        reach = max([1.0, *(np.hypot(us, vs) + 2.2 * sigmas)]) + 0.3
+    else:
+        reach = 1.0
+        for task, u, v, c, task_modes in zip(tasks, us, vs, colours, modes, strict=True):
+            for k, mode in enumerate(task_modes):
+                (mx, my, _), s, w = mode["mean"], mode["sigma"], mode["weight"]
+                mu, mv = -my, mx
+                ax.add_patch(Circle((mu, mv), s, color=c, alpha=0.1 + 0.4 * w, lw=0))
+                ax.add_patch(Circle((mu, mv), 2 * s, fill=False, ec=c, ls="--", lw=1))
+                label = f"{task} ({len(task_modes)} modes)" if k == 0 else None
+                ax.plot([mu], [mv], "o", color=c, ms=3 + 6 * w, label=label)
+                ax.annotate(f"{w:.2f}", (mu, mv), xytext=(4, 4), textcoords="offset points",
+                            fontsize=7, color=c)  # fmt: skip
+                reach = max(reach, math.hypot(mu, mv) + 2.2 * s)
+            ax.plot([u], [v], "x", color=c, ms=7, mew=1.5)
+        ax.plot([], [], "kx", ms=7, label="moment-matched mean (may lie between modes)")
+        reach = max(reach, *np.hypot(us, vs)) + 0.3
     # Range rings around the viewer, every metre.
     for r in range(1, int(reach) + 1):
         ax.add_patch(Circle((0, 0), r, fill=False, ec="0.8", lw=0.6))
@@ -97,7 +145,8 @@ def plot(path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, ti
         loc="upper left",
         bbox_to_anchor=(1.02, 1.0),
         fontsize=8,
-        title="filled: 1 sigma, dashed: 2 sigma",
+        title="filled: 1 sigma, dashed: 2 sigma"
+        + ("" if modes is None else "\nnumbers: mode weights (darker: heavier)"),
         title_fontsize=8,
     )
     fig.suptitle(title, fontsize=10)
@@ -115,6 +164,9 @@ def main(argv=None) -> int:
     parser.add_argument("--image", required=True, help="an image file (any size; centre crop)")
     parser.add_argument("--task", action="append", required=True, help="task text (repeatable)")
     parser.add_argument("--out", default=None, help="plot path (default: <image stem>_slap.png)")
+    parser.add_argument(
+        "--json", default=None, help="also write the answer as JSON (the service's regions)"
+    )
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
     args = parser.parse_args(argv)
     try:
@@ -149,17 +201,23 @@ def check_out(out: Path) -> None:
         raise InputError(
             f"--out {out}: unknown plot format {fmt!r} (known: {', '.join(sorted(known))})"
         )
+    check_writable(out, "--out")
+
+
+def check_writable(out: Path, flag: str) -> None:
+    """`out` can be written as a file: not a folder, under a (future) writable folder."""
     if out.is_dir():
-        raise InputError(f"--out {out}: is a folder; give the plot's file name")
+        what = "the plot's" if flag == "--out" else "a"
+        raise InputError(f"{flag} {out}: is a folder; give {what} file name")
     if out.exists() and not os.access(out, os.W_OK):
-        raise InputError(f"--out {out}: the file exists and cannot be written (permissions)")
+        raise InputError(f"{flag} {out}: the file exists and cannot be written (permissions)")
     folder = out.absolute().parent
     while not folder.exists():
         folder = folder.parent
     if not folder.is_dir():
-        raise InputError(f"--out {out}: {folder} is a file, not a folder")
+        raise InputError(f"{flag} {out}: {folder} is a file, not a folder")
     if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"--out {out}: the folder {folder} cannot be written (permissions)")
+        raise InputError(f"{flag} {out}: the folder {folder} cannot be written (permissions)")
 
 
 def read_image(path: str) -> np.ndarray:
@@ -199,6 +257,8 @@ def predict(args) -> int:
     # The cheap checks first, so a bad flag never waits for the model to load.
     check_tasks(args.task)
     check_out(out)
+    if args.json:
+        check_writable(Path(args.json), "--json")
     array = read_image(args.image)
 
     import transformers
@@ -215,23 +275,51 @@ def predict(args) -> int:
     except (tp.ExportError, OSError) as e:  # OSError: also the tokenizer's BPE file missing
         raise InputError(str(e)) from None
     try:
-        mean, sigma = predictor.predict(array, args.task)
+        if predictor.modes == 1:
+            output = tuple(t[0].cpu().numpy() for t in predictor.predict(array, args.task))
+        else:
+            output = tuple(t[0].cpu().numpy() for t in predictor.predict_modes(array, args.task))
     except tp.NonFiniteError as e:  # nothing printed, nothing plotted
         raise InputError(f"{args.image}: {e}") from None
-    means, sigmas = mean[0].cpu().numpy(), sigma[0].cpu().numpy()
+    from slapjax.export.serving import answers
+
+    regions = answers.regions(args.task, output)
+    if predictor.modes == 1:
+        means, sigmas = output
+        modes = None
+    else:  # the moment-matched regions, and every mode
+        means = np.array([r["mean"] for r in regions])
+        sigmas = np.array([r["sigma"] for r in regions])
+        modes = [r["modes"] for r in regions]
 
     h, w = array.shape[:2]
     print(f"{args.image} ({w}x{h}) -> {predictor.image_size} px; egocentric frame, metres:")
-    for task, m, s in zip(args.task, means, sigmas, strict=True):
-        print("  " + describe(task, m, float(s)))
+    if predictor.modes == 1:
+        for task, m, s in zip(args.task, means, sigmas, strict=True):
+            print("  " + describe(task, m, float(s)))
+    else:
+        for region in regions:
+            print("\n".join("  " + line for line in describe_region(region)))
     # The region the model saw, at the image's own resolution (it sees it at image_size).
     short = min(h, w)
     top, left = (h - short) // 2, (w - short) // 2
     crop = array[top : top + short, left : left + short]
     title = f"{Path(args.image).name}, export {args.export}"
     try:
-        plot(out, crop, predictor.image_size, args.task, means, sigmas, title)
+        plot(out, crop, predictor.image_size, args.task, means, sigmas, title, modes)
     except OSError as e:  # e.g. the disk filled up; the atomic write left nothing behind
         raise InputError(f"--out {out}: cannot write the plot ({e})") from None
     print(f"plot: {out}")
+    if args.json:
+        answer = {
+            "image": str(args.image),
+            "export": str(args.export),
+            "frame": answers.FRAME,
+            "regions": regions,
+        }
+        try:
+            files.atomic_write_json(args.json, answer)
+        except OSError as e:
+            raise InputError(f"--json {args.json}: cannot write it ({e})") from None
+        print(f"json: {args.json}")
     return 0

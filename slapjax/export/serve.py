@@ -14,7 +14,8 @@ Routes:
                              multipart form: an `image` file and a `tasks` JSON list) ->
                              {"frame": "egocentric: origin at the camera, x forward, y left,
                              z up; metres", "regions": [{"task", "mean": [x, y, z], "sigma"}]}
-                             in the order of the tasks
+                             in the order of the tasks (and "modes" per region for a mixture
+                             export, below)
     POST /v1/task-obstacle   the same plus "sigma_bound" (default 2.0) -> {"frame",
                              "sigma_bound", "polygon": [[x, y], ...] (counter-clockwise),
                              "area", "regions"}: Algorithm 1, `slapjax.obstacles`
@@ -24,10 +25,17 @@ Routes:
     GET  /metrics            Prometheus text: requests by endpoint and status, latency,
                              batch sizes, forward time, queue depth, text-cache hits
 
-Mixture exports: when head.json declares `"modes": K` with K > 1, each region also carries
-`"modes": [{"weight", "mean", "sigma"}]` and obstacles bound every mode
-(`slapjax.export.serving.answers` says what a K-mode predictor returns). Today's exports have
-one mode and answer without `modes`.
+Mixture exports (a run trained with `model.modes` = K > 1; head.json `"modes": K`): each
+region also carries `"modes": [{"weight", "mean": [x, y, z], "sigma"}, ...]`, the K weighted
+Gaussians heaviest first (weights sum to 1), and its `mean` and `sigma` are the mixture's
+moment-matched single region; `/v1/task-obstacle` bounds every mode's disc (but those
+lighter than slapjax.obstacles.MODE_MIN_WEIGHT, 0.05; each task keeps its heaviest) and
+`/healthz` says `"modes": K`. An export with one mode (every export before mixtures)
+answers exactly as before, without `modes`. For example, K = 2:
+
+    {"task": "get a plate", "mean": [1.0, 0.0, 0.28], "sigma": 0.92,
+     "modes": [{"weight": 0.6, "mean": [1.0, 1.0, 0.2], "sigma": 0.3},
+               {"weight": 0.4, "mean": [1.0, -1.5, 0.4], "sigma": 0.3}]}
 
 Batching: requests are decoded and centre-cropped as they arrive; the batcher puts up to
 `--max-batch` images in one forward pass, waiting at most `--max-wait-ms` for companions and

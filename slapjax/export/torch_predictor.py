@@ -5,6 +5,8 @@
     mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
     # mean [B, T, 3]: egocentric frame of each image (x forward, y left, z up), metres
     # sigma [B, T]:   ground-plane standard deviation of the region, metres
+    weight, mean, sigma = predictor.predict_modes(images, tasks)    # every mode, head order
+    modes = predictor.predict_mixture(images, tasks)  # [b][t] = [(weight, mean, sigma), ...]
 
 Needs torch, transformers, safetensors, numpy and PIL, and for the text the trainer's own
 tokenizer: slapjax/clip/tokenizer.py (plain Python on ftfy, regex and numpy, reading CLIP's BPE
@@ -31,10 +33,20 @@ What it reproduces (the export's head.json and preprocess.json spell out the num
   image is paired with every task by a broadcast add.
 
 `predict(images, tasks)`: `tasks` is one list of strings asked of every image (the result
-is the full [B, T] grid), or one list per image, all of the same length. `predict_each(images,
-task_lists)` is the service's batched entry point: one forward pass for images that each ask
-their own list, of any length. `text_cache` (any mutable mapping, e.g. a bounded LRU) replaces
-the default unbounded dict of task embeddings.
+is the full [B, T] grid), or one list per image, all of the same length.
+
+Mixture exports (head.json `"modes": K`, K > 1; exports without the field have one mode):
+the head gives K weighted regions per (image, task). `predict_modes` returns them as tensors
+in the head's order, weight [B, T, K] (softmax, summing to 1), mean [B, T, K, 3], sigma
+[B, T, K], for every K (K = 1: weight 1 and a length-1 mode axis); `predict_mixture` returns
+per image and per task the list `[(weight, mean [3], sigma), ...]` sorted by decreasing
+weight (ties keep the head's order). `predict` returns, for K > 1, the mixture's
+moment-matched single region (`moment_match`), in today's shapes; for K = 1 it is the head's
+region itself, exactly as before.
+
+`predict_each(images, task_lists)` is the service's batched entry point: one forward pass for
+images that each ask their own list, of any length. `text_cache` (any mutable mapping, e.g. a
+bounded LRU) replaces the default unbounded dict of task embeddings.
 
 Loading checks the folder against its manifest.json (file sizes and sha256) first, so a
 truncated, edited or missing file is reported by name before anything is parsed, then every
@@ -81,6 +93,10 @@ REQUIRED_FILES = (
 # Shorter side to the model size with PIL bicubic, then a centre crop (CLIP's processor).
 RESIZE_MODE = "shortest_side_bicubic_center_crop"
 ACTIVATIONS = {"gelu_tanh": lambda x: F.gelu(x, approximate="tanh"), "gelu": F.gelu}
+# head.json of a mixture head (K > 1): its "mode_layout" must read exactly this.
+MODE_LAYOUT = (
+    "out(h).reshape(..., K, 5): [..., k, 0] logit, [..., k, 1:4] mean, [..., k, 4] raw sigma"
+)
 
 
 def _load_clip_tokenizer():
@@ -193,7 +209,11 @@ def check_export(folder, verify_checksums: bool = True) -> dict:
 
 
 class AffordanceHead(torch.nn.Module):
-    """A_theta in torch, parameter names as in head.safetensors (see head.json)."""
+    """A_theta in torch, parameter names as in head.safetensors (see head.json).
+
+    `modes` = 1: `out` has 4 outputs, forward gives (mean, sigma). `modes` = K > 1: `out` has
+    K * 5 outputs (`MODE_LAYOUT`), forward gives (weight, mean, sigma) with a mode axis.
+    """
 
     def __init__(
         self,
@@ -203,9 +223,11 @@ class AffordanceHead(torch.nn.Module):
         sigma_min: float,
         layer_norm_eps: float,
         activation: str = "gelu_tanh",
+        modes: int = 1,
     ):
         super().__init__()
         self.sigma_min = float(sigma_min)
+        self.modes = int(modes)
         self.act = ACTIVATIONS[activation]
         # One Linear over [e_v, e_l], split: the image part holds the bias.
         self.in_image = torch.nn.Linear(embedding_dim, width)
@@ -215,16 +237,52 @@ class AffordanceHead(torch.nn.Module):
         for i in range(1, depth - 1):
             self.add_module(f"dense_{i}", torch.nn.Linear(width, width))
             self.add_module(f"norm_{i}", torch.nn.LayerNorm(width, eps=layer_norm_eps))
-        self.out = torch.nn.Linear(width, 4)
+        self.out = torch.nn.Linear(width, 4 if self.modes == 1 else 5 * self.modes)
 
     def forward(self, e_v: torch.Tensor, e_l: torch.Tensor):
-        """e_v [B, D], e_l [B, T, D] (normalised) -> mean [B, T, 3], sigma [B, T]."""
+        """e_v [B, D], e_l [B, T, D] (normalised) -> mean [B, T, 3], sigma [B, T].
+
+        With K > 1 modes: weight [B, T, K] (softmax), mean [B, T, K, 3], sigma [B, T, K].
+        """
         h = self.in_image(e_v)[:, None, :] + self.in_text(e_l)
         h = self.act(self.norm_0(h))
         for i in range(1, len(self.hidden) + 1):
             h = self.act(getattr(self, f"norm_{i}")(getattr(self, f"dense_{i}")(h)))
         out = self.out(h)
-        return out[..., :3], F.softplus(out[..., 3]) + self.sigma_min
+        if self.modes == 1:
+            return out[..., :3], F.softplus(out[..., 3]) + self.sigma_min
+        out = out.reshape(*out.shape[:-1], self.modes, 5)
+        weight = torch.softmax(out[..., 0], dim=-1)
+        return weight, out[..., 1:4], F.softplus(out[..., 4]) + self.sigma_min
+
+
+def moment_match(weight, mean, sigma) -> tuple[torch.Tensor, torch.Tensor]:
+    """A mixture's single isotropic region: weight [..., K], mean [..., K, 3], sigma [..., K]
+    -> mean [..., 3] = sum_k w_k mean_k and sigma [...] with
+    sigma^2 = sum_k w_k (sigma_k^2 + |mean_k,xy - mean_xy|^2 / 2)
+
+    (the ground-plane covariance matched by its average variance per axis, half the trace);
+    `slapjax.run.Run.predict` and the data's single-Gaussian fields use the same rule.
+    """
+    centre = (weight[..., None] * mean).sum(dim=-2)
+    offset = mean[..., :2] - centre[..., None, :2]
+    variance = (weight * (sigma**2 + 0.5 * (offset**2).sum(dim=-1))).sum(dim=-1)
+    return centre, variance.sqrt()
+
+
+def head_modes(spec: dict, source: Path) -> int:
+    """K from head.json's "modes" (1 when absent: every export before mixtures); K > 1 also
+    needs its "mode_layout" to be `MODE_LAYOUT`, so another layout is refused, not misread."""
+    if "modes" not in spec:
+        return 1
+    modes = field(spec, "modes", int, source)
+    if modes < 1:
+        raise ExportError(f"{source}: field 'modes' must be >= 1, got {modes}")
+    if modes > 1 and field(spec, "mode_layout", str, source) != MODE_LAYOUT:
+        raise ExportError(
+            f"{source}: mode_layout {spec['mode_layout']!r}, this predictor reads {MODE_LAYOUT!r}"
+        )
+    return modes
 
 
 def check_finite(path: Path, name: str, value: torch.Tensor) -> None:
@@ -269,6 +327,7 @@ def load_head(folder: Path, spec: dict) -> AffordanceHead:
         sigma_min=field(spec, "sigma_min", (int, float), source),
         layer_norm_eps=field(spec, "layer_norm_eps", (int, float), source),
         activation=activation,
+        modes=head_modes(spec, source),
     )
     path = folder / HEAD_WEIGHTS
     try:
@@ -514,6 +573,22 @@ class SlapPredictor:
 
     # ------------------------------------------------------------------ regions
 
+    @property
+    def modes(self) -> int:
+        """K, the regions the head gives per (image, task): head.json's "modes", else 1."""
+        return self.head.modes
+
+    def _head_grid(self, images, tasks) -> tuple[torch.Tensor, ...]:
+        """The head on the [B, T] grid of `predict` (its outputs, checked finite)."""
+        images = _read_images(images)
+        grid = _task_grid(tasks, len(images))
+        e_v = self.image_embeddings([array for array, _ in images])
+        flat = [t for row in grid for t in row]
+        e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
+        out = self.head(e_v, e_l)
+        _refuse_non_finite(out, grid, [path for _, path in images])
+        return out
+
     @torch.inference_mode()
     def predict(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor]:
         """mean [B, T, 3] (metres, egocentric: x forward, y left, z up) and sigma [B, T] (metres).
@@ -521,15 +596,31 @@ class SlapPredictor:
         `tasks`: a string, a list of T strings asked of every image, or a list of B lists of T
         strings (one per image). ValueError for an empty task (naming its position);
         NonFiniteError, naming the image and the task, instead of a NaN or infinite region.
+        A mixture export (K > 1 modes) answers each mixture's moment-matched region.
         """
-        images = _read_images(images)
-        grid = _task_grid(tasks, len(images))
-        e_v = self.image_embeddings([array for array, _ in images])
-        flat = [t for row in grid for t in row]
-        e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
-        mean, sigma = self.head(e_v, e_l)
-        _refuse_non_finite(mean, sigma, grid, [path for _, path in images])
-        return mean, sigma
+        out = self._head_grid(images, tasks)
+        return out if self.modes == 1 else moment_match(*out)
+
+    @torch.inference_mode()
+    def predict_modes(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Every mode, in the head's order: weight [B, T, K] (summing to 1 over K), mean
+        [B, T, K, 3] and sigma [B, T, K]; for K = 1 weight 1 and `predict`'s region.
+
+        `tasks` and the errors as for `predict`.
+        """
+        return with_mode_axis(self._head_grid(images, tasks))
+
+    def predict_mixture(self, images, tasks) -> list[list[list[tuple[float, np.ndarray, float]]]]:
+        """Per image, per task: `[(weight, mean [3], sigma), ...]`, by decreasing weight.
+
+        The modes of `predict_modes` as plain numbers (numpy float32 means); for K = 1 one
+        `(1.0, mean, sigma)` per task. `tasks` and the errors as for `predict`.
+        """
+        weight, mean, sigma = (t.cpu().numpy() for t in self.predict_modes(images, tasks))
+        return [
+            [sorted_modes(w, m, s) for w, m, s in zip(*rows, strict=True)]
+            for rows in zip(weight, mean, sigma, strict=True)
+        ]
 
     @torch.inference_mode()
     def predict_each(
@@ -538,7 +629,9 @@ class SlapPredictor:
         """One forward pass for B images, image b asking its own `task_lists[b]` (any length).
 
         B pairs (mean [T_b, 3], sigma [T_b]): the rows `predict(image_b, task_lists[b])` gives,
-        up to float32 rounding (GEMMs of other shapes). A service's batch of requests.
+        up to float32 rounding (GEMMs of other shapes). A service's batch of requests. A
+        mixture export (K > 1) gives B triples (weight [T_b, K], mean [T_b, K, 3], sigma
+        [T_b, K]) instead: `predict_modes`' rows, in the head's order.
         The same errors as `predict` (the first bad pair of the batch is named).
         """
         rows = [[row] if isinstance(row, str) else list(row) for row in task_lists]
@@ -554,9 +647,9 @@ class SlapPredictor:
         # their own first task (already embedded) and the padding is cut off again.
         grid = [row + row[:1] * (width - len(row)) for row in rows]
         e_l = self.text_embeddings([t for row in grid for t in row]).view(len(grid), width, -1)
-        mean, sigma = self.head(e_v, e_l)
-        _refuse_non_finite(mean, sigma, rows, [path for _, path in images])
-        return [(mean[b, : len(row)], sigma[b, : len(row)]) for b, row in enumerate(rows)]
+        out = self.head(e_v, e_l)
+        _refuse_non_finite(out, rows, [path for _, path in images])
+        return [tuple(t[b, : len(row)] for t in out) for b, row in enumerate(rows)]
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
@@ -578,12 +671,31 @@ def resolve_device(device: str | torch.device) -> torch.device:
     return resolved
 
 
-def _refuse_non_finite(mean, sigma, rows: list[list[str]], paths: list[str | None]) -> None:
-    """NonFiniteError naming the first (image, task) pair whose mean or sigma is not finite.
+def with_mode_axis(out: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
+    """The head's outputs as (weight [.., K], mean [.., K, 3], sigma [.., K]) for every K."""
+    if len(out) == 3:
+        return out
+    mean, sigma = out
+    return torch.ones_like(sigma)[..., None], mean[..., None, :], sigma[..., None]
 
-    `rows[b]` are image b's tasks (columns past its length are padding and are not looked at).
+
+def sorted_modes(weight, mean, sigma) -> list[tuple[float, np.ndarray, float]]:
+    """One pair's modes (weight [K], mean [K, 3], sigma [K]) as tuples, heaviest first."""
+    order = np.argsort(-np.asarray(weight), kind="stable")
+    return [(float(weight[k]), np.asarray(mean[k]), float(sigma[k])) for k in order]
+
+
+def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None]) -> None:
+    """NonFiniteError naming the first (image, task) pair with a region that is not finite.
+
+    `out`: the head's (mean, sigma) or, for a mixture, (weight, mean, sigma). `rows[b]` are
+    image b's tasks (columns past its length are padding and are not looked at).
     """
-    finite = torch.isfinite(mean).all(dim=-1) & torch.isfinite(sigma)  # [B, T]
+    sigma = out[-1]
+    shape = tuple(sigma.shape[:2])
+    finite = torch.ones(shape, dtype=torch.bool, device=sigma.device)  # [B, T]
+    for value in out:
+        finite &= torch.isfinite(value).reshape(*shape, -1).all(dim=-1)
     if bool(finite.all()):
         return
     bad = [(b, t) for b, row in enumerate(rows) for t in range(len(row)) if not finite[b, t]]
@@ -591,10 +703,18 @@ def _refuse_non_finite(mean, sigma, rows: list[list[str]], paths: list[str | Non
         return
     b, t = bad[0]
     image = f"image {b}" + (f" ({paths[b]})" if paths[b] else "")
-    values = ", ".join(f"{float(v):.3g}" for v in mean[b, t])
+    if len(out) == 2:
+        values = ", ".join(f"{float(v):.3g}" for v in out[0][b, t])
+        region = f"mean [{values}], sigma {float(sigma[b, t]):.3g}"
+    else:
+        region = "; ".join(
+            f"mode {k}: weight {float(w):.3g}, mean [{', '.join(f'{float(v):.3g}' for v in m)}]"
+            f", sigma {float(s):.3g}"
+            for k, (w, m, s) in enumerate(zip(*(o[b, t] for o in out), strict=True))
+        )
     raise NonFiniteError(
-        f"{image}, task {rows[b][t]!r}: the model gave a non-finite region (mean [{values}], "
-        f"sigma {float(sigma[b, t]):.3g}); {len(bad)} of {sum(map(len, rows))} "
+        f"{image}, task {rows[b][t]!r}: the model gave a non-finite region ({region}); "
+        f"{len(bad)} of {sum(map(len, rows))} "
         "(image, task) pairs are non-finite, none is returned",
         image=image,
         task=rows[b][t],

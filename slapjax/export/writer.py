@@ -1,12 +1,19 @@
 """Writes a trained run as an export folder for the PyTorch service (the JAX side).
 
     summary = export_run("runs/smoke", "runs/smoke/export", step=None)
+    summary = write_export(Run(config, clip_config, params), "some/export")   # no run folder
 
 The folder (see `slapjax.export`) is built in a temporary sibling, checked, and renamed into
 place, so `out` is either the old export, the new one, or absent: never half written. By
 default the check loads the new folder with the torch predictor and compares it with the JAX
 model on random images and a few task strings (tolerance 1e-4 on embeddings, means in metres
-and sigma); a failed check leaves no folder.
+and sigma; for a mixture head every mode's weight, mean and sigma); a failed check leaves
+no folder.
+
+A mixture head (`model.modes` = K > 1) is written with `"modes": K` and `"mode_layout"`
+(`torch_predictor.MODE_LAYOUT`) in head.json and a K * 5-output `out` layer. A K = 1 head
+gets neither field and today's 4 outputs, so its folder is byte for byte what it was and
+every earlier reader reads it (readers take a head.json without "modes" as K = 1).
 
 Conversions (Flax -> torch), one line each in `head_tensors`: a Dense kernel [in, out] becomes
 a Linear weight [out, in]; a LayerNorm scale becomes its weight. The CLIP towers go through
@@ -68,6 +75,8 @@ def head_spec(config, clip_config, source: dict) -> dict:
         int(config.model.head_width),
         int(config.model.head_depth),
     )
+    modes = model_lib.config_modes(config)
+    outputs = 4 if modes == 1 else 5 * modes
     layers = [
         dict(name="in_image", type="linear", input="e_v", in_features=dim, out_features=width,
              bias=True),
@@ -81,8 +90,10 @@ def head_spec(config, clip_config, source: dict) -> dict:
                  bias=True),
             dict(name=f"norm_{i}", type="layer_norm", features=width),
         ]  # fmt: skip
-    layers.append(dict(name="out", type="linear", in_features=width, out_features=4, bias=True))
-    return {
+    layers.append(
+        dict(name="out", type="linear", in_features=width, out_features=outputs, bias=True)
+    )
+    spec = {
         "format": "slapjax-head",
         "embedding_dim": dim,
         "width": width,
@@ -116,6 +127,28 @@ def head_spec(config, clip_config, source: dict) -> dict:
         },
         "source": source,
     }
+    if modes == 1:
+        return spec
+    # A mixture head: K regions and their weights.
+    spec["forward"] = [
+        *spec["forward"][:-3],
+        f"o = out(h).reshape(..., {modes}, 5)",
+        "weight = softmax(o[..., 0], dim=-1)",
+        "mean = o[..., 1:4]",
+        "sigma = softplus(o[..., 4]) + sigma_min",
+    ]
+    spec["output"] = {
+        "weight": f"[B, T, {modes}] the weight of each mode (softmax of the logits, sums to 1)",
+        "mean": f"[B, T, {modes}, 3] each mode's head position, metres, in the image's "
+        "egocentric frame: origin at the camera, x forward (viewing direction on the ground "
+        "plane), y left, z up (gravity)",
+        "sigma": f"[B, T, {modes}] each mode's standard deviation of the isotropic "
+        "ground-plane Gaussian of where to stand, metres: softplus(raw) + sigma_min",
+        "single_region": "mean = sum_k weight_k mean_k; sigma^2 = sum_k weight_k (sigma_k^2 "
+        "+ |mean_k,xy - mean_xy|^2 / 2): the mixture's moment-matched isotropic region",
+    }
+    spec.update(modes=modes, mode_layout=tp.MODE_LAYOUT)
+    return spec
 
 
 def preprocess_spec(clip_config) -> dict:
@@ -187,6 +220,14 @@ the image's egocentric frame (origin at the camera, x forward, y left, z up; met
 softplus(raw) + {sigma_min}).
 """
 
+README_MODES = """
+A mixture head: {modes} weighted regions per (image, task), `head.json` `"modes": {modes}`.
+`predictor.predict_modes(images, tasks)` gives weight [B, T, {modes}], mean [B, T, {modes}, 3]
+and sigma [B, T, {modes}] in the head's order; `predictor.predict_mixture(images, tasks)` the
+list `[(weight, mean, sigma), ...]` per image and task, heaviest first; `predictor.predict`
+the mixture's moment-matched single region.
+"""
+
 
 def write_manifest(folder: Path) -> dict:
     files = {}
@@ -203,10 +244,13 @@ def write_manifest(folder: Path) -> dict:
 # =============================================================================
 
 
-def jax_predictions(params, clip_config, head, images_uint8, tasks) -> dict[str, np.ndarray]:
+def jax_predictions(
+    params, clip_config, head, images_uint8, tasks, modes: int = 1
+) -> dict[str, np.ndarray]:
     """The JAX model's embeddings and regions for every image x every task (float32).
 
     The same functions the trainer uses, in one jitted call: one compile, not one per op.
+    With `modes` > 1 the regions are every mode's: weight, mean and sigma (head order).
     """
     clip_config = clip_config.replace(dtype="float32")
     ids = clip_lib.tokenize(list(tasks), clip_config.text.max_position_embeddings)
@@ -216,26 +260,40 @@ def jax_predictions(params, clip_config, head, images_uint8, tasks) -> dict[str,
         e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
         e_l = model_lib.text_embeddings(params["clip"], clip_config, ids)
         grid = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
-        mu, sigma = head.apply({"params": params["head"]}, e_v, grid)
-        return dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma)
+        out = head.apply({"params": params["head"]}, e_v, grid)
+        if modes == 1:
+            mu, sigma = out
+            return dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma)
+        weight, mu, sigma = model_lib.mixture_outputs(out, modes)
+        return dict(e_v=e_v, e_l=e_l, weight=weight, mean=mu, sigma=sigma)
 
     out = run(params, jnp.asarray(images_uint8), jnp.asarray(ids))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
-def verify(folder: Path, params, clip_config, head, atol: float = 1e-4) -> dict[str, float]:
-    """Max |torch - JAX| on random images and VERIFY_TASKS; ExportError beyond `atol`."""
+def verify(
+    folder: Path, params, clip_config, head, atol: float = 1e-4, modes: int = 1
+) -> dict[str, float]:
+    """Max |torch - JAX| on random images and VERIFY_TASKS; ExportError beyond `atol`.
+
+    A mixture head (`modes` > 1) is compared mode by mode: weight, mean and sigma.
+    """
     size = clip_config.vision.image_size
     images = np.random.default_rng(0).integers(0, 256, (3, size, size, 3), dtype=np.uint8)
-    ref = jax_predictions(params, clip_config, head, images, VERIFY_TASKS)
+    ref = jax_predictions(params, clip_config, head, images, VERIFY_TASKS, modes=modes)
     predictor = tp.SlapPredictor.from_export(folder)
-    mean, sigma = predictor.predict(images, list(VERIFY_TASKS))
+    if predictor.modes != modes:
+        raise ExportError(f"{folder / tp.HEAD_JSON}: reads as {predictor.modes} modes, not {modes}")
     got = {
         "e_v": predictor.image_embeddings(images),
         "e_l": predictor.text_embeddings(list(VERIFY_TASKS)),
-        "mean": mean,
-        "sigma": sigma,
     }
+    if modes == 1:
+        got["mean"], got["sigma"] = predictor.predict(images, list(VERIFY_TASKS))
+    else:
+        got["weight"], got["mean"], got["sigma"] = predictor.predict_modes(
+            images, list(VERIFY_TASKS)
+        )
     diffs = {k: float(np.abs(got[k].cpu().numpy() - ref[k]).max()) for k in ref}
     bad = {k: v for k, v in diffs.items() if not v <= atol}
     if bad:
@@ -279,14 +337,28 @@ def export_run(
         run = Run.from_workdir(str(workdir), step)
     except RunError as e:
         raise ExportError(str(e)) from None
+    return write_export(run, out, check=check, atol=atol, workdir=workdir)
+
+
+def write_export(run: Run, out, *, check: bool = True, atol: float = 1e-4, workdir=None) -> dict:
+    """Writes the export of a loaded `Run` to `out` (atomically, checked); returns a summary.
+
+    `export_run` for a run folder; a Run built from parameters in memory (no folder, step
+    None) is written the same way. `workdir`: the run folder head.json and README.md name
+    (default `run.workdir`, None for a Run from memory).
+    """
+    out = Path(out).absolute()
+    _check_target(out)
     config, clip_config, params = run.config, run.clip_config, run.params
     head, step = run.head, run.step
+    workdir = run.workdir if workdir is None else workdir
     source = {
         "workdir": str(workdir),
-        "step": int(step),
+        "step": None if step is None else int(step),
         "clip_preset": str(config.clip.get("preset", "")),
         "trained_compute_dtype": str(run.clip_config.dtype),
     }
+    modes = run.modes
 
     from safetensors.numpy import save_file
 
@@ -304,8 +376,9 @@ def export_run(
         )
         (tmp / tp.HEAD_JSON).write_text(json.dumps(spec, indent=2) + "\n")
         (tmp / tp.PREPROCESS_JSON).write_text(json.dumps(pre, indent=2) + "\n")
+        readme = README_TEXT + (README_MODES.format(modes=modes) if modes > 1 else "")
         (tmp / tp.README).write_text(
-            README_TEXT.format(
+            readme.format(
                 dim=spec["embedding_dim"],
                 size=pre["image_size"],
                 workdir=workdir,
@@ -319,7 +392,7 @@ def export_run(
         )
         write_manifest(tmp)
         files_lib.open_permissions(tmp)
-        diffs = verify(tmp, params, clip_config, head, atol) if check else None
+        diffs = verify(tmp, params, clip_config, head, atol, modes) if check else None
         _replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -327,7 +400,8 @@ def export_run(
     files = {
         str(p.relative_to(out)): p.stat().st_size for p in sorted(out.rglob("*")) if p.is_file()
     }
-    return {"folder": str(out), "step": int(step), "files": files, "max_abs_diff": diffs}
+    step = None if step is None else int(step)
+    return {"folder": str(out), "step": step, "files": files, "max_abs_diff": diffs}
 
 
 def _replace(tmp: Path, out: Path) -> None:

@@ -22,7 +22,6 @@ import dataclasses
 import logging
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 from fastapi import FastAPI, Request
@@ -112,8 +111,7 @@ class Service:
                 verify_checksums=self.options.verify_checksums,
                 text_cache=self.cache,
             )
-            head = torch_predictor.read_json(Path(self.options.export), torch_predictor.HEAD_JSON)
-            self.modes = answers.head_modes(head)
+            self.modes = predictor.modes  # head.json's "modes"; 1 without it
             self.predictor, self.crop = predictor, torch_predictor.square_crop
             self.check_tasks = torch_predictor.check_tasks
             self.non_finite = torch_predictor.NonFiniteError
