@@ -51,7 +51,7 @@ export: install
 	$(BIN)/python -m slapjax export --exp $(EXP) $(if $(STEP),--step $(STEP))
 
 navigate: install
-	$(BIN)/python -m slapjax navigate --exp $(EXP)
+	$(BIN)/python -m slapjax navigate --exp $(EXP) $(if $(MIX),--mixture-workdir $(MIX))
 
 serve: install
 	@test -n "$(EXPORT)" || { echo "usage: make serve EXPORT=<folder of make export>"; exit 2; }

@@ -16,7 +16,11 @@ interrupted training resumes from its last checkpoint):
               held out of training (`data.exclude_kitchens`), head only and all,
               once per take of those kitchens (--ft-takes limits how many)
               -> RUNS/synthetic_ft/<take>/{head,all}
-  5. eval     `slapjax.evaluate` -> RUNS/synthetic/report.md, report.json, plots
+  5. train    `synthetic_modes` (the same recipe with model.modes = 3: a mixture of
+              task regions, trained with the mixture Wasserstein distance)
+              -> RUNS/synthetic_modes
+  6. eval     `slapjax.evaluate` -> RUNS/synthetic/report.md, report.json, plots
+              (its `modes` section compares RUNS/synthetic_modes with RUNS/synthetic)
 
 A run counts as done when its folder holds `result.json` (its final metrics,
 written here once `train_and_evaluate` returns); the evaluation is redone
@@ -118,6 +122,7 @@ def main(argv=None) -> int:
     steps = Steps()
     base_dir = os.path.join(args.runs, "synthetic")
     frozen_dir = os.path.join(args.runs, "synthetic_ev_frozen")
+    modes_dir = os.path.join(args.runs, "synthetic_modes")
     ft_root = os.path.join(args.runs, "synthetic_ft")
     try:
         config = config_lib.load_experiment("synthetic", None, args.set)
@@ -145,17 +150,25 @@ def main(argv=None) -> int:
                     is_done(workdir),
                     lambda ft=ft, workdir=workdir: train_run(ft, workdir),
                 )
+        modes = config_lib.load_experiment("synthetic_modes", None, args.set)
+        steps.run(
+            f"5. train SLAP with a mixture of {modes.model.modes} regions per task ({modes_dir})",
+            is_done(modes_dir),
+            lambda: train_run(modes, modes_dir),
+        )
         report_path = os.path.join(base_dir, "report.json")
-        inputs = [os.path.join(base_dir, RESULT), os.path.join(frozen_dir, RESULT)]
+        inputs = [os.path.join(d, RESULT) for d in (base_dir, frozen_dir, modes_dir)]
         for dirpath, _, names in os.walk(ft_root):
             inputs += [os.path.join(dirpath, f) for f in names if f == RESULT]
         fresh = os.path.exists(report_path) and all(
             os.path.getmtime(p) < os.path.getmtime(report_path) for p in inputs
         )
         report = steps.run(
-            "5. evaluation",
+            "6. evaluation",
             fresh,
-            lambda: evaluate.evaluate(base_dir, frozen=frozen_dir, finetune=ft_root),
+            lambda: evaluate.evaluate(
+                base_dir, frozen=frozen_dir, finetune=ft_root, modes=modes_dir
+            ),
         )
     except (config_lib.ConfigError, train.TrainingError, evaluate.EvalError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -207,4 +220,8 @@ def headline(r: dict) -> str:
         )
         where = "all demos" if take == "pooled" else f"{ft['kitchen']} (demo {take})"
         lines.append(f"  fine-tuning, {where}, d_F on the demo's unseen tasks: {vals}")
+    if "modes" in r:
+        from slapjax.evaluators import modes
+
+        lines.append(f"  {modes.headline(r['modes'])}")
     return "\n".join(lines)
