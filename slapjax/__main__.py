@@ -1,8 +1,8 @@
 """slapjax command line: `python -m slapjax <command> --help`.
 
 Each command is a thin flag parser over an importable function in its own
-module; modules are imported only when their command runs. `demo` and `sweep`
-orchestrate experiments, so they live above slapjax, in `experiments.orchestrate`,
+module; modules are imported only when their command runs. `demo`, `sweep` and
+`adapt` orchestrate experiments, so they live above slapjax, in `experiments.orchestrate`,
 and are named here as strings, never imported.
 """
 
@@ -28,6 +28,10 @@ COMMANDS = {
     "navigate": (
         "slapjax.navigation.cli",
         "task-directed navigation episodes in the synthetic kitchens",
+    ),
+    "adapt": (
+        "experiments.orchestrate.adapt",
+        "replay a take as a live demonstration to an online adapter of a run",
     ),
     "demo": (
         "experiments.orchestrate.demo",

@@ -1,0 +1,158 @@
+"""One recorded take replayed as a live stream of observations (`slapjax.online.events`).
+
+    for obs in take_stream(root, "synth_k10_0", image_size=64):
+        adapter.observe(obs)            # StreamStart, Frame, TaskEvent, ..., StreamEnd
+
+It reads what `take_to_scene.prepare_take` reads (takes.json, the keystep annotations,
+timesync, the MPS closed-loop trajectory, the online calibration, the RGB video) and
+computes every frame's pose the same way: the nearest trajectory sample, composed with the
+RGB camera's calibration, as the egocentric frame (position, yaw), the device speed, and
+"no pose" past the trajectory's gap. Every video frame is sent with its pose and speed
+(the still-frame rule needs them all); frames on the image stride (`options.stride(fps)`)
+also carry their image, resized as prepare resizes it. A keystep segment is sent as a
+`TaskEvent` "start" before the first frame at or after its start and "end" before the
+first frame after its end (the rest at the end of the video), its text the task's
+description as prepare names it. `pace` replays in real time (1.0), faster, or (None)
+as fast as it can be read.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from data_pipeline import egoexo
+from data_pipeline import egoexo_layout as layout
+from data_pipeline.take_to_scene import PrepareOptions, clip_resize
+from slapjax import geometry
+from slapjax.online import events
+
+
+def find_take(root, take_name: str) -> tuple[egoexo.Take, egoexo.KeystepRecord]:
+    """The take named `take_name` of the download `root` and its keystep annotation.
+
+    Annotations are matched to takes.json by take_uid, then by name, as prepare does.
+    Raises `egoexo.EgoExoError` naming the file when either is missing.
+    """
+    root = Path(root)
+    records = {r["take_name"]: r for r in egoexo.read_takes_json(root)}
+    if take_name not in records:
+        raise egoexo.EgoExoError(root / layout.TAKES_JSON, f"no take named {take_name!r}")
+    take = egoexo.parse_take(root, records[take_name])
+    found = None
+    for rel in layout.KEYSTEP_FILES.values():
+        path = root / rel
+        if not path.exists():
+            continue
+        for uid, rec in egoexo.read_keysteps(path).items():
+            if uid == take.take_uid or rec.take_name == take_name:
+                if found is None:
+                    found = rec
+                else:
+                    found.segments.extend(rec.segments)
+    if found is None:
+        raise egoexo.EgoExoError(root / "annotations", f"no keystep annotation for {take_name}")
+    return take, found
+
+
+def _poses(take: egoexo.Take):
+    """(position [N, 3], yaw [N], speed [N], has_pose [N]) per timesync frame, as prepare."""
+    calib = egoexo.read_rgb_calibration(take.take_dir / layout.ONLINE_CALIBRATION)
+    traj_path = take.take_dir / layout.TRAJECTORY_CSV
+    if not traj_path.exists() and (take.capture_dir / layout.TRAJECTORY_CSV).exists():
+        traj_path = take.capture_dir / layout.TRAJECTORY_CSV
+    traj = egoexo.read_closed_loop_trajectory(traj_path)
+    device_ns = egoexo.read_frame_device_times(
+        take.capture_dir / layout.TIMESYNC_CSV,
+        take.aria_id,
+        take.timesync_start_idx,
+        take.timesync_end_idx,
+    )
+    offset_ns = calib.time_offset_ns if calib else 0
+    nearest, gap = traj.nearest((device_ns - offset_ns) / 1e3)
+    has_pose = gap <= traj.max_gap_s()
+    T_world_cam = traj.T_world_device[nearest]
+    if calib is not None:
+        T_world_cam = geometry.compose(T_world_cam, calib.T_device_rgb)
+    position, yaw = geometry.ego_frame(
+        T_world_cam, egoexo.UPRIGHT_IMAGE_UP if calib else egoexo.DEVICE_IMAGE_UP
+    )
+    speed = np.linalg.norm(traj.velocity_device[nearest], axis=-1)
+    return position, yaw, speed, has_pose
+
+
+def _task_events(keysteps: egoexo.KeystepRecord) -> list[events.TaskEvent]:
+    """Start and end events of every segment, by time; a task's text is prepare's."""
+    segments = sorted(egoexo.parse_segments(keysteps), key=lambda s: (s.start_time, s.end_time))
+    names: dict[int, str] = {}
+    for s in segments:
+        names.setdefault(s.step_unique_id, s.step_name)
+    out = []
+    for s in segments:
+        uid, text = str(s.step_unique_id), names[s.step_unique_id]
+        out.append(events.TaskEvent("start", uid, text, float(s.start_time)))
+        out.append(events.TaskEvent("end", uid, text, float(s.end_time)))
+    return sorted(out, key=lambda e: (e.time_s, e.kind == "start"))
+
+
+def take_stream(
+    root,
+    take_name: str,
+    image_size: int,
+    options: PrepareOptions | None = None,
+    pace: float | None = None,
+) -> Iterator:
+    """The observations of one take (module docstring); `pace` None: as fast as possible.
+
+    `options` (default: prepare's) give the still rule's image stride and the video copy.
+    """
+    options = options or PrepareOptions()
+    take, keysteps = find_take(root, take_name)
+    position, yaw, speed, has_pose = _poses(take)
+    pending = _task_events(keysteps)
+    which = options.video
+    if which == "auto":
+        small = options.image_size <= 448 and take.video_path("448").exists()
+        which = "448" if small else "full"
+    t0 = time.perf_counter()
+
+    def wait_until(t: float) -> None:
+        if pace:
+            delay = t / pace - (time.perf_counter() - t0)
+            if delay > 0:
+                time.sleep(delay)
+
+    with egoexo.RgbVideo(take.video_path(which)) as video:
+        fps = video.fps
+        stride = options.stride(fps)
+        yield events.StreamStart(take.take_name, fps)
+        k = 0
+        last = 0.0
+        for i, frame in video.frames():
+            if i >= len(has_pose):
+                break
+            t = i / fps
+            last = t
+            while k < len(pending) and (
+                pending[k].time_s < t if pending[k].kind == "end" else pending[k].time_s <= t
+            ):
+                yield pending[k]
+                k += 1
+            wait_until(t)
+            pose = bool(has_pose[i])
+            image = None
+            if i % stride == 0:
+                image = np.asarray(clip_resize(frame.to_image(), image_size), np.uint8)
+            yield events.Frame(
+                index=i,
+                time_s=t,
+                position=position[i].copy() if pose else None,
+                yaw=float(yaw[i]),
+                speed=float(speed[i]),
+                image=image,
+            )
+        yield from pending[k:]
+        yield events.StreamEnd(last)
