@@ -16,10 +16,13 @@ interrupted training resumes from its last checkpoint):
               held out of training (`data.exclude_kitchens`), head only and all,
               once per take of those kitchens (--ft-takes limits how many)
               -> RUNS/synthetic_ft/<take>/{head,all}
-  5. train    `synthetic_modes` (the same recipe with model.modes = 3: a mixture of
+  5. adapt    online adaptation (`python -m slapjax adapt`, experiment `online`): each
+              demonstration of step 4 streamed into the trained run as fast as possible
+              -> RUNS/synthetic/adapt/<take>/adapt.json and plots
+  6. train    `synthetic_modes` (the same recipe with model.modes = 3: a mixture of
               task regions, trained with the mixture Wasserstein distance)
               -> RUNS/synthetic_modes
-  6. eval     `slapjax.evaluate` -> RUNS/synthetic/report.md, report.json, plots
+  7. eval     `slapjax.evaluate` -> RUNS/synthetic/report.md, report.json, plots
               (its `modes` section compares RUNS/synthetic_modes with RUNS/synthetic)
 
 A run counts as done when its folder holds `result.json` (its final metrics,
@@ -116,6 +119,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
 
     from experiments import synthetic
+    from experiments.orchestrate import adapt
     from slapjax import config as config_lib
     from slapjax import evaluate, selection, train
 
@@ -137,7 +141,8 @@ def main(argv=None) -> int:
             lambda: train_run(frozen, frozen_dir),
         )
         held_out = selection.Selection.from_config(config).exclude_kitchens
-        for take in demo_takes(config.data.dir, list(held_out), args.ft_takes):
+        takes = demo_takes(config.data.dir, list(held_out), args.ft_takes)
+        for take in takes:
             for kind in ("head", "all"):
                 workdir = os.path.join(ft_root, take, kind)
                 ft = config_lib.load_experiment(
@@ -150,21 +155,32 @@ def main(argv=None) -> int:
                     is_done(workdir),
                     lambda ft=ft, workdir=workdir: train_run(ft, workdir),
                 )
+        online_jsons = []
+        for take in takes:
+            online_json = os.path.join(base_dir, "adapt", take, "adapt.json")
+            online_jsons.append(online_json)
+            steps.run(
+                f"5. adapt online to one demonstration streamed in ({take}) "
+                f"-> {os.path.dirname(online_json)}",
+                os.path.exists(online_json),
+                lambda take=take: adapt.adapt(base_dir, take, speed=None),
+            )
         modes = config_lib.load_experiment("synthetic_modes", None, args.set)
         steps.run(
-            f"5. train SLAP with a mixture of {modes.model.modes} regions per task ({modes_dir})",
+            f"6. train SLAP with a mixture of {modes.model.modes} regions per task ({modes_dir})",
             is_done(modes_dir),
             lambda: train_run(modes, modes_dir),
         )
         report_path = os.path.join(base_dir, "report.json")
         inputs = [os.path.join(d, RESULT) for d in (base_dir, frozen_dir, modes_dir)]
+        inputs += online_jsons
         for dirpath, _, names in os.walk(ft_root):
             inputs += [os.path.join(dirpath, f) for f in names if f == RESULT]
         fresh = os.path.exists(report_path) and all(
             os.path.getmtime(p) < os.path.getmtime(report_path) for p in inputs
         )
         report = steps.run(
-            "6. evaluation",
+            "7. evaluation",
             fresh,
             lambda: evaluate.evaluate(
                 base_dir, frozen=frozen_dir, finetune=ft_root, modes=modes_dir
@@ -220,6 +236,14 @@ def headline(r: dict) -> str:
         )
         where = "all demos" if take == "pooled" else f"{ft['kitchen']} (demo {take})"
         lines.append(f"  fine-tuning, {where}, d_F on the demo's unseen tasks: {vals}")
+    m = r.get("online_summary") or {}
+    if m.get("unseen_dF") is not None:
+        lines.append(
+            f"  online adaptation, mean over {m['takes']} streamed demos: d_F on the unseen tasks "
+            f"{m['unseen_dF']:.2f} (offline FT head {m['finetune_head_dF'] or float('nan'):.2f}), "
+            f"trained kitchens {m['trained_kitchens_dF_before']:.3f} -> "
+            f"{m['trained_kitchens_dF_after']:.3f}"
+        )
     if "modes" in r:
         from slapjax.evaluators import modes
 

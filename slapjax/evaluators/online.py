@@ -62,7 +62,32 @@ def compute(ctx: Context, report: dict) -> dict:
             "finetune_head_dF": _offline(report, take, "head"),
             "finetune_all_dF": _offline(report, take, "all"),
         }
-    return {"online": out}
+    return {"online": out, "online_summary": summary(out)}
+
+
+def summary(online: dict) -> dict:
+    """Means over the streamed takes (each take weighs the same) of the final numbers."""
+    keys = ("base_unseen_dF", "unseen_dF", "trained_kitchens_dF_before",
+            "trained_kitchens_dF_after")  # fmt: skip
+    rows = list(online.values())
+    out = {"takes": len(rows)}
+    for key in keys:
+        vals = [e["final"].get(key) for e in rows]
+        out[key] = float(np.mean(vals)) if rows and None not in vals else None
+    ft = [e.get("finetune_head_dF") for e in rows]
+    out["finetune_head_dF"] = float(np.mean(ft)) if rows and None not in ft else None
+    if out["unseen_dF"] is not None and out["finetune_head_dF"]:
+        out["online_vs_finetune_head"] = out["unseen_dF"] / out["finetune_head_dF"] - 1.0
+    before, after = out["trained_kitchens_dF_before"], out["trained_kitchens_dF_after"]
+    if before and after is not None:
+        out["trained_kitchens_rise"] = after / before - 1.0
+    out["update_p99_max"] = (
+        max((e["update_seconds"].get("p99") or 0.0) for e in rows) if rows else None
+    )
+    out["predict_p99_max"] = (
+        max((e["predict_ms"].get("p99") or 0.0) for e in rows) if rows else None
+    )
+    return out
 
 
 def plot(ctx: Context, report: dict) -> dict:
@@ -150,7 +175,29 @@ def markdown(r: dict) -> list[str]:
                 _f(e["predict_ms"].get("p99"), 1),
             ]
         )
+    m = r.get("online_summary") or {}
+    if m.get("takes", 0) > 1:
+        rows.append(
+            [
+                f"**mean over {m['takes']} takes**",
+                _f(m.get("base_unseen_dF")),
+                _f(m.get("finetune_head_dF")),
+                f"**{_f(m.get('unseen_dF'))}**",
+                f"{_f(m.get('trained_kitchens_dF_before'))} → "
+                f"{_f(m.get('trained_kitchens_dF_after'))}",
+                "",
+                f"max p99 {_f(m.get('update_p99_max'), 3)}",
+                _f(m.get("predict_p99_max"), 1),
+            ]
+        )
     out += [common.markdown_table(header, rows), ""]
+    if m.get("online_vs_finetune_head") is not None and m.get("trained_kitchens_rise") is not None:
+        out += [
+            f"Online against offline FT A: {m['online_vs_finetune_head'] * 100:+.1f}% d_F on the "
+            f"unseen tasks; the trained kitchens' d_F moved "
+            f"{m['trained_kitchens_rise'] * 100:+.1f}% (means over the streamed takes).",
+            "",
+        ]
     if "online" in r.get("plots", {}):
         out += [f"![online]({r['plots']['online']})", ""]
     return out

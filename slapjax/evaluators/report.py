@@ -19,7 +19,7 @@ import numpy as np
 from slapjax import files
 from slapjax import model as model_lib
 from slapjax.evaluators import finetune as fine_tuning  # `finetune` is evaluate's flag
-from slapjax.evaluators import grounding, localization, maps, rephrasing
+from slapjax.evaluators import grounding, localization, maps, online, rephrasing
 from slapjax.evaluators import modes as multimode  # `modes` is evaluate's flag
 from slapjax.evaluators.methods import ClipNN, Slap
 from slapjax.evaluators.records import Context, Embeddings, EvalError, Records
@@ -27,7 +27,7 @@ from slapjax.selection import Selection
 
 # In report order. Each has compute(ctx, report) -> {key: entry},
 # plot(ctx, report) -> {plot name: file(s)} and markdown(report) -> lines.
-SECTIONS = (grounding, localization, rephrasing, fine_tuning, multimode, maps)
+SECTIONS = (grounding, localization, rephrasing, fine_tuning, online, multimode, maps)
 
 
 def evaluate(
