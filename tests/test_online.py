@@ -313,3 +313,44 @@ def test_adapt_command_writes_adapt_json_and_plots(world, tmp_path):
     with pytest.raises(SystemExit):  # a bad speed is refused by the parser
         adapt.main(["--workdir", "x", "--take", "y", "--speed", "0"])
     assert adapt.main(["--workdir", str(tmp_path / "none"), "--take", TAKES[0]]) == 2
+
+
+def test_adapt_resumes_mid_stream_from_its_periodic_checkpoint(world, tmp_path, monkeypatch):
+    """A stream cut after a periodic checkpoint and resumed ends where an uninterrupted one does."""
+    from experiments.orchestrate import adapt
+
+    kwargs = dict(
+        speed=None,
+        root=str(world["raw"]),
+        arg="steps=3,final_steps=2,batch=4,replay_size=16",
+        overrides=[f"online.min_still_frames={MIN_STILL}", f"online.frame_stride={STRIDE}"],
+        checkpoint_every=2.0,
+        progress=False,
+    )
+    whole = adapt.adapt(world["run"].workdir, TAKES[0], out=str(tmp_path / "whole"), **kwargs)
+
+    import data_pipeline.stream as stream_module
+
+    real_stream = stream_module.take_stream
+
+    def cut_stream(*args, **kw):
+        for obs in real_stream(*args, **kw):
+            if getattr(obs, "time_s", 0.0) > 5.0:
+                raise KeyboardInterrupt  # the robot restarts here
+            yield obs
+
+    monkeypatch.setattr(stream_module, "take_stream", cut_stream)
+    out = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        adapt.adapt(world["run"].workdir, TAKES[0], out=str(out), **kwargs)
+    assert (out / adapt.STATE).exists() and not (out / adapt.ADAPT_JSON).exists()
+    saved = json.loads((out / adapt.CURVE_PARTIAL).read_text())
+    assert saved and saved[-1]["version"] < whole["final"]["updates"]
+    monkeypatch.setattr(stream_module, "take_stream", real_stream)
+    resumed = adapt.adapt(world["run"].workdir, TAKES[0], out=str(out), resume=True, **kwargs)
+    assert resumed["final"] == whole["final"]
+    assert [c["version"] for c in resumed["curve"]] == [c["version"] for c in whole["curve"]]
+    for a, b in zip(resumed["curve"], whole["curve"], strict=True):
+        assert a["unseen_dF"] == b["unseen_dF"] and a["tasks_seen"] == b["tasks_seen"]
+    with pytest.raises(ValueError, match="--checkpoint-every"):
+        adapt.adapt(world["run"].workdir, TAKES[0], **{**kwargs, "checkpoint_every": -1.0})

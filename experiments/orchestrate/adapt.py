@@ -19,6 +19,7 @@ adapter's state DIR/adapter.npz (`--resume` continues from it).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import threading
@@ -30,6 +31,7 @@ ADAPT_JSON = "adapt.json"
 CURVE_PLOT = "adapt.png"
 LATENCY_PLOT = "latency.png"
 STATE = "adapter.npz"
+CURVE_PARTIAL = "curve.partial.json"  # the curve up to the last checkpoint, for --resume
 
 
 def _eval_sets(data_dir, run_config, take: str, eval_images: int, seed: int):
@@ -115,9 +117,15 @@ def adapt(
     data_dir: str | None = None,
     root: str | None = None,
     resume: bool = False,
+    checkpoint_every: float = 30.0,
     progress: bool = True,
 ) -> dict:
-    """Streams `take` into an adapter of the run in `workdir`; returns what adapt.json holds."""
+    """Streams `take` into an adapter of the run in `workdir`; returns what adapt.json holds.
+
+    Every `checkpoint_every` seconds of stream time (0: only at the end) the adapter's
+    state goes to DIR/adapter.npz and the curve so far to DIR/curve.partial.json, so
+    that `resume=True` after a crash or a restart continues from there.
+    """
     from data_pipeline.stream import take_stream
     from data_pipeline.take_to_scene import PrepareOptions
     from slapjax import config as config_lib
@@ -126,6 +134,8 @@ def adapt(
     from slapjax.run import Run
 
     t_start = time.time()
+    if not checkpoint_every >= 0:
+        raise ValueError(f"--checkpoint-every must be >= 0 seconds, got {checkpoint_every}")
 
     def say(msg):
         if progress:
@@ -174,11 +184,23 @@ def adapt(
 
     base = _score(adapter, sets, task_emb, run.params, cache)
     state_path = os.path.join(out, STATE)
+    curve_path = os.path.join(out, CURVE_PARTIAL)
     skip = 0
     if resume and os.path.exists(state_path):
         meta = checkpoint.restore(adapter, state_path)
         skip = adapter.observed
         say(f"resumed from {state_path}: {skip} observations, {meta['version']} updates")
+        if os.path.exists(curve_path):
+            with open(curve_path) as f:
+                version = adapter.published.version
+                curve.extend(c for c in json.load(f) if c["version"] < version)
+    os.makedirs(out, exist_ok=True)
+
+    def save_state():
+        checkpoint.save(adapter, state_path)  # waits for the queued updates first
+        with lock:
+            files.atomic_write_json(curve_path, sorted(curve, key=lambda c: c["version"]))
+
     p = adapter.published
     record(p, {"seconds": None, "loss": None})
 
@@ -211,6 +233,7 @@ def adapt(
     asker.start()
     try:
         n = 0
+        next_save = checkpoint_every if checkpoint_every > 0 else float("inf")
         for obs in take_stream(root, take, size, options, pace=speed):
             if isinstance(obs, TaskEvent) and obs.task_id in unseen_ids:
                 continue  # the test tasks are never shown
@@ -218,13 +241,17 @@ def adapt(
             if n <= skip:
                 continue
             adapter.observe(obs)
+            t = getattr(obs, "time_s", None)
+            if t is not None and t >= next_save:
+                save_state()
+                next_save = (t // checkpoint_every + 1) * checkpoint_every
         adapter.wait()
     finally:
         stop.set()
         asker.join()
         adapter.close()
     stream_seconds = time.perf_counter() - t_stream[0]
-    checkpoint.save(adapter, state_path)
+    save_state()
 
     curve.sort(key=lambda c: c["version"])
     last = curve[-1]
@@ -357,6 +384,14 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=None, help="the TFDS dir (default: the run's)")
     parser.add_argument("--root", default=None, help="the raw takes (default: the run's)")
     parser.add_argument("--resume", action="store_true", help="continue from DIR/adapter.npz")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="save the adapter's state every S seconds of stream time (default %(default)s; "
+        "0: only at the end)",
+    )
     args = parser.parse_args(argv)
     from data_pipeline import egoexo
     from slapjax.config import ConfigError
@@ -373,6 +408,7 @@ def main(argv=None) -> int:
             data_dir=args.data,
             root=args.root,
             resume=args.resume,
+            checkpoint_every=args.checkpoint_every,
         )
     except (ConfigError, RunError, ValueError, FileNotFoundError, egoexo.EgoExoError) as e:
         print(f"error: {e}", file=sys.stderr)
