@@ -4,16 +4,16 @@
         adapter.observe(obs)            # StreamStart, Frame, TaskEvent, ..., StreamEnd
 
 It reads what `take_to_scene.prepare_take` reads (takes.json, the keystep annotations,
-timesync, the MPS closed-loop trajectory, the online calibration, the RGB video) and
-computes every frame's pose the same way: the nearest trajectory sample, composed with the
-RGB camera's calibration, as the egocentric frame (position, yaw), the device speed, and
-"no pose" past the trajectory's gap. Every video frame is sent with its pose and speed
-(the still-frame rule needs them all); frames on the image stride (`options.stride(fps)`)
-also carry their image, resized as prepare resizes it. A keystep segment is sent as a
-`TaskEvent` "start" before the first frame at or after its start and "end" before the
-first frame after its end (the rest at the end of the video), its text the task's
-description as prepare names it. `pace` replays in real time (1.0), faster, or (None)
-as fast as it can be read.
+timesync, the MPS closed-loop trajectory, the online calibration, the RGB video) and takes
+every frame's pose from prepare's own `take_to_scene.take_poses`: the nearest trajectory
+sample, composed with the RGB camera's calibration, as the egocentric frame (position, yaw),
+the device speed, and "no pose" past the trajectory's gap. Every video frame is sent with
+its pose and speed (the still-frame rule needs them all); frames on the image stride
+(`options.stride(fps)`) also carry their image, resized as prepare resizes it. A keystep
+segment is sent as a `TaskEvent` "start" before the first frame at or after its start and
+"end" before the first frame after its end (the rest at the end of the video), its text the
+task's description as prepare names it (`take_to_scene.segments_by_task`). `pace` replays
+in real time (1.0), faster, or (None) as fast as it can be read.
 """
 
 from __future__ import annotations
@@ -26,8 +26,13 @@ import numpy as np
 
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
-from data_pipeline.take_to_scene import PrepareOptions, clip_resize
-from slapjax import geometry
+from data_pipeline.take_to_scene import (
+    PrepareOptions,
+    choose_video,
+    clip_resize,
+    segments_by_task,
+    take_poses,
+)
 from slapjax.online import events
 
 
@@ -58,38 +63,10 @@ def find_take(root, take_name: str) -> tuple[egoexo.Take, egoexo.KeystepRecord]:
     return take, found
 
 
-def _poses(take: egoexo.Take):
-    """(position [N, 3], yaw [N], speed [N], has_pose [N]) per timesync frame, as prepare."""
-    calib = egoexo.read_rgb_calibration(take.take_dir / layout.ONLINE_CALIBRATION)
-    traj_path = take.take_dir / layout.TRAJECTORY_CSV
-    if not traj_path.exists() and (take.capture_dir / layout.TRAJECTORY_CSV).exists():
-        traj_path = take.capture_dir / layout.TRAJECTORY_CSV
-    traj = egoexo.read_closed_loop_trajectory(traj_path)
-    device_ns = egoexo.read_frame_device_times(
-        take.capture_dir / layout.TIMESYNC_CSV,
-        take.aria_id,
-        take.timesync_start_idx,
-        take.timesync_end_idx,
-    )
-    offset_ns = calib.time_offset_ns if calib else 0
-    nearest, gap = traj.nearest((device_ns - offset_ns) / 1e3)
-    has_pose = gap <= traj.max_gap_s()
-    T_world_cam = traj.T_world_device[nearest]
-    if calib is not None:
-        T_world_cam = geometry.compose(T_world_cam, calib.T_device_rgb)
-    position, yaw = geometry.ego_frame(
-        T_world_cam, egoexo.UPRIGHT_IMAGE_UP if calib else egoexo.DEVICE_IMAGE_UP
-    )
-    speed = np.linalg.norm(traj.velocity_device[nearest], axis=-1)
-    return position, yaw, speed, has_pose
-
-
 def _task_events(keysteps: egoexo.KeystepRecord) -> list[events.TaskEvent]:
     """Start and end events of every segment, by time; a task's text is prepare's."""
     segments = sorted(egoexo.parse_segments(keysteps), key=lambda s: (s.start_time, s.end_time))
-    names: dict[int, str] = {}
-    for s in segments:
-        names.setdefault(s.step_unique_id, s.step_name)
+    names = {uid: segs[0].step_name for uid, segs in segments_by_task(segments).items()}
     out = []
     for s in segments:
         uid, text = str(s.step_unique_id), names[s.step_unique_id]
@@ -111,12 +88,9 @@ def take_stream(
     """
     options = options or PrepareOptions()
     take, keysteps = find_take(root, take_name)
-    position, yaw, speed, has_pose = _poses(take)
+    poses = take_poses(take)
+    position, yaw, speed, has_pose = poses.position, poses.yaw, poses.speed, poses.has_pose
     pending = _task_events(keysteps)
-    which = options.video
-    if which == "auto":
-        small = options.image_size <= 448 and take.video_path("448").exists()
-        which = "448" if small else "full"
     t0 = time.perf_counter()
 
     def wait_until(t: float) -> None:
@@ -125,7 +99,7 @@ def take_stream(
             if delay > 0:
                 time.sleep(delay)
 
-    with egoexo.RgbVideo(take.video_path(which)) as video:
+    with egoexo.RgbVideo(choose_video(take, options)) as video:
         fps = video.fps
         stride = options.stride(fps)
         yield events.StreamStart(take.take_name, fps)

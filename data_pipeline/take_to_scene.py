@@ -126,6 +126,96 @@ def _rel(path: Path, root: Path) -> str:
         return str(path)
 
 
+@dataclasses.dataclass(frozen=True)
+class TakePoses:
+    """The pose of every timesync frame of a take (`take_poses`); N = its timesync rows."""
+
+    position: np.ndarray  # [N, 3] the RGB camera's egocentric frame: origin (m, world)
+    yaw: np.ndarray  # [N] and yaw (rad)
+    speed: np.ndarray  # [N] device speed (m/s) at the nearest trajectory sample
+    has_pose: np.ndarray  # [N] bool: a trajectory sample within `trajectory.max_gap_s()`
+    device_ns: np.ndarray  # [N] the frames' device times (ns), NaN where timesync has none
+    trajectory: egoexo.Trajectory
+    calibration: egoexo.RgbCalibration | None  # None: poses of the device, not the camera
+    trajectory_path: Path
+    timesync_path: Path
+    aria_id: str
+
+    def check(self) -> None:
+        """Raises `egoexo.EgoExoError` when no frame has a time, or none has a pose."""
+        device_ns, traj = self.device_ns, self.trajectory
+        if not np.isfinite(device_ns).any():
+            raise egoexo.EgoExoError(
+                self.timesync_path, f"no {self.aria_id} RGB times in the take's rows"
+            )
+        if not self.has_pose.any():
+            span = np.nanmin(device_ns) * 1e-9, np.nanmax(device_ns) * 1e-9
+            raise egoexo.EgoExoError(
+                self.trajectory_path,
+                f"no video frame has a pose: frames are at device time "
+                f"{span[0]:.3f}..{span[1]:.3f} s, the trajectory covers "
+                f"{traj.time_us[0] * 1e-6:.3f}..{traj.time_us[-1] * 1e-6:.3f} s",
+            )
+
+
+def take_poses(take: egoexo.Take) -> TakePoses:
+    """Every timesync frame's pose (module docstring, "Frames"), from the take's timesync, MPS
+    closed-loop trajectory (the take's, else the capture's) and online calibration.
+
+    The nearest trajectory sample's device pose, composed with the RGB camera's calibration
+    when there is one, as the egocentric frame; frames without a pose are only marked
+    (`has_pose`): `TakePoses.check` raises when there are none.
+    """
+    calib = egoexo.read_rgb_calibration(take.take_dir / layout.ONLINE_CALIBRATION)
+    traj_path = take.take_dir / layout.TRAJECTORY_CSV
+    if not traj_path.exists() and (take.capture_dir / layout.TRAJECTORY_CSV).exists():
+        traj_path = take.capture_dir / layout.TRAJECTORY_CSV  # capture-level MPS, same clock
+    traj = egoexo.read_closed_loop_trajectory(traj_path)
+    timesync_path = take.capture_dir / layout.TIMESYNC_CSV
+    device_ns = egoexo.read_frame_device_times(
+        timesync_path, take.aria_id, take.timesync_start_idx, take.timesync_end_idx
+    )
+    offset_ns = calib.time_offset_ns if calib else 0
+    nearest, gap = traj.nearest((device_ns - offset_ns) / 1e3)
+    T_world_cam = traj.T_world_device[nearest]
+    if calib is not None:
+        T_world_cam = geometry.compose(T_world_cam, calib.T_device_rgb)
+    position, yaw = geometry.ego_frame(
+        T_world_cam, egoexo.UPRIGHT_IMAGE_UP if calib else egoexo.DEVICE_IMAGE_UP
+    )
+    return TakePoses(
+        position=position,
+        yaw=yaw,
+        speed=np.linalg.norm(traj.velocity_device[nearest], axis=-1),
+        has_pose=gap <= traj.max_gap_s(),
+        device_ns=device_ns,
+        trajectory=traj,
+        calibration=calib,
+        trajectory_path=traj_path,
+        timesync_path=timesync_path,
+        aria_id=take.aria_id,
+    )
+
+
+def choose_video(take: egoexo.Take, options: PrepareOptions) -> Path:
+    """The RGB video `options.video` names; "auto": the 448 px copy when it exists and
+    `options.image_size` <= 448 (it loses nothing then and decodes ~10x faster), else the full."""
+    which = options.video
+    if which == "auto":
+        small = options.image_size <= 448 and take.video_path("448").exists()
+        which = "448" if small else "full"
+    return take.video_path(which)
+
+
+def segments_by_task(segments) -> dict[int, list[egoexo.KeystepSegment]]:
+    """step_unique_id -> its segments by (start, end), the tasks by first start; a task's
+    description is its first segment's `step_name`."""
+    by_id: dict[int, list[egoexo.KeystepSegment]] = {}
+    for seg in sorted(segments, key=lambda s: (s.start_time, s.end_time)):
+        by_id.setdefault(seg.step_unique_id, []).append(seg)
+    return by_id
+
+
 def prepare_take(
     root,
     take: egoexo.Take,
@@ -142,36 +232,11 @@ def prepare_take(
     root = Path(root)
     segments = egoexo.parse_segments(keysteps)
 
-    # Poses for every timesync frame.
-    calib = egoexo.read_rgb_calibration(take.take_dir / layout.ONLINE_CALIBRATION)
-    traj_path = take.take_dir / layout.TRAJECTORY_CSV
-    if not traj_path.exists() and (take.capture_dir / layout.TRAJECTORY_CSV).exists():
-        traj_path = take.capture_dir / layout.TRAJECTORY_CSV  # capture-level MPS, same clock
-    traj = egoexo.read_closed_loop_trajectory(traj_path)
-    timesync_path = take.capture_dir / layout.TIMESYNC_CSV
-    device_ns = egoexo.read_frame_device_times(
-        timesync_path, take.aria_id, take.timesync_start_idx, take.timesync_end_idx
-    )
-    offset_ns = calib.time_offset_ns if calib else 0
-    nearest, gap = traj.nearest((device_ns - offset_ns) / 1e3)
-    has_pose = gap <= traj.max_gap_s()
-    if not np.isfinite(device_ns).any():
-        raise egoexo.EgoExoError(timesync_path, f"no {take.aria_id} RGB times in the take's rows")
-    if not has_pose.any():
-        span = np.nanmin(device_ns) * 1e-9, np.nanmax(device_ns) * 1e-9
-        raise egoexo.EgoExoError(
-            traj_path,
-            f"no video frame has a pose: frames are at device time "
-            f"{span[0]:.3f}..{span[1]:.3f} s, the trajectory covers "
-            f"{traj.time_us[0] * 1e-6:.3f}..{traj.time_us[-1] * 1e-6:.3f} s",
-        )
-    T_world_cam = traj.T_world_device[nearest]
-    if calib is not None:
-        T_world_cam = geometry.compose(T_world_cam, calib.T_device_rgb)
-    position, yaw = geometry.ego_frame(
-        T_world_cam, egoexo.UPRIGHT_IMAGE_UP if calib else egoexo.DEVICE_IMAGE_UP
-    )
-    speed = np.linalg.norm(traj.velocity_device[nearest], axis=-1)
+    poses = take_poses(take)
+    poses.check()
+    calib, traj, device_ns = poses.calibration, poses.trajectory, poses.device_ns
+    traj_path, timesync_path = poses.trajectory_path, poses.timesync_path
+    position, yaw, speed, has_pose = poses.position, poses.yaw, poses.speed, poses.has_pose
     still = has_pose & (speed < options.velocity_threshold)
 
     scenes_dir = Path(out_dir) / SCENES_DIR
@@ -182,11 +247,7 @@ def prepare_take(
         tmp = Path(tempfile.mkdtemp(prefix=f".{take.take_name}.", suffix=".tmp", dir=scenes_dir))
         # Decode once: save the still, sub-sampled frames, count the frames.
         (tmp / "frames").mkdir()
-        which = options.video
-        if which == "auto":  # the 448 px copy loses nothing at 448 px and decodes ~10x faster
-            small = options.image_size <= 448 and take.video_path("448").exists()
-            which = "448" if small else "full"
-        video_path = take.video_path(which)
+        video_path = choose_video(take, options)
         with egoexo.RgbVideo(video_path) as video:
             fps = video.fps
             stride = options.stride(fps)
@@ -285,9 +346,7 @@ def prepare_take(
 def _tasks(segments, still, kept, fps, position, options, rephrasings):
     """(kept task dicts, dropped task dicts), one per step_unique_id, by first start."""
     duration = len(still) / fps
-    by_id: dict[int, list[egoexo.KeystepSegment]] = {}
-    for seg in sorted(segments, key=lambda s: (s.start_time, s.end_time)):
-        by_id.setdefault(seg.step_unique_id, []).append(seg)
+    by_id = segments_by_task(segments)
     times = np.arange(len(still)) / fps
     tasks, dropped = [], []
     for uid, segs in by_id.items():

@@ -131,6 +131,20 @@ def _f(v, digits=2) -> str:
     return "–" if v is None else f"{v:.{digits}f}"
 
 
+def _row(name: str, d: dict, finetune, updates: str, update_s: str, predict_p99) -> list[str]:
+    """A row of the table; the d_F cells from `d`: a take's final numbers, or their means."""
+    return [
+        name,
+        _f(d.get("base_unseen_dF")),
+        _f(finetune),
+        f"**{_f(d.get('unseen_dF'))}**",
+        f"{_f(d.get('trained_kitchens_dF_before'))} → {_f(d.get('trained_kitchens_dF_after'))}",
+        updates,
+        update_s,
+        _f(predict_p99, 1),
+    ]
+
+
 def markdown(r: dict) -> list[str]:
     online = r.get("online")
     out = ["## Online adaptation (beyond the paper)", ""]
@@ -163,32 +177,26 @@ def markdown(r: dict) -> list[str]:
     for take, e in online.items():
         f, u = e["final"], e["update_seconds"]
         rows.append(
-            [
+            _row(
                 f"{e['kitchen']} ({take})",
-                _f(f.get("base_unseen_dF")),
-                _f(e.get("finetune_head_dF")),
-                f"**{_f(f.get('unseen_dF'))}**",
-                f"{_f(f.get('trained_kitchens_dF_before'))} → "
-                f"{_f(f.get('trained_kitchens_dF_after'))}",
+                f,
+                e.get("finetune_head_dF"),
                 str(f.get("updates", "")),
                 f"{_f(u.get('p50'), 3)} / {_f(u.get('p99'), 3)}",
-                _f(e["predict_ms"].get("p99"), 1),
-            ]
+                e["predict_ms"].get("p99"),
+            )
         )
     m = r.get("online_summary") or {}
     if m.get("takes", 0) > 1:
         rows.append(
-            [
+            _row(
                 f"**mean over {m['takes']} takes**",
-                _f(m.get("base_unseen_dF")),
-                _f(m.get("finetune_head_dF")),
-                f"**{_f(m.get('unseen_dF'))}**",
-                f"{_f(m.get('trained_kitchens_dF_before'))} → "
-                f"{_f(m.get('trained_kitchens_dF_after'))}",
+                m,
+                m.get("finetune_head_dF"),
                 "",
                 f"max p99 {_f(m.get('update_p99_max'), 3)}",
-                _f(m.get("predict_p99_max"), 1),
-            ]
+                m.get("predict_p99_max"),
+            )
         )
     out += [common.markdown_table(header, rows), ""]
     if m.get("online_vs_finetune_head") is not None and m.get("trained_kitchens_rise") is not None:
