@@ -59,6 +59,9 @@ def test_far_from_every_mode_by_hand():
     far = mm.far_from_every_mode(means, true_mu[None], true_sigma[None], mask[None])
     # Midway: > 2 sigma from both; 0.35 m from the second (2 sigma = 0.4); 0.21 vs 0.2.
     assert far.tolist() == [True, False, True, False]
+    # With a 0.3 m floor the third (0.21 m off) is near too; the midpoint (1 m) stays far.
+    far = mm.far_from_every_mode(means, true_mu[None], true_sigma[None], mask[None], floor=0.3)
+    assert far.tolist() == [True, False, False, False]
 
 
 def test_in_obstacle_reads_the_free_grid_and_the_room():

@@ -14,13 +14,18 @@ for the evaluated run ("slap") and the mixture run given as `--modes`
   the nearest predicted mode mean of weight >= MIN_WEIGHT (the heaviest mode
   always counts); mean over true modes, and the share within COVER_RADIUS.
 * dead mean: the point a robot would be sent to, the heaviest predicted
-  mode's mean (K = 1: the region's mean), lies more than DEAD_SIGMAS true
-  sigmas (ground plane) from every true mode's mean, or, with the synthetic
+  mode's mean (K = 1: the region's mean), lies more than max(DEAD_SIGMAS true
+  sigmas, DEAD_FLOOR) (ground plane) from every true mode's mean, or, with the synthetic
   ground truth, inside an obstacle of the kitchen (a box one walks into, or
   outside the room: `sim.world.Kitchen.occupancy`) once moved into the world
   frame with the record's position and yaw. `dead_moment_mean` applies the
   same rule to the mixture's moment-matched mean (`Run.pairs`), which lies
   between the modes as K = 1's mean does; for K = 1 the two are one.
+  The floor: fitted regions are tight (sigma of a few centimetres in the
+  synthetic kitchens), so 2 sigma alone calls every prediction more than about
+  6 cm off dead, and both models measured 100%; DEAD_FLOOR is navigation's
+  success radius (about a robot's radius). `dead_far_2sigma` keeps the rule
+  without the floor.
 
 K = 3 against K = 1: a paired two-sided t-test over tasks (each task's MW2
 and dead-mean rates averaged over its multi-mode pairs in the three cells;
@@ -49,6 +54,7 @@ PLOT = "modes.png"
 MIN_WEIGHT = 0.2  # a predicted mode counts for coverage from this weight on
 COVER_RADIUS = 0.5  # m: a true mode is covered when a predicted mode mean is this close
 DEAD_SIGMAS = 2.0  # a mean further than this many true sigmas from every true mode is dead
+DEAD_FLOOR = 0.3  # m: ... and further than this (the navigation success radius)
 MAX_CHANGE = 0.05  # the single-mode check: K > 1 may cost at most this share of d_F
 METHODS = ("slap", "slap_modes")  # the evaluated run, the mixture run
 MAIN = "unseen_image_unseen_task"
@@ -77,13 +83,17 @@ def coverage(pred_w, pred_mu, true_mu, true_mask, min_weight: float = MIN_WEIGHT
     return np.where(np.asarray(true_mask, bool), d, np.nan)
 
 
-def far_from_every_mode(mean, true_mu, true_sigma, true_mask, sigmas: float = DEAD_SIGMAS):
-    """[P] bool: the mean lies more than `sigmas` sigma (ground plane) from every true mode."""
+def far_from_every_mode(
+    mean, true_mu, true_sigma, true_mask, sigmas: float = DEAD_SIGMAS, floor: float = 0.0
+):
+    """[P] bool: the mean lies more than max(`sigmas` sigma, `floor`) (ground plane) from
+    every true mode."""
     d = np.linalg.norm(
         np.asarray(mean, np.float64)[:, None, :2] - np.asarray(true_mu, np.float64)[..., :2],
         axis=-1,
     )
-    near = (d <= sigmas * np.asarray(true_sigma, np.float64)) & np.asarray(true_mask, bool)
+    radius = np.maximum(sigmas * np.asarray(true_sigma, np.float64), floor)
+    near = (d <= radius) & np.asarray(true_mask, bool)
     return ~near.any(-1)
 
 
@@ -122,15 +132,17 @@ def pair_metrics(pred: Prediction, records: Records, ri, ti, obstacles=None) -> 
         for kitchen, (free, resolution) in (obstacles or {}).items():
             k = kitchens == kitchen
             obstacle[k] = in_obstacle(world[k], free, resolution)
-        return far_from_every_mode(point, tmu, tsig, tmask), obstacle
+        return far_from_every_mode(point, tmu, tsig, tmask, floor=DEAD_FLOOR), obstacle
 
     # Where a robot would be sent (the heaviest mode; K = 1: the mean) and the moments' mean.
-    far, obstacle = dead(pmu[np.arange(len(ri)), np.argmax(pw, axis=-1)])
+    heaviest = pmu[np.arange(len(ri)), np.argmax(pw, axis=-1)]
+    far, obstacle = dead(heaviest)
     far_m, obstacle_m = dead(np.asarray(pred.mu, np.float64)[ri, ti])
     return {
         "mw2": regions.mixture_wasserstein_np(pw, pmu, psig, tw, tmu, tsig),
         "coverage": coverage(pw, pmu, tmu, tmask),
         "far": far,
+        "far_2sigma": far_from_every_mode(heaviest, tmu, tsig, tmask),
         "obstacle": obstacle,
         "dead": far | obstacle,
         "dead_moments": far_m | obstacle_m,
@@ -155,6 +167,7 @@ def summarise(m: dict, keep) -> dict:
         "covered_share": float(np.mean(cov <= COVER_RADIUS)) if len(cov) else float("nan"),
         "dead_mean": rate(m["dead"][keep]),
         "dead_far": rate(m["far"][keep]),
+        "dead_far_2sigma": rate(m["far_2sigma"][keep]),
         "dead_in_obstacle": rate(m["obstacle"][keep][checked]),
         "dead_moment_mean": rate(m["dead_moments"][keep]),
         "obstacle_checked_pairs": int(checked.sum()),
@@ -290,6 +303,7 @@ def compute(ctx: Context, report: dict) -> dict:
                 "min_weight": MIN_WEIGHT,
                 "cover_radius_m": COVER_RADIUS,
                 "dead_sigmas": DEAD_SIGMAS,
+                "dead_floor_m": DEAD_FLOOR,
                 "max_single_mode_change": MAX_CHANGE,
                 "test": "paired two-sided t-test over tasks (scipy.stats.ttest_rel)",
             },
@@ -379,7 +393,9 @@ def headline(entry: dict) -> str:
         for key in ("mw2", "dead_mean"):
             t = multi["tests"].get(key)
             if t and t["t"] is not None:
-                parts.append(f"{key} t({t['dof']}) = {t['t']:.2f}, p = {common.fmt_p(t['p'])}")
+                p = common.fmt_p(t["p"])
+                p = p if p.startswith("<") else f"= {p}"
+                parts.append(f"{key} t({t['dof']}) = {t['t']:.2f}, p {p}")
     if "within_5_percent" in single:
         change = _fmt(single["relative_change"][MAIN], "+.1%")
         parts.append(f"single-mode d_F change {change} (within 5%: {single['within_5_percent']})")
@@ -416,9 +432,10 @@ def markdown(r: dict) -> list[str]:
             "with more than one true mode. MW2: mixture Wasserstein distance to the true "
             f"mixture. Coverage: ground-plane distance from each true mode to the nearest "
             f"predicted mode of weight ≥ {MIN_WEIGHT}. Dead mean: the heaviest predicted mode's "
-            f"mean (K = 1: the mean), where a robot would go, more than {DEAD_SIGMAS:g} σ from "
-            f"every true mode, or inside an obstacle{gt}; the last column applies the rule to "
-            "the moment-matched mean instead.",
+            f"mean (K = 1: the mean), where a robot would go, more than max({DEAD_SIGMAS:g} σ, "
+            f"{DEAD_FLOOR:g} m) from every true mode, or inside an obstacle{gt}; 'beyond 2 σ' "
+            "drops the floor (the fitted σ are a few cm, so it calls nearly every prediction "
+            "dead); the last column applies the rule to the moment-matched mean instead.",
             "",
         ]
         rows = []
@@ -432,12 +449,14 @@ def markdown(r: dict) -> list[str]:
                     _fmt(s["covered_share"], ".0%"),
                     _fmt(s["dead_mean"], ".0%"),
                     _fmt(s["dead_far"], ".0%"),
+                    _fmt(s.get("dead_far_2sigma"), ".0%"),
                     _fmt(s["dead_in_obstacle"], ".0%"),
                     _fmt(s["dead_moment_mean"], ".0%"),
                 ]
             )
         header = ["run", "MW2 (m) ↓", "coverage (m) ↓", f"covered ≤ {COVER_RADIUS} m ↑"]
-        header += ["dead mean ↓", "far from every mode", "in an obstacle", "dead moments' mean"]
+        header += ["dead mean ↓", "far from every mode", "beyond 2 σ", "in an obstacle"]
+        header += ["dead moments' mean"]
         out += [common.markdown_table(header, rows), ""]
         rows = [
             [CELL_TITLES[cell]]
