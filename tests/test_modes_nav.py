@@ -425,3 +425,10 @@ def test_cli_describes_the_mixture_flag(capsys):
         cli.main(["--help"])
     out = capsys.readouterr().out
     assert "--mixture-workdir" in out and "multi-station" in out
+
+
+def test_an_unknown_task_set_is_named(tmp_path):
+    from slapjax import navigation
+
+    with pytest.raises(navigation.NavigationError, match="--tasks must be one of unseen"):
+        navigation.navigate(str(tmp_path), tasks="seen_only")

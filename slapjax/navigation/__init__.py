@@ -107,6 +107,7 @@ __all__ = [
     "START_MODES",
     "SUCCESS_RADIUS",
     "TASK_SET",
+    "TASK_SETS",
     "Episode",
     "Grid",
     "NavigationError",
@@ -147,13 +148,19 @@ def _synthetic_root(config) -> str:
     )
 
 
-def _command(workdir, episodes, seed, out, root, plots, radius, start, mixture=None) -> str:
+def _command(
+    workdir, episodes, seed, out, root, plots, radius, start, mixture=None, tasks="unseen"
+) -> str:
     """The command line that runs what a `navigate(...)` call ran (for the report)."""
     flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
     flags += [f"--out {out}"] + ([f"--root {root}"] if root else [])
     flags += [f"--plots {plots}", f"--radius {radius:g}", f"--start {start}"]
     flags += [f"--mixture-workdir {mixture}"] if mixture else []
+    flags += [f"--tasks {tasks}"] if tasks != "unseen" else []
     return "python -m slapjax navigate " + " ".join(flags)
+
+
+TASK_SETS = ("unseen", "multi_station")
 
 
 def _unseen_tasks(config) -> tuple[dict, list[str], list[dict]]:
@@ -198,6 +205,7 @@ def navigate(
     command: str | None = None,
     progress: bool = True,
     mixture: str | None = None,
+    tasks: str = "unseen",
 ) -> tuple[list[Episode], dict]:
     """Navigation episodes of the trained run in `workdir`: (episodes, summary).
 
@@ -212,23 +220,40 @@ def navigate(
     episodes; it must have the same unseen tasks in the same held-in kitchens. Then,
     and when some episode's task is a multi-station one, the summary gains "modes"
     (`modes.compare`; navigation.json's top-level `modes`).
+
+    `tasks`: "unseen" (the default: the held-in kitchens' unseen tasks) or
+    "multi_station" (every task of the held-in kitchens, seen or not, whose take
+    did it at two or more stations: the episodes that tell a mixture from one
+    region, few of which are unseen).
     """
     if episodes < 1:
         raise NavigationError(f"--episodes must be >= 1, got {episodes}")
+    if tasks not in TASK_SETS:
+        raise NavigationError(f"--tasks must be one of {', '.join(TASK_SETS)}, got {tasks!r}")
     run = Run.from_workdir(workdir)
     config = run.config
     try:
         truth = ground_truth.load(root or _synthetic_root(config))
     except ground_truth.GroundTruthError as e:
         raise NavigationError(f"{e}; navigation needs the synthetic kitchens") from e
-    table, held_in, tasks = _unseen_tasks(config)
+    table, held_in, unseen = _unseen_tasks(config)
+    task_set, tasks = tasks, unseen
+    if task_set == "multi_station":
+        tasks = [
+            t
+            for t in table["tasks"]
+            if t["kitchen"] in held_in
+            and t["kitchen"] in truth.kitchens
+            and len(modes.true_stations(truth.raw, truth.kitchens, t)) > 1
+        ]
     if not tasks:
-        raise NavigationError(f"{config.data.dir}: no unseen task in a held-in kitchen ({held_in})")
+        what = "unseen task" if task_set == "unseen" else "multi-station task"
+        raise NavigationError(f"{config.data.dir}: no {what} in a held-in kitchen ({held_in})")
     mix_run = None
     if mixture is not None:
         mix_run = Run.from_workdir(mixture)
         _, mix_held_in, mix_tasks = _unseen_tasks(mix_run.config)
-        if mix_held_in != held_in or not _same_tasks(tasks, mix_tasks):
+        if mix_held_in != held_in or not _same_tasks(unseen, mix_tasks):
             raise NavigationError(
                 f"--mixture-workdir {mixture}: its held-in kitchens and unseen tasks "
                 f"({len(mix_held_in)} kitchens, {len(mix_tasks)} tasks, from "
@@ -314,7 +339,7 @@ def navigate(
     demo = demos.get("")
     setup = {
         "command": command
-        or _command(workdir, episodes, seed, out, root, plots, radius, start, mixture),
+        or _command(workdir, episodes, seed, out, root, plots, radius, start, mixture, task_set),
         "workdir": workdir,
         "step": run.step,
         "seed": seed,

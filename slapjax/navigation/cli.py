@@ -46,6 +46,14 @@ def main(argv=None) -> int:
         "tasks, paired) and `mixture` (its summary and episodes); its figures are "
         "*_mixture.png",
     )
+    parser.add_argument(
+        "--tasks",
+        choices=navigation.TASK_SETS,
+        default="unseen",
+        help="which tasks the episodes draw from: the held-in kitchens' unseen tasks "
+        "(default), or every task of theirs done at two or more stations in its take "
+        "(multi_station; mostly seen tasks, from the robot's new views)",
+    )
     args = parser.parse_args(argv)
     # The run folder holds its experiment's config: --exp only names the default folder.
     workdir = args.workdir or os.path.join("runs", args.exp)
@@ -63,6 +71,7 @@ def main(argv=None) -> int:
             start=args.start,
             command=command,
             mixture=args.mixture_workdir,
+            tasks=args.tasks,
         )
     except (
         navigation.NavigationError,
