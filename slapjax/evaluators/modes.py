@@ -344,9 +344,9 @@ def draw(entry: dict, path: str) -> None:
         ax.set_ylabel(f"{runs[names[1]]['label']} MW2 (m)")
         t = multi["tests"]["mw2"]
         below = int(np.sum(np.asarray(b) < np.asarray(a)))
-        p = common.fmt_p(t["p"]) if _finite(t["p"]) else "—"
+        p = _p(t["p"]) if _finite(t["p"]) else "= —"
         ax.set_title(
-            f"MW2 per multi-mode task ({below}/{len(a)} below the diagonal; paired t: p = {p})",
+            f"MW2 per multi-mode task ({below}/{len(a)} below the diagonal; paired t: p {p})",
             fontsize=9,
         )
     ax = axes[-1]
@@ -393,13 +393,17 @@ def headline(entry: dict) -> str:
         for key in ("mw2", "dead_mean"):
             t = multi["tests"].get(key)
             if t and t["t"] is not None:
-                p = common.fmt_p(t["p"])
-                p = p if p.startswith("<") else f"= {p}"
-                parts.append(f"{key} t({t['dof']}) = {t['t']:.2f}, p {p}")
+                parts.append(f"{key} t({t['dof']}) = {t['t']:.2f}, p {_p(t['p'])}")
     if "within_5_percent" in single:
         change = _fmt(single["relative_change"][MAIN], "+.1%")
         parts.append(f"single-mode d_F change {change} (within 5%: {single['within_5_percent']})")
     return "modes: " + ("; ".join(parts) or "nothing to compare")
+
+
+def _p(p) -> str:
+    """'= 0.328' or '< 0.001': a p-value after its 'p'."""
+    text = common.fmt_p(p)
+    return text if text.startswith("<") else f"= {text}"
 
 
 def _finite(x) -> bool:
@@ -508,7 +512,7 @@ def markdown(r: dict) -> list[str]:
         verdict = "within" if single["within_5_percent"] else "NOT within"
         tt = f"no test ({t['n']} task{'' if t['n'] == 1 else 's'})"
         if t["t"] is not None:
-            tt = f"t({t['dof']}) = {t['t']:.3f}, p = {common.fmt_p(t['p'])} over {t['n']} tasks"
+            tt = f"t({t['dof']}) = {t['t']:.3f}, p {_p(t['p'])} over {t['n']} tasks"
         out += [
             f"Across the single-mode unseen tasks (Table I's test): {tt}. The mixture's d_F on "
             f"unseen images × unseen tasks is {verdict} {MAX_CHANGE:.0%} of K = 1's.",
