@@ -264,6 +264,8 @@ def test_budgets_out_of_range_are_named():
         AdapterConfig.from_dict({"step_per_update": 3})
     config = cfg.load_experiment("online", "steps=7,replay=0.5")
     assert AdapterConfig.from_dict(config.online).steps_per_update == 7
+    # The dataclass's defaults are the experiment's.
+    assert AdapterConfig.from_dict(cfg.load_experiment("online", None).online) == AdapterConfig()
 
 
 def test_adapt_command_writes_adapt_json_and_plots(world, tmp_path):

@@ -10,9 +10,9 @@ class AdapterConfig:
     steps_per_update: int = 40  # optimizer steps each time a task's segment ends
     final_steps: int = 40  # steps of the last update, when the stream ends (0: none)
     batch_size: int = 48  # images per step (every fitted task of each image is a pair)
-    replay_fraction: float = 0.75  # share of each batch drawn from the replay buffer
+    replay_fraction: float = 0.9  # share of each batch drawn from the replay buffer
     replay_size: int = 1024  # training records of the run kept for replay (0: no replay)
-    lr: float = 3e-4  # head learning rate (constant; E_V at vision_lr_mult x)
+    lr: float = 2e-4  # head learning rate (constant; E_V at vision_lr_mult x)
     vision_lr_mult: float = 0.1
     weight_decay: float = 0.05
     train_vision: bool = False  # True: E_V trains too, as finetune_all
