@@ -130,19 +130,6 @@ def mixture_outputs(head_outputs, modes: int):
     return weights, jnp.asarray(mu), jnp.asarray(sigma)
 
 
-def moment_matched(weights, mu, sigma):
-    """The one region (mean [.., 3], sigma [..]) with a mixture's mean and ground-plane spread.
-
-    mean = sum_k w_k mu_k; sigma = sqrt(sum_k w_k (sigma_k^2 + |mu_k,xy - mean_xy|^2 / 2)),
-    the isotropic per-axis sigma of the mixture's horizontal second moment (as `fit_region`
-    fits one region to pooled positions).
-    """
-    weights, mu, sigma = jnp.asarray(weights), jnp.asarray(mu), jnp.asarray(sigma)
-    mean = jnp.sum(weights[..., None] * mu, axis=-2)
-    spread = jnp.sum((mu[..., :2] - mean[..., None, :2]) ** 2, axis=-1) / 2.0
-    return mean, jnp.sqrt(jnp.sum(weights * (sigma**2 + spread), axis=-1))
-
-
 # `model.dtype`: "auto" computes in bfloat16 on an accelerator and in float32 on a CPU (where
 # bfloat16 is no faster); an explicit dtype is used as given.
 DTYPES = ("auto", "float32", "bfloat16")

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slapjax import checkpoints, text_cache
+from slapjax import checkpoints, regions, text_cache
 from slapjax import model as model_lib
 from slapjax.clip import tokenizer as clip_tokenizer
 
@@ -83,7 +83,7 @@ class Run:
         def _regions(fn):  # (mu, sigma): the head's own for K = 1, moment-matched for K > 1
             if modes == 1:
                 return fn
-            return lambda *a: model_lib.moment_matched(*model_lib.mixture_outputs(fn(*a), modes))
+            return lambda *a: regions.mixture_moments(*model_lib.mixture_outputs(fn(*a), modes))
 
         def _modes(fn):
             return lambda *a: model_lib.mixture_outputs(fn(*a), modes)
@@ -117,7 +117,7 @@ class Run:
 
         images_uint8: [B, H, W, 3] uint8 (resized to the tower's size if needed),
         or one [H, W, 3] image (then B = 1). A mixture run (K > 1) answers each mixture's
-        moment-matched region (`model.moment_matched`); its modes are `predict_modes`.
+        moment-matched region (`regions.mixture_moments`); its modes are `predict_modes`.
         """
         mu, sigma = self._predict(self.params, *self._inputs(images_uint8, texts))
         return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
@@ -147,22 +147,25 @@ class Run:
         e_l = self.text_embeddings(texts)  # refuses an empty task, naming texts[i]
         return jnp.asarray(images), jnp.asarray(e_l)
 
-    def pairs(self, e_v, e_l) -> tuple[np.ndarray, np.ndarray]:
+    def pairs(self, e_v, e_l, head=None) -> tuple[np.ndarray, np.ndarray]:
         """The head on P (image [P, D], text [P, D]) embedding pairs -> mu [P, 3], sigma [P].
 
         For evaluation, which embeds every image once and pairs it with chosen texts. A
-        mixture run answers the moment-matched regions, as `predict` does.
+        mixture run answers the moment-matched regions, as `predict` does. `head`: head
+        parameters to use instead of the run's (the online adapter's newer ones).
         """
-        return self._chunked(self._pairs, e_v, e_l, ((3,), ()))
+        return self._chunked(self._pairs, e_v, e_l, ((3,), ()), head)
 
     def pairs_modes(self, e_v, e_l) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """`pairs`' mixtures: weights [P, K], mu [P, K, 3], sigma [P, K] (K = 1: weight 1)."""
         k = self.modes
         return self._chunked(self._pairs_modes, e_v, e_l, ((k,), (k, 3), (k,)))
 
-    def _chunked(self, fn, e_v, e_l, shapes):
+    def _chunked(self, fn, e_v, e_l, shapes, head=None):
         """`fn`'s outputs on the pairs, PAIR_CHUNK at a time (each call padded to it, so it
-        compiles once); `shapes` are the outputs' shapes per pair, for P = 0."""
+        compiles once); `shapes` are the outputs' shapes per pair, for P = 0. `head`: the
+        head parameters (default: the run's)."""
+        head = self.params["head"] if head is None else head
         parts = [[] for _ in shapes]
         for start in range(0, len(e_v), self.PAIR_CHUNK):
             v = e_v[start : start + self.PAIR_CHUNK]
@@ -170,7 +173,7 @@ class Run:
             pad = self.PAIR_CHUNK - len(v)
             v = np.pad(v, ((0, pad), (0, 0)))
             t = np.pad(t, ((0, pad), (0, 0)))
-            for part, out in zip(parts, fn(self.params["head"], v, t), strict=True):
+            for part, out in zip(parts, fn(head, v, t), strict=True):
                 part.append(np.asarray(out)[: len(v) - pad, 0])
         if not parts[0]:
             return tuple(np.zeros((0, *shape), np.float32) for shape in shapes)

@@ -143,7 +143,9 @@ def test_moment_matched_region_of_a_mixture():
     w = np.array([0.25, 0.75])
     mu = np.array([[0.0, 0.0, 1.5], [2.0, 0.0, 1.7]])
     sigma = np.array([0.1, 0.3])
-    mean, s = model.moment_matched(w, mu, sigma)
+    # JAX inputs, as `Run.predict` traces it.
+    mean, s = regions.mixture_moments(jnp.asarray(w), jnp.asarray(mu), jnp.asarray(sigma))
+    assert isinstance(mean, jnp.ndarray)
     np.testing.assert_allclose(mean, [1.5, 0.0, 1.65], atol=1e-6)
     # Pooled horizontal second moment: 0.25 (2 x 0.01 + 2.25) + 0.75 (2 x 0.09 + 0.25), / 2.
     np.testing.assert_allclose(s, np.sqrt((0.25 * 2.27 + 0.75 * 0.43) / 2), atol=1e-6)
@@ -341,7 +343,7 @@ def test_a_three_mode_run_loads_and_predicts_its_modes(trained):
     np.testing.assert_allclose(w.sum(-1), 1.0, atol=1e-6)
     mean, s = run.predict(images, texts)
     assert mean.shape == (2, 2, 3) and s.shape == (2, 2)
-    want_mean, want_s = model.moment_matched(w, mu, sigma)
+    want_mean, want_s = regions.mixture_moments(w, mu, sigma)
     np.testing.assert_allclose(mean, want_mean, atol=1e-5)
     np.testing.assert_allclose(s, want_s, atol=1e-5)
     # Pairs agree with the grid.

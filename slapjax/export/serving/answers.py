@@ -29,7 +29,7 @@ def moment_match(weight, mean, sigma) -> tuple[np.ndarray, float]:
     weight [K], mean [K, 3], sigma [K] -> mean [3], sigma: the total ground-plane covariance
     sum_k w_k (sigma_k^2 I + d_k d_k^T), d_k the offset of mode k, is matched by its
     average variance per axis (half the trace). `torch_predictor.moment_match` (which a
-    service vendors without this file) and `slapjax.model.moment_matched` are the same rule.
+    service vendors without this file) and `slapjax.regions.mixture_moments` are the same rule.
     """
     w = np.asarray(weight, np.float64)
     w = w / w.sum()
