@@ -58,7 +58,7 @@ def _jitted(key, make):
 
 
 def _predict_functions(clip_config, head):
-    """Jitted (predict: params, images, e_l), (embed: clip params, images), (pairs: head)."""
+    """Jitted (predict: params, images, e_l) and (embed: clip params, images)."""
 
     def predict(params, images, e_l):
         e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
@@ -66,8 +66,7 @@ def _predict_functions(clip_config, head):
         return head.apply({"params": params["head"]}, e_v, e_l)
 
     embed = jax.jit(lambda p, im: model_lib.image_embeddings(p, clip_config, im))
-    pairs = jax.jit(lambda p, v, t: head.apply({"params": p}, v, t[:, None, :]))
-    return jax.jit(predict), embed, pairs
+    return jax.jit(predict), embed
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,7 +160,7 @@ class Adapter:
         # The loss reads cached embeddings unless E_V trains: the frozen CLIP stays out.
         keep = (lambda k: True) if config.train_vision else (lambda k: k != "clip")
         self._step_frozen = {k: v for k, v in self._frozen.items() if keep(k)}
-        self._predict, self._embed, self._pairs = _jitted(
+        self._predict, self._embed = _jitted(
             ("predict", run.clip_config, repr(run.head)),
             lambda: _predict_functions(run.clip_config, run.head),
         )
@@ -248,20 +247,9 @@ class Adapter:
         return np.concatenate(out)
 
     def pairs(self, e_v, e_l, params=None) -> tuple[np.ndarray, np.ndarray]:
-        """The head on P embedding pairs -> mu [P, 3], sigma [P] (as `Run.pairs`)."""
-        head = (params or self._published.params)["head"]
-        mus, sigmas = [], []
-        for start in range(0, len(e_v), Run.PAIR_CHUNK):
-            v, t = e_v[start : start + Run.PAIR_CHUNK], e_l[start : start + Run.PAIR_CHUNK]
-            pad = Run.PAIR_CHUNK - len(v)
-            mu, sigma = self._pairs(
-                head, np.pad(v, ((0, pad), (0, 0))), np.pad(t, ((0, pad), (0, 0)))
-            )
-            mus.append(np.asarray(mu)[: len(v), 0])
-            sigmas.append(np.asarray(sigma)[: len(v), 0])
-        if not mus:
-            return np.zeros((0, 3), np.float32), np.zeros(0, np.float32)
-        return np.concatenate(mus), np.concatenate(sigmas)
+        """The head on P embedding pairs -> mu [P, 3], sigma [P]: `Run.pairs` with `params`
+        (default: the published ones)."""
+        return self.run.pairs(e_v, e_l, head=(params or self._published.params)["head"])
 
     # ------------------------------------------------------------------ observations
 
