@@ -1,7 +1,7 @@
 """Compile time and step time of CLIP image towers, unrolled against scanned (`scan_layers`).
 
     .venv/bin/python -m benchmarks.compile_scan [--small] [--presets vit_b32 vit_l14]
-        [--batch 2] [--repeats 3] [--compile-repeats 2] [--remat none]
+        [--batch 2] [--repeats 3] [--compile-repeats 2] [--remat none] [--program tower]
         [--out runs/benchmarks/compile_scan.json]
 
 For each preset, the program measured is one jitted forward+backward of the image tower E_V
@@ -23,6 +23,13 @@ Every ratio is of two numbers from this run. `--remat full dots` adds scanned va
 those policies. `--small` is a quick run: both presets with their depth kept (12 and 24
 layers, which is what compile time depends on) but width and image size shrunk, batch 1.
 Weights are random (from the shapes, no init compile): the figures are times, not outputs.
+
+`--program train` measures the trainer's whole update instead (the issue's figure): the base
+recipe with E_V trained and the preset's towers (`benchmarks.model_scale.setup`: the same
+`trainable_mask`, AdamW and `make_update` as `slapjax.train`, 8 task slots per image, the text
+tables cached), jitted with the state donated. Lowering then includes tracing the optimizer
+over every parameter leaf: 16 per layer unrolled, 16 per tower scanned. `--program tower
+train` runs both.
 """
 
 from __future__ import annotations
@@ -90,8 +97,156 @@ def _variant(config, params, pixels, compile_repeats: int):
     return figures, compiled
 
 
+def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: int, seed: int):
+    """The trainer's update for `preset` (unrolled when `remat` is None): its figures, the
+    compiled step and a (state, batch, rng) to call it with."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from benchmarks import model_scale
+    from slapjax import train_step
+
+    overrides = ["model.dtype=float32"]
+    if remat is not None:
+        overrides += ["model.scan_layers=True", f"model.remat={remat}"]
+    _, clip_config, state, update = model_scale.setup(preset, overrides)
+    shapes = model_scale.batch_shapes(clip_config, batch)
+    rng = jax.random.key(0)
+    lower_s, compile_s = [], []
+    for _ in range(compile_repeats):
+        jax.clear_caches()
+        step = jax.jit(update, donate_argnums=(0,))
+        start = time.perf_counter()
+        lowered = step.lower(state, shapes, rng)
+        lower_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        compiled = lowered.compile()
+        compile_s.append(time.perf_counter() - start)
+    memory = compiled.memory_analysis()
+    figures = {
+        "lower_s": min(lower_s),
+        "compile_s": min(compile_s),
+        "lower_all_s": lower_s,
+        "compile_all_s": compile_s,
+        "hlo_chars": len(lowered.as_text()),
+        "temp_bytes": int(getattr(memory, "temp_size_in_bytes", 0) or 0) if memory else None,
+        "param_leaves": len(jax.tree.leaves(state.params)),
+    }
+    r = np.random.default_rng(seed)
+
+    def fill(x):
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.zeros(x.shape, x.dtype)
+        return jnp.asarray(r.standard_normal(x.shape, np.float32) * 0.02, x.dtype)
+
+    num_tasks, strings = state.text.task_strings.shape
+    real = jax.tree.map(fill, state).replace(
+        step=jnp.zeros((), jnp.int32),
+        text=train_step.TextTables(
+            jnp.asarray(r.standard_normal(state.text.embeddings.shape, np.float32)),
+            jnp.arange(num_tasks * strings, dtype=jnp.int32).reshape(num_tasks, strings),
+            jnp.full((num_tasks,), strings, jnp.int32),
+        ),
+    )
+    size, slots = clip_config.vision.image_size, shapes["task_index"].shape[1]
+    data = {
+        "image": r.integers(0, 256, (batch, size, size, 3), dtype=np.uint8),
+        "target_mean": r.normal(size=(batch, slots, 3)).astype(np.float32),
+        "target_sigma": r.uniform(0.1, 0.5, (batch, slots)).astype(np.float32),
+        "task_index": r.integers(0, num_tasks, (batch, slots)).astype(np.int32),
+        "pair_mask": np.ones((batch, slots), bool),
+    }
+    return figures, compiled, [real, jax.device_put(data), rng]
+
+
+def run_train(
+    presets, batch: int, repeats: int, compile_repeats: int, remats, seed: int = 0
+) -> dict:
+    """`run` for the trainer's update: the unrolled step against each scanned remat."""
+    import jax
+
+    import slapjax.clip as clip
+
+    results = {}
+    for name in presets:
+        variants = {"unrolled": None}
+        for remat in remats:
+            variants["scanned" if remat == "none" else f"scanned_remat_{remat}"] = remat
+        figures, calls = {}, {}
+        for label, remat in variants.items():
+            print(f"{name} train step: compiling {label} ...", flush=True)
+            figures[label], compiled, args = _train_variant(
+                name, remat, batch, compile_repeats, seed
+            )
+            calls[label] = (compiled, args)
+            args[0], metrics = compiled(*args)  # first call: allocations, not the step's cost
+            jax.block_until_ready(metrics)
+            print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
+        steps = {label: [] for label in variants}
+        cpu = {label: [] for label in variants}
+        for _ in range(repeats):
+            for label, (compiled, args) in calls.items():
+                start, start_cpu = time.perf_counter(), time.process_time()
+                args[0], metrics = compiled(*args)  # the state is donated: carry the new one
+                jax.block_until_ready(metrics)
+                steps[label].append(time.perf_counter() - start)
+                cpu[label].append(time.process_time() - start_cpu)
+        _ratios(figures, steps, cpu)
+        config = clip.preset(name)
+        results[name] = {
+            "program": "train",
+            "layers": config.vision.num_hidden_layers,
+            "width": config.vision.hidden_size,
+            "image_size": config.vision.image_size,
+            "vision_params": clip.param_counts(config)["vision"],
+            "variants": figures,
+        }
+        del calls
+    return results
+
+
+def _ratios(figures: dict, steps: dict, cpu: dict) -> None:
+    """Adds each variant's fastest step and its ratios against the unrolled variant."""
+    for label in figures:
+        figures[label]["step_s"] = min(steps[label])
+        figures[label]["step_all_s"] = steps[label]
+        figures[label]["step_cpu_s"] = min(cpu[label])
+    base = figures["unrolled"]
+    for label, f in figures.items():
+        if label != "unrolled":
+            f["compile_speedup"] = base["compile_s"] / f["compile_s"]
+            f["lower_compile_speedup"] = (base["lower_s"] + base["compile_s"]) / (
+                f["lower_s"] + f["compile_s"]
+            )
+            f["step_ratio"] = f["step_s"] / base["step_s"]
+            f["step_cpu_ratio"] = f["step_cpu_s"] / base["step_cpu_s"]
+
+
+def _tower_configs(presets, small: bool, layers):
+    """(label, ClipConfig) per preset, and per depth of `layers` (None: the preset's)."""
+    import slapjax.clip as clip
+
+    for name in presets:
+        config = clip.preset(name)
+        config = _small(config) if small else config
+        for depth in layers or [None]:
+            if depth is None:
+                yield name, config
+            else:
+                vision = dataclasses.replace(config.vision, num_hidden_layers=depth)
+                yield f"{name}@{depth}", config.replace(vision=vision)
+
+
 def run(
-    presets, batch: int, repeats: int, compile_repeats: int, remats, small: bool, seed: int = 0
+    presets,
+    batch: int,
+    repeats: int,
+    compile_repeats: int,
+    remats,
+    small: bool,
+    seed: int = 0,
+    layers=None,
 ) -> dict:
     import jax
     import numpy as np
@@ -99,9 +254,7 @@ def run(
     import slapjax.clip as clip
 
     results = {}
-    for name in presets:
-        config = clip.preset(name)
-        config = _small(config) if small else config
+    for name, config in _tower_configs(presets, small, layers):
         params = jax.tree.map(jax.numpy.asarray, _vision_params(config, seed))
         stacked = clip.stack_layers(params, config)
         size = config.vision.image_size
@@ -128,21 +281,9 @@ def run(
                 jax.block_until_ready(executables[label](variant_params, pixels))
                 steps[label].append(time.perf_counter() - start)
                 cpu[label].append(time.process_time() - start_cpu)
-        for label in variants:
-            figures[label]["step_s"] = min(steps[label])
-            figures[label]["step_all_s"] = steps[label]
-            figures[label]["step_cpu_s"] = min(cpu[label])
-        base = figures["unrolled"]
-        for label in variants:
-            if label != "unrolled":
-                f = figures[label]
-                f["compile_speedup"] = base["compile_s"] / f["compile_s"]
-                f["lower_compile_speedup"] = (base["lower_s"] + base["compile_s"]) / (
-                    f["lower_s"] + f["compile_s"]
-                )
-                f["step_ratio"] = f["step_s"] / base["step_s"]
-                f["step_cpu_ratio"] = f["step_cpu_s"] / base["step_cpu_s"]
+        _ratios(figures, steps, cpu)
         results[name] = {
+            "program": "tower",
             "layers": config.vision.num_hidden_layers,
             "width": config.vision.hidden_size,
             "image_size": config.vision.image_size,
@@ -155,7 +296,7 @@ def run(
 
 def _table(results: dict) -> str:
     lines = [
-        f"{'tower':8} {'variant':20} {'lower s':>7} {'compile s':>9} {'step ms':>8} "
+        f"{'tower':11} {'variant':20} {'lower s':>7} {'compile s':>9} {'step ms':>8} "
         f"{'cpu ms':>8} {'temp MB':>7} {'compile x':>9} {'lower+c x':>9} {'step':>6} "
         f"{'cpu':>6}"
     ]
@@ -170,7 +311,7 @@ def _table(results: dict) -> str:
             else:
                 ratios = ""
             lines.append(
-                f"{name:8} {label:20} {f['lower_s']:7.1f} {f['compile_s']:9.1f} "
+                f"{name:11} {label:20} {f['lower_s']:7.1f} {f['compile_s']:9.1f} "
                 f"{f['step_s'] * 1e3:8.0f} {f['step_cpu_s'] * 1e3:8.0f} {temp} {ratios}"
             )
     return "\n".join(lines)
@@ -186,13 +327,34 @@ def main(argv=None) -> dict:
         "--remat", nargs="+", default=["none"], choices=["none", "full", "dots"],
         help="remat policies of the scanned variants",
     )  # fmt: skip
-    parser.add_argument("--small", action="store_true", help="shrunk width, same depth")
+    parser.add_argument("--small", action="store_true", help="shrunk width, same depth (tower)")
+    parser.add_argument(
+        "--program", nargs="+", default=["tower"], choices=["tower", "train"],
+        help="tower: E_V forward+backward; train: the trainer's whole update (E_V trained)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--layers", nargs="+", type=int, default=None,
+        help="tower program at these depths instead of the presets' (compile time vs depth)",
+    )  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/compile_scan.json")
     args = parser.parse_args(argv)
+    if args.small and "train" in args.program:
+        parser.error("--small shrinks the tower program only; the train step is the preset's")
     batch = args.batch or (1 if args.small else 2)
     load_before = pathlib.Path("/proc/loadavg").read_text().split()[:3]
     start = time.perf_counter()
-    results = run(args.presets, batch, args.repeats, args.compile_repeats, args.remat, args.small)
+    programs = {}
+    for program in args.program:
+        if program == "tower":
+            programs[program] = run(
+                args.presets,
+                *(batch, args.repeats, args.compile_repeats, args.remat, args.small),
+                layers=args.layers,
+            )
+        else:
+            programs[program] = run_train(
+                args.presets, batch, args.repeats, args.compile_repeats, args.remat
+            )
     import jax
 
     report = {
@@ -206,14 +368,16 @@ def main(argv=None) -> dict:
         "loadavg_before": load_before,
         "loadavg_after": pathlib.Path("/proc/loadavg").read_text().split()[:3],
         "wall_s": time.perf_counter() - start,
-        "presets": results,
+        "programs": programs,
     }
-    print(
-        f"\nE_V forward+backward, batch {batch}, fastest of {args.repeats} steps, on "
-        f"{report['device']} ({report['cpus']} CPUs, load {' '.join(load_before)} -> "
-        f"{' '.join(report['loadavg_after'])}){' [--small]' if args.small else ''}"
-    )
-    print(_table(results))
+    what = {"tower": "E_V forward+backward", "train": "the train step (E_V trained)"}
+    for program, results in programs.items():
+        print(
+            f"\n{what[program]}, batch {batch}, fastest of {args.repeats} steps, on "
+            f"{report['device']} ({report['cpus']} CPUs, load {' '.join(load_before)} -> "
+            f"{' '.join(report['loadavg_after'])}){' [--small]' if args.small else ''}"
+        )
+        print(_table(results))
     print(
         "compile x, lower+c x: unrolled time / this variant's (compile alone, lower+compile); "
         "step, cpu: this variant's step / unrolled step (wall, process CPU)"

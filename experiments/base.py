@@ -12,16 +12,23 @@ held out, still frames below 0.1 m/s.
 
 Switches in `arg`: `runlocal` shrinks everything to run on a laptop CPU;
 `data=` the TFDS directory written by `python -m data_pipeline build`;
-`clip=` a CLIP checkpoint (Hugging Face folder or OpenAI .pt) for the towers.
+`clip=` a CLIP checkpoint (Hugging Face folder or OpenAI .pt) for the towers;
+`clip_preset=` the architecture of randomly initialised towers when there is no checkpoint
+(vit_b32, vit_b16, vit_l14, vit_l14_336, tiny; the same as `--set clip.preset=...`).
 """
 
 import ml_collections
 
-from slapjax.config import parse_arg
+from slapjax.config import ConfigError, parse_arg
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, runlocal=False, data="", clip="")
+    arg = parse_arg(arg, runlocal=False, data="", clip="", clip_preset="")
+    if arg.clip and arg.clip_preset:
+        raise ConfigError(
+            f"experiment arguments clip={arg.clip!r} and clip_preset={arg.clip_preset!r}: a "
+            "checkpoint brings its own architecture; clip_preset is for random towers"
+        )
     c = ml_collections.ConfigDict()
     c.seed = 0
 
@@ -46,8 +53,8 @@ def get_config(arg=None):
     c.clip = dict(
         init=arg.clip,  # checkpoint path for both towers
         # architecture used when init is empty (tests, benchmarks): vit_b32, vit_b16, vit_l14,
-        # vit_l14_336, tiny (--set clip.preset=vit_l14_336)
-        preset="vit_b32",
+        # vit_l14_336, tiny (--arg clip_preset=vit_l14_336 or --set clip.preset=vit_l14_336)
+        preset=arg.clip_preset or "vit_b32",
         require_init=True,  # refuse to train from random CLIP weights
     )
 

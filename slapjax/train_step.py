@@ -150,6 +150,11 @@ def init_clip(config, rng) -> tuple[clip_lib.ClipConfig, dict]:
     if config.clip.init:
         clip_config, params = clip_lib.load(config.clip.init, scan_layers=options["scan_layers"])
     else:
+        if config.clip.preset not in clip_lib.PRESETS:
+            raise TrainingError(
+                f"clip.preset: unknown CLIP preset {config.clip.preset!r}; "
+                f"known: {', '.join(sorted(clip_lib.PRESETS))}"
+            )
         clip_config = clip_lib.preset(config.clip.preset).replace(**options)
         params = clip_lib.init_params(clip_config, rng)
     clip_config = clip_config.replace(**options)

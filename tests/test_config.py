@@ -47,7 +47,7 @@ def test_overrides_are_typed():
         (lambda: cfg.load_experiment("nope"), r"unknown experiment 'nope'; valid: .*base"),
         (
             lambda: cfg.load_experiment("base", "runlokal"),
-            r"unknown experiment argument 'runlokal'; valid: clip, data, runlocal",
+            r"unknown experiment argument 'runlokal'; valid: clip, clip_preset, data, runlocal",
         ),
         (lambda: cfg.load_experiment("base", "data"), r"needs a value"),
         (
@@ -86,3 +86,23 @@ def test_loaded_config_is_locked():
     c = cfg.load_experiment("base")
     with pytest.raises(AttributeError):
         c.train.new_field = 1
+
+
+def test_clip_preset_names_the_random_towers_architecture():
+    assert cfg.load_experiment("base").clip.preset == "vit_b32"
+    assert cfg.load_experiment("base", "clip_preset=vit_l14_336").clip.preset == "vit_l14_336"
+    # The switch and the dotted override reach the same field.
+    dotted = cfg.load_experiment("base", None, ["clip.preset=vit_l14_336"])
+    assert dotted.clip.preset == "vit_l14_336"
+    with pytest.raises(cfg.ConfigError, match=r"clip='/ckpt' and clip_preset='vit_l14'"):
+        cfg.load_experiment("base", "clip=/ckpt,clip_preset=vit_l14")
+
+
+def test_an_unknown_clip_preset_names_the_field_and_the_presets():
+    import jax
+
+    from slapjax import train_step
+
+    config = cfg.load_experiment("base", "clip_preset=vit_h14", ["clip.require_init=false"])
+    with pytest.raises(train_step.TrainingError, match=r"clip.preset: .*'vit_h14'.*vit_l14_336"):
+        train_step.init_clip(config, jax.random.key(0))
