@@ -174,6 +174,19 @@ def preprocess_pixels(images_uint8, image_size: int, dtype=jnp.float32):
     return x.astype(dtype)
 
 
+def resize_notice(data_size: int | None, tower_size: int) -> str | None:
+    """What the trainer says when the dataset's images are not the tower's size (None if they
+    are, or if the dataset does not record its size): they are resized in every step."""
+    if not data_size or int(data_size) == tower_size:
+        return None
+    way = "upsampled" if int(data_size) < tower_size else "downsampled"
+    return (
+        f"data: the dataset's {int(data_size)} px images are {way} to the tower's {tower_size} "
+        f"px (bicubic) in every step; prepare with --image-size {tower_size} to train at the "
+        "tower's resolution"
+    )
+
+
 def image_embeddings(clip_params, clip_config, images_uint8):
     """Normalised E_V(image) [B, D] from uint8 images."""
     pixels = preprocess_pixels(images_uint8, clip_config.vision.image_size)

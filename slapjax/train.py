@@ -296,6 +296,9 @@ def train_and_evaluate(
     except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
         raise TrainingError(str(e)) from None
     tasks = task_table["tasks"]
+    notice = model.resize_notice(task_table.get("image_size"), clip_config.vision.image_size)
+    if notice:
+        say(notice)
     if head.modes > 1:
         found = task_table.get("num_modes")
         say(

@@ -106,3 +106,14 @@ def test_an_unknown_clip_preset_names_the_field_and_the_presets():
     config = cfg.load_experiment("base", "clip_preset=vit_h14", ["clip.require_init=false"])
     with pytest.raises(train_step.TrainingError, match=r"clip.preset: .*'vit_h14'.*vit_l14_336"):
         train_step.init_clip(config, jax.random.key(0))
+
+
+def test_a_dataset_of_another_image_size_is_announced_with_the_fix():
+    from slapjax import model
+
+    assert model.resize_notice(224, 224) is None
+    assert model.resize_notice(None, 336) is None  # older datasets record no size
+    notice = model.resize_notice(224, 336)
+    assert "224 px images are upsampled to the tower's 336 px" in notice
+    assert "--image-size 336" in notice
+    assert "downsampled" in model.resize_notice(448, 224)
