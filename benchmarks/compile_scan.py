@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -75,12 +76,21 @@ def _variant(config, params, pixels, compile_repeats: int):
     import slapjax.clip as clip
 
     loss = lambda p, x: jnp.mean(clip.encode_image(p, config, x) ** 2)
+    return _lower_and_compile(
+        lambda: jax.jit(jax.value_and_grad(loss)), (params, pixels), compile_repeats
+    )
+
+
+def _lower_and_compile(make_jitted, args, compile_repeats: int):
+    """(figures, executable): lowering and compiling `make_jitted()` on `args`, the fastest of
+    `compile_repeats` with JAX's caches cleared before each (or the second is a cache hit)."""
+    import jax
+
     lower_s, compile_s = [], []
     for _ in range(compile_repeats):
-        jax.clear_caches()  # or the second lowering and compilation are cache hits
-        step = jax.jit(jax.value_and_grad(loss))
+        jax.clear_caches()
         start = time.perf_counter()
-        lowered = step.lower(params, pixels)
+        lowered = make_jitted().lower(*args)
         lower_s.append(time.perf_counter() - start)
         start = time.perf_counter()
         compiled = lowered.compile()
@@ -101,11 +111,9 @@ def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: 
     """The trainer's update for `preset` (unrolled when `remat` is None): its figures, the
     compiled step and a (state, batch, rng) to call it with."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from benchmarks import model_scale
-    from slapjax import train_step
 
     overrides = ["model.dtype=float32"]
     if remat is not None:
@@ -113,50 +121,13 @@ def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: 
     _, clip_config, state, update = model_scale.setup(preset, overrides)
     shapes = model_scale.batch_shapes(clip_config, batch)
     rng = jax.random.key(0)
-    lower_s, compile_s = [], []
-    for _ in range(compile_repeats):
-        jax.clear_caches()
-        step = jax.jit(update, donate_argnums=(0,))
-        start = time.perf_counter()
-        lowered = step.lower(state, shapes, rng)
-        lower_s.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        compiled = lowered.compile()
-        compile_s.append(time.perf_counter() - start)
-    memory = compiled.memory_analysis()
-    figures = {
-        "lower_s": min(lower_s),
-        "compile_s": min(compile_s),
-        "lower_all_s": lower_s,
-        "compile_all_s": compile_s,
-        "hlo_chars": len(lowered.as_text()),
-        "temp_bytes": int(getattr(memory, "temp_size_in_bytes", 0) or 0) if memory else None,
-        "param_leaves": len(jax.tree.leaves(state.params)),
-    }
-    r = np.random.default_rng(seed)
-
-    def fill(x):
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            return jnp.zeros(x.shape, x.dtype)
-        return jnp.asarray(r.standard_normal(x.shape, np.float32) * 0.02, x.dtype)
-
-    num_tasks, strings = state.text.task_strings.shape
-    real = jax.tree.map(fill, state).replace(
-        step=jnp.zeros((), jnp.int32),
-        text=train_step.TextTables(
-            jnp.asarray(r.standard_normal(state.text.embeddings.shape, np.float32)),
-            jnp.arange(num_tasks * strings, dtype=jnp.int32).reshape(num_tasks, strings),
-            jnp.full((num_tasks,), strings, jnp.int32),
-        ),
+    figures, compiled = _lower_and_compile(
+        lambda: jax.jit(update, donate_argnums=(0,)), (state, shapes, rng), compile_repeats
     )
-    size, slots = clip_config.vision.image_size, shapes["task_index"].shape[1]
-    data = {
-        "image": r.integers(0, 256, (batch, size, size, 3), dtype=np.uint8),
-        "target_mean": r.normal(size=(batch, slots, 3)).astype(np.float32),
-        "target_sigma": r.uniform(0.1, 0.5, (batch, slots)).astype(np.float32),
-        "task_index": r.integers(0, num_tasks, (batch, slots)).astype(np.int32),
-        "pair_mask": np.ones((batch, slots), bool),
-    }
+    figures["param_leaves"] = len(jax.tree.leaves(state.params))
+    r = np.random.default_rng(seed)
+    real = model_scale.random_state(state, r)
+    data = model_scale.random_batch(clip_config, batch, r)
     return figures, compiled, [real, jax.device_put(data), rng]
 
 
@@ -183,27 +154,43 @@ def run_train(
             args[0], metrics = compiled(*args)  # first call: allocations, not the step's cost
             jax.block_until_ready(metrics)
             print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
-        steps = {label: [] for label in variants}
-        cpu = {label: [] for label in variants}
-        for _ in range(repeats):
-            for label, (compiled, args) in calls.items():
-                start, start_cpu = time.perf_counter(), time.process_time()
-                args[0], metrics = compiled(*args)  # the state is donated: carry the new one
-                jax.block_until_ready(metrics)
-                steps[label].append(time.perf_counter() - start)
-                cpu[label].append(time.process_time() - start_cpu)
-        _ratios(figures, steps, cpu)
-        config = clip.preset(name)
-        results[name] = {
-            "program": "train",
-            "layers": config.vision.num_hidden_layers,
-            "width": config.vision.hidden_size,
-            "image_size": config.vision.image_size,
-            "vision_params": clip.param_counts(config)["vision"],
-            "variants": figures,
-        }
+
+        def step(compiled, args):
+            args[0], metrics = compiled(*args)  # the state is donated: carry the new one
+            jax.block_until_ready(metrics)
+
+        calls = {label: functools.partial(step, *call) for label, call in calls.items()}
+        _ratios(figures, *_interleaved(calls, repeats))
+        results[name] = _entry("train", clip.preset(name), figures)
         del calls
     return results
+
+
+def _interleaved(calls: dict, repeats: int) -> tuple[dict, dict]:
+    """(wall seconds, process CPU seconds) of each zero-argument call over `repeats` rounds,
+    the calls interleaved so that a burst of load hits them alike."""
+    steps = {label: [] for label in calls}
+    cpu = {label: [] for label in calls}
+    for _ in range(repeats):
+        for label, call in calls.items():
+            start, start_cpu = time.perf_counter(), time.process_time()
+            call()
+            steps[label].append(time.perf_counter() - start)
+            cpu[label].append(time.process_time() - start_cpu)
+    return steps, cpu
+
+
+def _entry(program: str, config, figures: dict) -> dict:
+    import slapjax.clip as clip
+
+    return {
+        "program": program,
+        "layers": config.vision.num_hidden_layers,
+        "width": config.vision.hidden_size,
+        "image_size": config.vision.image_size,
+        "vision_params": clip.param_counts(config)["vision"],
+        "variants": figures,
+    }
 
 
 def _ratios(figures: dict, steps: dict, cpu: dict) -> None:
@@ -273,24 +260,14 @@ def run(
             # One call before timing: first-run allocations are not the step's cost.
             jax.block_until_ready(executables[label](variant_params, pixels))
             print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
-        steps = {label: [] for label in variants}
-        cpu = {label: [] for label in variants}
-        for _ in range(repeats):
-            for label, (_, variant_params) in variants.items():
-                start, start_cpu = time.perf_counter(), time.process_time()
-                jax.block_until_ready(executables[label](variant_params, pixels))
-                steps[label].append(time.perf_counter() - start)
-                cpu[label].append(time.process_time() - start_cpu)
-        _ratios(figures, steps, cpu)
-        results[name] = {
-            "program": "tower",
-            "layers": config.vision.num_hidden_layers,
-            "width": config.vision.hidden_size,
-            "image_size": config.vision.image_size,
-            "vision_params": clip.param_counts(config)["vision"],
-            "variants": figures,
+        run_one = lambda f, *args: jax.block_until_ready(f(*args))  # noqa: E731
+        calls = {
+            label: functools.partial(run_one, executables[label], p, pixels)
+            for label, (_, p) in variants.items()
         }
-        del executables
+        _ratios(figures, *_interleaved(calls, repeats))
+        results[name] = _entry("tower", config, figures)
+        del executables, calls
     return results
 
 

@@ -100,26 +100,42 @@ def peak_bytes(preset: str, mesh_shape, remat: str) -> int:
     )
 
 
-def step_time(preset: str, dtype: str, batch: int, repeats: int) -> float:
-    config, clip_config, state, update = setup(preset, [f"model.dtype={dtype}"])
-    r = np.random.default_rng(0)
-    real = jax.tree.map(lambda x: jnp.asarray(r.normal(size=x.shape) * 0.02, x.dtype), state)
-    real = real.replace(
+def random_state(state, r: np.random.Generator) -> train_step.TrainState:
+    """Arrays for the abstract `state` of `setup`: small normal weights and moments, step 0,
+    a text table of NUM_TASKS tasks with STRINGS strings each. Step times do not depend on the
+    values."""
+
+    def fill(x):
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            return jnp.zeros(x.shape, x.dtype)
+        return jnp.asarray(r.standard_normal(x.shape, np.float32) * 0.02, x.dtype)
+
+    return jax.tree.map(fill, state).replace(
         step=jnp.zeros((), jnp.int32),
         text=train_step.TextTables(
-            jnp.asarray(r.normal(size=state.text.embeddings.shape), jnp.float32),
+            jnp.asarray(r.standard_normal(state.text.embeddings.shape, np.float32)),
             jnp.arange(NUM_TASKS * STRINGS, dtype=jnp.int32).reshape(NUM_TASKS, STRINGS),
             jnp.full((NUM_TASKS,), STRINGS, jnp.int32),
         ),
     )
+
+
+def random_batch(clip_config, batch: int, r: np.random.Generator) -> dict:
+    """A host batch of `batch_shapes`: random images and targets, every task slot a pair."""
     s = clip_config.vision.image_size
-    b = {
+    return {
         "image": r.integers(0, 256, (batch, s, s, 3), dtype=np.uint8),
         "target_mean": r.normal(size=(batch, TASKS, 3)).astype(np.float32),
         "target_sigma": r.uniform(0.1, 0.5, (batch, TASKS)).astype(np.float32),
         "task_index": r.integers(0, NUM_TASKS, (batch, TASKS)).astype(np.int32),
         "pair_mask": np.ones((batch, TASKS), bool),
     }
+
+
+def step_time(preset: str, dtype: str, batch: int, repeats: int) -> float:
+    config, clip_config, state, update = setup(preset, [f"model.dtype={dtype}"])
+    r = np.random.default_rng(0)
+    real, b = random_state(state, r), random_batch(clip_config, batch, r)
     fn = jax.jit(update)
     rng = jax.random.key(0)
     real, m = fn(real, b, rng)
