@@ -355,6 +355,19 @@ class Restored(NamedTuple):
     step: int
 
 
+def _on_this_device(path):
+    """The saved tree at `path` as shapes and dtypes on this process's first device.
+
+    Orbax restores an array onto the devices it was saved from unless told otherwise, and
+    refuses when they are absent: a step trained on 8 GPUs or on several hosts read for
+    evaluation or export on one machine. This target reads it whole onto one device.
+    """
+    with ocp.StandardCheckpointer() as ckptr:
+        saved = ckptr.metadata(path).item_metadata
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=device), saved)
+
+
 def restore(workdir: str, step: int | None = None, say: Callable[[str], None] = _say) -> Restored:
     """A trained run at `step` (default: the newest intact one); RunError names what is wrong.
 
@@ -371,7 +384,10 @@ def restore(workdir: str, step: int | None = None, say: Callable[[str], None] = 
     frozen = load_frozen(workdir, checked=True)
     mngr = ocp.CheckpointManager(os.path.join(workdir, CHECKPOINTS))
     with reading(step_dir(workdir, step)):
-        restored = mngr.restore(step, args=ocp.args.Composite(params=ocp.args.StandardRestore()))
+        target = _on_this_device(step_dir(workdir, step) / "params")
+        restored = mngr.restore(
+            step, args=ocp.args.Composite(params=ocp.args.StandardRestore(target))
+        )
     params = merge_params(restored["params"], frozen)
     with open(os.path.join(workdir, CLIP_CONFIG)) as f:
         clip_config = clip_lib.ClipConfig.from_hf(json.load(f))

@@ -102,3 +102,18 @@ def batch_sharding(mesh: Mesh, accum_steps: int = 1) -> NamedSharding:
 
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
+
+
+def host_copy(mesh: Mesh, tree):
+    """`tree` as numpy arrays, whole, on every process (for evaluation on the host).
+
+    On one host every array is fully addressable and this is `jax.device_get`. With 'fsdp'
+    spanning hosts a parameter's shards live in several processes, which no process can read
+    alone: such leaves are first replicated by one jitted copy that every process runs (as
+    every process runs the training loop).
+    """
+    leaves = jax.tree.leaves(tree)
+    spread = [isinstance(x, jax.Array) and not x.is_fully_addressable for x in leaves]
+    if any(spread):
+        tree = jax.jit(lambda t: t, out_shardings=replicated(mesh))(tree)
+    return jax.device_get(tree)

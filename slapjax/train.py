@@ -505,8 +505,10 @@ def train_and_evaluate(
         )
         if config.train.eval_batches:
             batches = itertools.islice(batches, config.train.eval_batches)
-        full = merge_params(jax.device_get(state.params), state.frozen)
-        return evaluate_batches(predict, full, jax.device_get(state.text), batches)
+        # Whole on every host, also when 'fsdp' splits the state across hosts; placed once
+        # on this process's first device, not sent with every batch.
+        full = sharding.host_copy(mesh, (merge_params(state.params, state.frozen), state.text))
+        return evaluate_batches(predict, *jax.device_put(full), batches)
 
     # --- loop -----------------------------------------------------------------
     writer = MetricWriter(workdir)

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import traverse_util
+from jax.experimental import multihost_utils
 
 from slapjax import clip as clip_lib
 from slapjax import model, optim, regions
@@ -402,6 +403,10 @@ def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen
     A mixture head (`predict` answers (logits, mu, sigma): K > 1) is scored by MW2 to each
     pair's target mixture (`target_mixture`, numpy float64 `regions.mixture_wasserstein_np`)
     under the same keys, `eval/{kind}_dF`, so that logs and result files keep their names.
+
+    Each process scores its own share of the examples (`make_eval_loader`); with several
+    processes the sums are added over all of them, so every process returns the whole set's
+    means (every process must call this, with the same number of batches).
     """
     total = dict.fromkeys(pair_kinds, 0.0)
     count = dict.fromkeys(pair_kinds, 0)
@@ -420,6 +425,11 @@ def evaluate_batches(predict, params, text, batches, pair_kinds=("unseen", "seen
             m = pair_mask(batch, kind)
             total[kind] += float((d * m).sum())
             count[kind] += int(m.sum())
+    if jax.process_count() > 1:
+        sums = np.array([[total[k], count[k]] for k in pair_kinds], np.float64)
+        sums = np.asarray(multihost_utils.process_allgather(sums)).sum(axis=0)
+        total = {k: float(t) for k, t in zip(pair_kinds, sums[:, 0], strict=True)}
+        count = {k: int(round(c)) for k, c in zip(pair_kinds, sums[:, 1], strict=True)}
     out = {}
     for kind in pair_kinds:
         out[f"eval/{kind}_dF"] = total[kind] / max(count[kind], 1)

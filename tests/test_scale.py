@@ -264,6 +264,75 @@ def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_d
     np.testing.assert_allclose(resumed[-1], uninterrupted[2], atol=1e-6)
 
 
+# ------------------------------------------------------------------- fsdp across hosts
+
+
+def _train_cli(tfds_dir, workdir, devices, **env):
+    """`python -m slapjax train --exp smoke` in a subprocess with `devices` fake CPU devices,
+    state split 8 ways over 'fsdp' (min_shard_bytes=0), the host cache's global batch order."""
+    sets = [f"data.dir={tfds_dir}", "train.epochs=1", "train.log_every=1", "mesh.data=1"]
+    sets += ["mesh.fsdp=8", "mesh.min_shard_bytes=0", "data.cache=host"]
+    args = [sys.executable, "-m", "slapjax", "train", "--exp", "smoke", "--workdir", workdir]
+    for s in sets:
+        args += ["--set", s]
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        JAX_PLATFORMS="cpu",
+        **env,
+    )
+    return subprocess.Popen(
+        args, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+
+
+def _finish(proc):
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-4000:]
+
+
+def _records(workdir):
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, tmp_path):
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    # Two processes with 4 devices each, every parameter split over all 8: no process can
+    # read a parameter alone (evaluation gathers them; each scores half the held-out set).
+    two = str(tmp_path / "two_hosts")
+    job = dict(JAX_COORDINATOR_ADDRESS=f"localhost:{port}", JAX_NUM_PROCESSES="2")
+    procs = [_train_cli(tfds_dir, two, 4, JAX_PROCESS_ID=str(i), **job) for i in range(2)]
+    for proc in procs:
+        _finish(proc)
+    one = str(tmp_path / "one_host")
+    _finish(_train_cli(tfds_dir, one, 8))
+    got, want = _records(two), _records(one)
+    assert [r["step"] for r in got] == [r["step"] for r in want]
+    for g, w in zip(got, want, strict=True):
+        for key in ("loss", "pairs", "eval/unseen_dF", "eval/seen_dF", "eval/seen_pairs"):
+            if key in w:
+                np.testing.assert_allclose(g[key], w[key], rtol=1e-5, err_msg=key)
+    assert want[-1]["eval/seen_pairs"] > 0 and "eval/unseen_dF" in want[-1]
+    # The step the two hosts saved together restores whole in one process: the norm of its
+    # trained parameters is the one the hosts logged at that step, and every tensor is the
+    # one-host run's up to Adam's amplification of summation-order noise in tiny gradients.
+    config, _, params_two = checkpoints.load_params(two)
+    _, _, params_one = checkpoints.load_params(one)
+    mask = train_step.trainable_mask(params_two, train_step.effective_rules(config))
+    trained, _ = train_step.split_params(params_two, mask)
+    norm = np.sqrt(sum(np.sum(np.square(x, dtype=np.float64)) for x in jax.tree.leaves(trained)))
+    logged = [r["param_norm"] for r in got if "param_norm" in r][-1]
+    np.testing.assert_allclose(norm, logged, rtol=1e-6)
+    assert jax.tree.structure(params_two) == jax.tree.structure(params_one)
+    for a, b in zip(jax.tree.leaves(params_two), jax.tree.leaves(params_one), strict=True):
+        np.testing.assert_allclose(a, b, atol=2e-4)
+
+
 if __name__ == "__main__" and sys.argv[1:2] == ["meshes"]:
     worker_meshes(sys.argv[2])
 if __name__ == "__main__" and sys.argv[1:2] == ["resume"]:
