@@ -2,6 +2,7 @@
 
     .venv/bin/python -m benchmarks.compile_scan [--small] [--presets vit_b32 vit_l14]
         [--batch 2] [--repeats 3] [--compile-repeats 2] [--remat none] [--program tower]
+        [--layers 6 12 24 48] [--dtype float32]
         [--out runs/benchmarks/compile_scan.json]
 
 For each preset, the program measured is one jitted forward+backward of the image tower E_V
@@ -29,7 +30,13 @@ recipe with E_V trained and the preset's towers (`benchmarks.model_scale.setup`:
 `trainable_mask`, AdamW and `make_update` as `slapjax.train`, 8 task slots per image, the text
 tables cached), jitted with the state donated. Lowering then includes tracing the optimizer
 over every parameter leaf: 16 per layer unrolled, 16 per tower scanned. `--program tower
-train` runs both.
+train` runs both. `--dtype` is the train program's `model.dtype` (float32 by default; on a GPU
+or TPU the figure that counts is bfloat16's).
+
+On an accelerator (the check left for a session that is lent one):
+
+    python -m benchmarks.compile_scan --program train --presets vit_b32 vit_l14_336 \
+        --remat none dots --batch 8 --dtype bfloat16 --compile-repeats 1 --repeats 5
 """
 
 from __future__ import annotations
@@ -107,7 +114,9 @@ def _lower_and_compile(make_jitted, args, compile_repeats: int):
     return figures, compiled
 
 
-def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: int, seed: int):
+def _train_variant(
+    preset: str, remat: str | None, batch: int, compile_repeats: int, seed: int, dtype: str
+):
     """The trainer's update for `preset` (unrolled when `remat` is None): its figures, the
     compiled step and a (state, batch, rng) to call it with."""
     import jax
@@ -115,7 +124,7 @@ def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: 
 
     from benchmarks import model_scale
 
-    overrides = ["model.dtype=float32"]
+    overrides = [f"model.dtype={dtype}"]
     if remat is not None:
         overrides += ["model.scan_layers=True", f"model.remat={remat}"]
     _, clip_config, state, update = model_scale.setup(preset, overrides)
@@ -132,7 +141,13 @@ def _train_variant(preset: str, remat: str | None, batch: int, compile_repeats: 
 
 
 def run_train(
-    presets, batch: int, repeats: int, compile_repeats: int, remats, seed: int = 0
+    presets,
+    batch: int,
+    repeats: int,
+    compile_repeats: int,
+    remats,
+    seed: int = 0,
+    dtype: str = "float32",
 ) -> dict:
     """`run` for the trainer's update: the unrolled step against each scanned remat."""
     import jax
@@ -148,7 +163,7 @@ def run_train(
         for label, remat in variants.items():
             print(f"{name} train step: compiling {label} ...", flush=True)
             figures[label], compiled, args = _train_variant(
-                name, remat, batch, compile_repeats, seed
+                name, remat, batch, compile_repeats, seed, dtype
             )
             calls[label] = (compiled, args)
             args[0], metrics = compiled(*args)  # first call: allocations, not the step's cost
@@ -313,6 +328,10 @@ def main(argv=None) -> dict:
         "--layers", nargs="+", type=int, default=None,
         help="tower program at these depths instead of the presets' (compile time vs depth)",
     )  # fmt: skip
+    parser.add_argument(
+        "--dtype", default="float32", choices=["float32", "bfloat16", "auto"],
+        help="model.dtype of the train program (bfloat16 is what an accelerator trains in)",
+    )  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/compile_scan.json")
     args = parser.parse_args(argv)
     if args.small and "train" in args.program:
@@ -330,7 +349,9 @@ def main(argv=None) -> dict:
             )
         else:
             programs[program] = run_train(
-                args.presets, batch, args.repeats, args.compile_repeats, args.remat
+                args.presets,
+                *(batch, args.repeats, args.compile_repeats, args.remat),
+                dtype=args.dtype,
             )
     import jax
 
@@ -338,6 +359,7 @@ def main(argv=None) -> dict:
         "batch": batch,
         "repeats": args.repeats,
         "compile_repeats": args.compile_repeats,
+        "dtype": args.dtype,
         "small": args.small,
         "device": str(jax.devices()[0]),
         "cpus": os.cpu_count(),
