@@ -47,6 +47,7 @@ import ml_collections
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from slapjax import checkpoints, data_cache, files, input_pipeline, model, sharding, text_cache
@@ -627,8 +628,15 @@ def main(argv=None) -> int:
         workdir = args.workdir or os.path.join("runs", args.exp)
         checkpoints.check_workdir(workdir)  # before the experiment makes any data
         experiment = importlib.import_module(f"experiments.{args.exp}")
+        # Before the experiment's own work, which may use JAX: joining a job must come first.
+        maybe_initialize_distributed()
         if hasattr(experiment, "prepare"):
-            experiment.prepare(config)  # e.g. generate the synthetic data it needs
+            # e.g. generate the synthetic data it needs: once, by process 0, into the folder
+            # every host reads; the others wait for it.
+            if jax.process_index() == 0:
+                experiment.prepare(config)
+            if jax.process_count() > 1:
+                multihost_utils.sync_global_devices(f"prepare {args.exp}")
         metrics = train_and_evaluate(config, workdir)
     except (config_lib.ConfigError, TrainingError, checkpoints.RunError, CheckpointError) as e:
         print(f"error: {one_line(e)}", file=sys.stderr)

@@ -268,11 +268,13 @@ def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_d
 
 
 def _train_cli(tfds_dir, workdir, devices, **env):
-    """`python -m slapjax train --exp smoke` in a subprocess with `devices` fake CPU devices,
-    state split 8 ways over 'fsdp' (min_shard_bytes=0), the host cache's global batch order."""
-    sets = [f"data.dir={tfds_dir}", "train.epochs=1", "train.log_every=1", "mesh.data=1"]
-    sets += ["mesh.fsdp=8", "mesh.min_shard_bytes=0", "data.cache=host"]
-    args = [sys.executable, "-m", "slapjax", "train", "--exp", "smoke", "--workdir", workdir]
+    """`python -m slapjax train --exp base` with a random `tiny` CLIP in a subprocess with
+    `devices` fake CPU devices, the state split 8 ways over 'fsdp' (min_shard_bytes=0), the
+    host cache's global batch order (which does not depend on the number of processes)."""
+    sets = ["clip.require_init=false", "model.head_width=64", "train.batch_size=8"]
+    sets += ["mesh.data=1", "mesh.fsdp=8", "mesh.min_shard_bytes=0", "data.cache=host"]
+    args = [sys.executable, "-m", "slapjax", "train", "--exp", "base", "--workdir", workdir]
+    args += ["--arg", f"runlocal,data={tfds_dir},clip_preset=tiny"]
     for s in sets:
         args += ["--set", s]
     env = dict(

@@ -307,3 +307,26 @@ def test_bfloat16_trains_like_float32_with_float32_parameters(tfds_dir, tmp_path
         _, _, params = checkpoints.load_params(workdir)
         assert {np.asarray(p).dtype for p in jax.tree.leaves(params)} == {np.dtype("float32")}
     assert final["bfloat16"] == pytest.approx(final["float32"], rel=0.05), final
+
+
+@pytest.mark.parametrize("process", [0, 1])
+def test_the_cli_joins_the_job_before_the_experiment_prepares_its_data(
+    monkeypatch, tmp_path, process
+):
+    # An experiment's `prepare` (smoke's makes its dataset) may use JAX, after which
+    # jax.distributed can no longer be joined; in a job only process 0 prepares, the others
+    # wait for it at a barrier.
+    import experiments.smoke as smoke
+
+    calls = []
+    monkeypatch.setattr(train, "maybe_initialize_distributed", lambda: calls.append("join"))
+    monkeypatch.setattr(smoke, "prepare", lambda config: calls.append("prepare"))
+    monkeypatch.setattr(train.jax, "process_index", lambda: process)
+    monkeypatch.setattr(train.jax, "process_count", lambda: 2)
+    monkeypatch.setattr(
+        train.multihost_utils, "sync_global_devices", lambda name: calls.append("wait")
+    )
+    monkeypatch.setattr(train, "train_and_evaluate", lambda c, w: calls.append("train") or {})
+    assert train.main(["--exp", "smoke", "--workdir", str(tmp_path / "run")]) == 0
+    assert calls == (["join", "prepare", "wait", "train"] if process == 0 else
+                     ["join", "wait", "train"])  # fmt: skip
