@@ -30,6 +30,9 @@ import subprocess
 import sys
 import time
 
+from benchmarks import compile_scan, timing
+from slapjax import files
+
 VMODULE = "cpu_compiler=1,thunk_emitter=1"
 _UNITS = {"us": 1e-6, "ms": 1e-3, "s": 1.0, "min": 60.0}
 
@@ -126,8 +129,7 @@ def main(argv=None) -> dict:
     for preset in args.presets:
         results[preset] = {"unrolled": measure(preset, None)}
         for remat in args.remat:
-            label = "scanned" if remat == "none" else f"scanned_remat_{remat}"
-            results[preset][label] = measure(preset, remat)
+            results[preset][compile_scan.variant_label(remat)] = measure(preset, remat)
         print(f"{preset}: measured", flush=True)
     print(_table(results))
     print(
@@ -136,8 +138,8 @@ def main(argv=None) -> dict:
     )
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    report = {"loadavg": pathlib.Path("/proc/loadavg").read_text().split()[:3], **results}
-    out.write_text(json.dumps(report, indent=2) + "\n")
+    report = {"loadavg": timing.loadavg(), **results}
+    files.atomic_write_text(out, json.dumps(report, indent=2) + "\n")
     print(f"wrote {out}")
     return results
 

@@ -50,6 +50,14 @@ import pathlib
 import platform
 import time
 
+from benchmarks import timing
+from slapjax import files
+
+
+def variant_label(remat: str) -> str:
+    """The name of the scanned variant with `remat`: "scanned" or "scanned_remat_<policy>"."""
+    return "scanned" if remat == "none" else f"scanned_remat_{remat}"
+
 
 def _small(config):
     # Same depth and heads; a quarter of the width and a 112-px image keep every step fast.
@@ -156,43 +164,25 @@ def run_train(
 
     results = {}
     for name in presets:
-        variants = {"unrolled": None}
-        for remat in remats:
-            variants["scanned" if remat == "none" else f"scanned_remat_{remat}"] = remat
+        variants = {"unrolled": None, **{variant_label(remat): remat for remat in remats}}
+
+        def step(compiled, args):
+            args[0], metrics = compiled(*args)  # the state is donated: carry the new one
+            jax.block_until_ready(metrics)
+
         figures, calls = {}, {}
         for label, remat in variants.items():
             print(f"{name} train step: compiling {label} ...", flush=True)
             figures[label], compiled, args = _train_variant(
                 name, remat, batch, compile_repeats, seed, dtype
             )
-            calls[label] = (compiled, args)
-            args[0], metrics = compiled(*args)  # first call: allocations, not the step's cost
-            jax.block_until_ready(metrics)
+            calls[label] = functools.partial(step, compiled, args)
+            calls[label]()  # first call: allocations, not the step's cost
             print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
-
-        def step(compiled, args):
-            args[0], metrics = compiled(*args)  # the state is donated: carry the new one
-            jax.block_until_ready(metrics)
-
-        calls = {label: functools.partial(step, *call) for label, call in calls.items()}
-        _ratios(figures, *_interleaved(calls, repeats))
+        _ratios(figures, *timing.interleaved(calls, repeats))
         results[name] = _entry("train", clip.preset(name), figures)
         del calls
     return results
-
-
-def _interleaved(calls: dict, repeats: int) -> tuple[dict, dict]:
-    """(wall seconds, process CPU seconds) of each zero-argument call over `repeats` rounds,
-    the calls interleaved so that a burst of load hits them alike."""
-    steps = {label: [] for label in calls}
-    cpu = {label: [] for label in calls}
-    for _ in range(repeats):
-        for label, call in calls.items():
-            start, start_cpu = time.perf_counter(), time.process_time()
-            call()
-            steps[label].append(time.perf_counter() - start)
-            cpu[label].append(time.process_time() - start_cpu)
-    return steps, cpu
 
 
 def _entry(program: str, config, figures: dict) -> dict:
@@ -264,8 +254,10 @@ def run(
         pixels = jax.numpy.asarray(pixels.astype(np.float32))
         variants = {"unrolled": (config, params)}
         for remat in remats:
-            label = "scanned" if remat == "none" else f"scanned_remat_{remat}"
-            variants[label] = (config.replace(scan_layers=True, remat=remat), stacked)
+            variants[variant_label(remat)] = (
+                config.replace(scan_layers=True, remat=remat),
+                stacked,
+            )
         figures, executables = {}, {}
         for label, (variant_config, variant_params) in variants.items():
             print(f"{name}: compiling {label} ...", flush=True)
@@ -280,7 +272,7 @@ def run(
             label: functools.partial(run_one, executables[label], p, pixels)
             for label, (_, p) in variants.items()
         }
-        _ratios(figures, *_interleaved(calls, repeats))
+        _ratios(figures, *timing.interleaved(calls, repeats))
         results[name] = _entry("tower", config, figures)
         del executables, calls
     return results
@@ -337,7 +329,7 @@ def main(argv=None) -> dict:
     if args.small and "train" in args.program:
         parser.error("--small shrinks the tower program only; the train step is the preset's")
     batch = args.batch or (1 if args.small else 2)
-    load_before = pathlib.Path("/proc/loadavg").read_text().split()[:3]
+    load_before = timing.loadavg()
     start = time.perf_counter()
     programs = {}
     for program in args.program:
@@ -365,7 +357,7 @@ def main(argv=None) -> dict:
         "cpus": os.cpu_count(),
         "machine": platform.machine(),
         "loadavg_before": load_before,
-        "loadavg_after": pathlib.Path("/proc/loadavg").read_text().split()[:3],
+        "loadavg_after": timing.loadavg(),
         "wall_s": time.perf_counter() - start,
         "programs": programs,
     }
@@ -383,7 +375,7 @@ def main(argv=None) -> dict:
     )
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2) + "\n")
+    files.atomic_write_text(out, json.dumps(report, indent=2) + "\n")
     print(f"wrote {out} ({report['wall_s']:.0f} s)")
     return report
 

@@ -21,6 +21,8 @@ import sys
 import tempfile
 import time
 
+from benchmarks import timing
+
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))  # benchmarks.input_pipeline writes scenes with it
 
@@ -116,11 +118,7 @@ process feeding its half of the batch) give the same losses as one device within
 
 
 def loadavg() -> str:
-    try:
-        with open("/proc/loadavg") as f:
-            return " ".join(f.read().split()[:3])
-    except OSError:
-        return "unknown"
+    return " ".join(timing.loadavg())
 
 
 def machine() -> dict:

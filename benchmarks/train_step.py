@@ -32,7 +32,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import time
 from typing import Any
 
 import jax
@@ -41,6 +40,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from benchmarks import timing
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax import model, train_step
@@ -260,13 +260,8 @@ def interleaved_times(fns: dict, repeats: int) -> dict:
     machine interference only ever adds time, in bursts that make medians of a few repeats
     jump by half (seen here: medians 1.3-1.9 s for one step whose fastest runs agree within 2%).
     """
-    times = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - start)
-    return {k: min(v) for k, v in times.items()}
+    wall, _ = timing.interleaved(fns, repeats)
+    return {k: min(v) for k, v in wall.items()}
 
 
 def step_runner(step: StepFn, batch: dict):
