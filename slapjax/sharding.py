@@ -112,8 +112,6 @@ def host_copy(mesh: Mesh, tree):
     alone: such leaves are first replicated by one jitted copy that every process runs (as
     every process runs the training loop).
     """
-    leaves = jax.tree.leaves(tree)
-    spread = [isinstance(x, jax.Array) and not x.is_fully_addressable for x in leaves]
-    if any(spread):
+    if any(isinstance(x, jax.Array) and not x.is_fully_addressable for x in jax.tree.leaves(tree)):
         tree = jax.jit(lambda t: t, out_shardings=replicated(mesh))(tree)
     return jax.device_get(tree)

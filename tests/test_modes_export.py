@@ -271,6 +271,19 @@ def png_file(path, seed):
     return array
 
 
+def assert_regions_are_the_predictors(regions, mixtures, mean, sigma, mode_atol: float):
+    """An answer's `regions` (JSON dicts) against the predictor: every mode within `mode_atol`
+    of `predict_mixture`'s, the moment-matched region within 1e-5 of `predict`'s."""
+    for t, region in enumerate(regions):
+        assert len(region["modes"]) == K
+        for mode, (w, m, s) in zip(region["modes"], mixtures[t], strict=True):
+            assert mode["weight"] == pytest.approx(w, abs=mode_atol)
+            np.testing.assert_allclose(mode["mean"], m, atol=mode_atol)
+            assert mode["sigma"] == pytest.approx(s, abs=mode_atol)
+        np.testing.assert_allclose(region["mean"], mean[0, t].numpy(), atol=1e-5)
+        assert region["sigma"] == pytest.approx(float(sigma[0, t]), abs=1e-5)
+
+
 def test_predict_command_prints_plots_and_writes_the_modes(mixture, predictor, tmp_path, capsys):
     array = png_file(tmp_path / "photo.png", seed=11)
     flags = ["--export", str(mixture["export"]), "--image", str(tmp_path / "photo.png")]
@@ -283,14 +296,7 @@ def test_predict_command_prints_plots_and_writes_the_modes(mixture, predictor, t
     assert answer["frame"] == answers.FRAME and len(answer["regions"]) == 2
     mixtures = predictor.predict_mixture(array, [TASKS[0], TASKS[2]])[0]
     mean, sigma = predictor.predict(array, [TASKS[0], TASKS[2]])
-    for t, region in enumerate(answer["regions"]):
-        assert len(region["modes"]) == K
-        for mode, (w, m, s) in zip(region["modes"], mixtures[t], strict=True):
-            assert mode["weight"] == pytest.approx(w, abs=1e-6)
-            np.testing.assert_allclose(mode["mean"], m, atol=1e-6)
-            assert mode["sigma"] == pytest.approx(s, abs=1e-6)
-        np.testing.assert_allclose(region["mean"], mean[0, t].numpy(), atol=1e-5)
-        assert region["sigma"] == pytest.approx(float(sigma[0, t]), abs=1e-5)
+    assert_regions_are_the_predictors(answer["regions"], mixtures, mean, sigma, mode_atol=1e-6)
     assert (tmp_path / "plot.png").stat().st_size > 10_000
 
 
@@ -363,14 +369,9 @@ def test_the_service_answers_every_mode(mixture, predictor, tmp_path):
         mixtures = predictor.predict_mixture(array, TASKS)[0]
         mean, sigma = predictor.predict(array, TASKS)
         for t, region in enumerate(regions):
-            assert region["task"] == TASKS[t] and len(region["modes"]) == K
+            assert region["task"] == TASKS[t]
             assert sum(m["weight"] for m in region["modes"]) == pytest.approx(1.0, abs=1e-6)
-            for mode, (w, m, s) in zip(region["modes"], mixtures[t], strict=True):
-                assert mode["weight"] == pytest.approx(w, abs=1e-5)
-                np.testing.assert_allclose(mode["mean"], m, atol=1e-5)
-                assert mode["sigma"] == pytest.approx(s, abs=1e-5)
-            np.testing.assert_allclose(region["mean"], mean[0, t].numpy(), atol=1e-5)
-            assert region["sigma"] == pytest.approx(float(sigma[0, t]), abs=1e-5)
+        assert_regions_are_the_predictors(regions, mixtures, mean, sigma, mode_atol=1e-5)
         # The task obstacle bounds the modes (Algorithm 1 over them, as slapjax.obstacles).
         reply = post(client, buffer.getvalue(), TASKS[:2], "/v1/task-obstacle", sigma_bound=2.0)
         assert reply.status_code == 200, reply.text

@@ -51,9 +51,14 @@ def config(tfds_dir, *overrides):
     )
 
 
-def losses(workdir):
+def records(workdir):
+    """Every record of the run's metrics.jsonl, in order."""
     with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [r["loss"] for r in map(json.loads, f) if "loss" in r]
+        return [json.loads(line) for line in f]
+
+
+def losses(workdir):
+    return [r["loss"] for r in records(workdir) if "loss" in r]
 
 
 def run(tfds_dir, workdir, *overrides, stop_after=None):
@@ -293,11 +298,6 @@ def _finish(proc):
     assert proc.returncode == 0, err[-4000:]
 
 
-def _records(workdir):
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f]
-
-
 def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, tmp_path):
     import socket
 
@@ -313,7 +313,7 @@ def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, 
         _finish(proc)
     one = str(tmp_path / "one_host")
     _finish(_train_cli(tfds_dir, one, 8))
-    got, want = _records(two), _records(one)
+    got, want = records(two), records(one)
     assert [r["step"] for r in got] == [r["step"] for r in want]
     for g, w in zip(got, want, strict=True):
         for key in ("loss", "pairs", "eval/unseen_dF", "eval/seen_dF", "eval/seen_pairs"):
