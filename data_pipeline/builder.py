@@ -52,7 +52,7 @@ scenes: the same dataset, example for example, as one folder holding them all
 would give. A take prepared in two of them is an error naming both; TFDS_DIR
 (`--out`) must then be given.
 
-`tasks.json` (`slapjax.input_pipeline.TASK_TABLE`), written inside the dataset
+`tasks.json` (`slapjax.dataset_schema.TASK_TABLE`), written inside the dataset
 folder (so it appears with the dataset, atomically), is the side table of task
 texts (its fields: `data_pipeline.splits`), plus "num_modes" (K) and each
 task's world-frame "modes" ([{weight, mean, sigma}], as in scene.json). The
@@ -89,8 +89,8 @@ from data_pipeline.splits import (
     config_name,
     make_plan,
 )
-from slapjax import regions
-from slapjax.input_pipeline import TASK_TABLE
+from slapjax import regions_np as regions
+from slapjax.dataset_schema import DATASET_INFO, TASK_TABLE
 
 # Values of a padded target slot: finite, so that a masked loss can never
 # produce NaN through 0 * inf.
@@ -443,7 +443,7 @@ def build(
     )
     first = SlapScenes(data_dir=out_dir, **kwargs)
     path = pathlib.Path(os.fspath(first.data_path))
-    if not (path / "dataset_info.json").exists():
+    if not (path / DATASET_INFO).exists():
         # TFDS removes its own unfinished folder on failure but not the folders
         # above it (slap_scenes/<config>/, maybe out itself): those go too.
         created = missing_folders(path)
@@ -477,7 +477,7 @@ def summary_line(path) -> str:
     """What `build` wrote into the dataset folder `path`, in one line (the command prints it)."""
     path = pathlib.Path(path)
     table = json.loads((path / TASK_TABLE).read_text())
-    info = json.loads((path / "dataset_info.json").read_text())
+    info = json.loads((path / DATASET_INFO).read_text())
     num = sum(int(sum(int(n) for n in s.get("shardLengths", []))) for s in info.get("splits", []))
     heldout = sum(0 if t["heldout_frames"] is None else 1 for t in table["takes"])
     return (

@@ -56,7 +56,8 @@ from PIL import Image
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
 from data_pipeline.scene import POSE_DEVICE, POSE_RGB, SCENE_FILE, SCENES_DIR, missing_folders
-from slapjax import geometry, regions
+from slapjax import geometry
+from slapjax import regions_np as regions
 
 VIDEOS = ("auto", "full", "448")
 

@@ -7,14 +7,12 @@ With every CLIP parameter frozen, image embeddings are computed once and
 cached, so a step costs only the head.
 """
 
-import importlib
-
-from slapjax.config import parse_arg
+from slapjax.config import experiment_module, parse_arg
 
 
 def get_config(arg=None):
     arg = parse_arg(arg, parent="base", data="", clip="")
-    parent = importlib.import_module(f"experiments.{arg.parent}")
+    parent = experiment_module(arg.parent)
     c = parent.get_config(None)
     if arg.data:
         c.data.dir = arg.data
@@ -27,6 +25,6 @@ def get_config(arg=None):
 
 
 def prepare(config):
-    parent = importlib.import_module(f"experiments.{config.parent}")
+    parent = experiment_module(config.parent)
     if hasattr(parent, "prepare"):
         parent.prepare(config)

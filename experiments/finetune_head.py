@@ -8,14 +8,12 @@ epochs on all images of one demonstration (`take`) of a kitchen held out of
 that run's training; E_V stays frozen, so image embeddings are cached.
 """
 
-import importlib
-
-from slapjax.config import ConfigError, parse_arg
+from slapjax.config import ConfigError, experiment_module, parse_arg
 
 
 def finetune_config(arg, *, train_vision: bool):
     arg = parse_arg(arg, parent="base", **{"from": "", "take": "", "data": "", "epochs": 25})
-    parent = importlib.import_module(f"experiments.{arg.parent}")
+    parent = experiment_module(arg.parent)
     c = parent.get_config(None)
     c.parent = arg.parent
     c.init_from = arg["from"]

@@ -1,4 +1,4 @@
-"""Experiments as code: loading `experiments/<name>.py` and overriding fields.
+"""Experiments as code: loading `experiments/<name>.py` (or another file) and overriding fields.
 
 An experiment file defines `get_config(arg)` returning an ml_collections
 ConfigDict. `arg` is a short string of switches and values,
@@ -7,6 +7,10 @@ from the defaults the experiment declares (big_vision's convention). On top of
 that, any field can be overridden from the command line with dotted paths,
 `train.batch_size=32`, parsed against the type of the current value.
 
+An experiment is named (`smoke`: experiments/smoke.py) or given by the path of its file
+(`experiments/smoke.py`, or a file elsewhere; big_vision's `--config` habit), and found by
+`experiment_module`, the one place slapjax reaches the experiments layer.
+
 Every mistake (unknown experiment, unknown field, badly typed value) raises
 `ConfigError` with a message that names the problem and lists valid choices.
 """
@@ -14,16 +18,22 @@ Every mistake (unknown experiment, unknown field, badly typed value) raises
 from __future__ import annotations
 
 import ast
+import hashlib
 import importlib
+import importlib.util
 import math
+import os
+import pathlib
 import pkgutil
+import sys
+import types
 from collections.abc import Iterable
 from typing import Any
 
 import ml_collections
 
-# Experiments sit above slapjax (they import it), so they are found by name, never imported
-# statically from here.
+# Experiments sit above slapjax (they import it), so they are found by name or path through
+# `experiment_module`, never imported statically.
 EXPERIMENTS = "experiments"
 
 _TRUE = {"1", "true", "yes", "on"}
@@ -105,17 +115,80 @@ def experiment_names() -> list[str]:
     )
 
 
+def _is_path(name_or_path: str) -> bool:
+    return name_or_path.endswith(".py") or "/" in name_or_path or os.sep in name_or_path
+
+
+def experiment_name(name_or_path: str) -> str:
+    """The experiment's name: itself, or the file's stem for a path (`runs/<name>` is its run)."""
+    return pathlib.Path(name_or_path).stem if _is_path(name_or_path) else name_or_path
+
+
+def run_folder(name_or_path: str) -> str:
+    """The default run folder of an experiment: runs/<name>."""
+    return os.path.join("runs", experiment_name(name_or_path))
+
+
+def _unknown(what: str) -> ConfigError:
+    return ConfigError(
+        f"{what}; valid: {', '.join(experiment_names())} (or the path of an experiment file)"
+    )
+
+
+def _module_from_file(path: pathlib.Path) -> types.ModuleType:
+    """An experiment file outside experiments/, executed once under a private module name."""
+    path = path.resolve()
+    digest = hashlib.sha256(str(path).encode()).hexdigest()[:12]
+    name = f"_slapjax_experiment_{path.stem}_{digest}"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # before running it, as an import does (dataclasses need it)
+        try:
+            spec.loader.exec_module(module)
+        except BaseException as e:
+            del sys.modules[name]
+            if isinstance(e, (SyntaxError, ImportError)):
+                raise ConfigError(f"experiment file {str(path)!r} cannot be loaded: {e}") from e
+            raise
+    return sys.modules[name]
+
+
+def experiment_module(name_or_path: str) -> types.ModuleType:
+    """The module of an experiment: `experiments/<name>.py` by name, or any file by its path.
+
+    The one place that reaches the experiments layer from slapjax (tests/test_layers.py holds
+    every other module to it). A path into experiments/ is the same module as its name (so an
+    experiment and its variants see one module); any other file is loaded from where it is,
+    and may import `experiments` itself (`from experiments import base`). A name that is not
+    an experiment, or a path that is not a file, raises ConfigError listing the known ones.
+    """
+    if not _is_path(name_or_path):
+        if name_or_path not in experiment_names():
+            raise _unknown(f"unknown experiment {name_or_path!r}")
+        return importlib.import_module(f"{EXPERIMENTS}.{name_or_path}")
+    path = pathlib.Path(name_or_path)
+    if not path.is_file():
+        raise _unknown(f"experiment file {name_or_path!r} does not exist")
+    if path.suffix != ".py":
+        raise _unknown(f"experiment file {name_or_path!r} is not a .py file")
+    package = pathlib.Path(importlib.import_module(EXPERIMENTS).__file__).parent
+    if path.resolve().parent == package.resolve() and path.stem in experiment_names():
+        return importlib.import_module(f"{EXPERIMENTS}.{path.stem}")
+    return _module_from_file(path)
+
+
 def load_experiment(
-    name: str, arg: str | None = None, overrides: Iterable[str] = ()
+    name_or_path: str, arg: str | None = None, overrides: Iterable[str] = ()
 ) -> ml_collections.ConfigDict:
-    """`experiments/<name>.py:get_config(arg)`, then dotted `overrides`, locked."""
-    names = experiment_names()
-    if name not in names:
-        raise ConfigError(f"unknown experiment {name!r}; valid: {', '.join(names)}")
-    module = importlib.import_module(f"{EXPERIMENTS}.{name}")
+    """`get_config(arg)` of the experiment (see `experiment_module`), then `overrides`, locked."""
+    module = experiment_module(name_or_path)
+    where = getattr(module, "__file__", name_or_path)
+    if not callable(getattr(module, "get_config", None)):
+        raise ConfigError(f"experiment file {where}: defines no get_config(arg)")
     config = module.get_config(arg)
     if not isinstance(config, ml_collections.ConfigDict):
-        raise ConfigError(f"experiments/{name}.py: get_config must return a ConfigDict")
+        raise ConfigError(f"experiment file {where}: get_config must return a ConfigDict")
     apply_overrides(config, overrides)
     validate(config)
     config.lock()

@@ -1,7 +1,8 @@
 """grain input pipeline over the TFDS dataset of pre-rectified examples.
 
 The dataset is written by `python -m data_pipeline build` (data_pipeline/
-builder.py, whose docstring lists the features). Here it is read without
+builder.py, whose docstring lists the features; their names and dtypes, and the
+dataset's file names, are `slapjax.dataset_schema`). Here it is read without
 TensorFlow, through `tfds.builder_from_directory(...).as_data_source()`, an
 array_record random-access source that grain samples from.
 
@@ -55,10 +56,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import os
-import pathlib
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -69,83 +68,34 @@ import grain.python as grain
 import numpy as np
 import tensorflow_datasets as tfds
 
-# Written by data_pipeline.builder inside the dataset folder.
-TASK_TABLE = "tasks.json"
-_INFO = "dataset_info.json"
+from slapjax import dataset_schema as schema
 
-_STRING_FEATURES = ("kitchen", "take_name")
+# The dataset's file names and features (`slapjax.dataset_schema`, which the builder writes
+# by); `TASK_TABLE`, `MODE_FEATURES`, `dataset_dir` and `load_task_table` are re-exported.
+TASK_TABLE = schema.TASK_TABLE
+MODE_FEATURES = schema.MODE_FEATURES
+dataset_dir = schema.dataset_dir
+load_task_table = schema.load_task_table
+_INFO = schema.DATASET_INFO
+
+_STRING_FEATURES = schema.STRING_FEATURES
 # dtype of each batch field; the TFDS source returns scalars as Python values.
 _DTYPES = {
-    "image": np.uint8,
-    "kitchen_index": np.int32,
-    "take_index": np.int32,
-    "frame_index": np.int32,
-    "position": np.float32,
-    "yaw": np.float32,
-    "heldout": np.bool_,
-    "target_mean": np.float32,
-    "target_sigma": np.float32,
-    "task_index": np.int32,
-    "task_seen": np.bool_,
-    "task_mask": np.bool_,
-    "active_target": np.int32,
-    "example_index": np.int32,
-    "valid": np.bool_,
+    **{
+        k: f.dtype
+        for k, f in schema.FEATURES.items()
+        if k not in _STRING_FEATURES and k not in MODE_FEATURES
+    },
+    **schema.BATCH_EXTRAS,
 }
-# Features only some datasets have: the mixture targets (data_pipeline.builder), in batches
-# exactly when the dataset has them.
-MODE_FEATURES = ("target_modes", "target_mode_mask")
-_OPTIONAL_DTYPES = {"target_modes": np.float32, "target_mode_mask": np.bool_}
+# Features only some datasets have: the mixture targets, in batches exactly when the dataset
+# has them.
+_OPTIONAL_DTYPES = {k: schema.FEATURES[k].dtype for k in MODE_FEATURES}
 
 
 # ----------------------------------------------------------------------------
 # Locating and reading the dataset.
 # ----------------------------------------------------------------------------
-
-
-def dataset_dir(data_dir) -> pathlib.Path:
-    """The dataset folder for `data_dir`: that folder, or the one build below it.
-
-    Accepts the folder holding dataset_info.json, or any folder above exactly one
-    (e.g. the TFDS_DIR given to `build --out`).
-    """
-    path = pathlib.Path(data_dir)
-    if (path / _INFO).is_file():
-        return path
-    if not path.is_dir():
-        raise FileNotFoundError(
-            f"{path}: no such folder (expected a TFDS dataset from `python -m data_pipeline build`)"
-        )
-    # Builds in progress live in "incomplete.*" (TFDS) and ".rebuild-*" (an
-    # overwrite) folders until renamed into place; never read those.
-    found = sorted(
-        p.parent
-        for p in path.glob(f"**/{_INFO}")
-        if not any(
-            part.startswith(("incomplete", ".")) or part.endswith(".replaced")
-            for part in p.relative_to(path).parts
-        )
-    )
-    if not found:
-        raise FileNotFoundError(
-            f"{path}: no TFDS dataset below it (no {_INFO}); build one with "
-            "`python -m data_pipeline build`"
-        )
-    if len(found) > 1:
-        raise ValueError(
-            f"{path}: holds {len(found)} datasets ({', '.join(map(str, found))}); "
-            "pass the one to use"
-        )
-    return found[0]
-
-
-def load_task_table(data_dir) -> dict:
-    """tasks.json of the dataset: {"kitchens", "takes", "tasks", "num_targets", split params}."""
-    path = dataset_dir(data_dir) / TASK_TABLE
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise FileNotFoundError(f"{path}: unreadable task table: {e}") from e
 
 
 def has_modes(data_dir) -> bool:

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib
 import itertools
 import json
 import os
@@ -600,7 +599,7 @@ def add_experiment_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--exp",
         default="smoke",
-        help=f"experiment name, one of: {', '.join(config_lib.experiment_names())}",
+        help=f"experiment: a name ({', '.join(config_lib.experiment_names())}) or a file's path",
     )
     parser.add_argument(
         "--arg", default=None, help="the experiment's switches, e.g. 'runlocal,data=DIR'"
@@ -625,9 +624,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         config = config_lib.load_experiment(args.exp, args.arg, args.set)  # numbers checked
-        workdir = args.workdir or os.path.join("runs", args.exp)
+        workdir = args.workdir or config_lib.run_folder(args.exp)
         checkpoints.check_workdir(workdir)  # before the experiment makes any data
-        experiment = importlib.import_module(f"experiments.{args.exp}")
+        experiment = config_lib.experiment_module(args.exp)
         # Before the experiment's own work, which may use JAX: joining a job must come first.
         maybe_initialize_distributed()
         if hasattr(experiment, "prepare"):

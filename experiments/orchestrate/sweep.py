@@ -98,7 +98,7 @@ def run_sweep(
     os.makedirs(folder, exist_ok=True)
     i, n = shard
     mine = sweep.RUNS[i - 1 :: n]
-    exp_module = importlib.import_module(f"experiments.{sweep.EXPERIMENT}")
+    exp_module = config_lib.experiment_module(sweep.EXPERIMENT)
     # Validate every run's overrides before spending time on the first one.
     configs = [
         config_lib.load_experiment(

@@ -11,67 +11,62 @@ encoder's layers (`stack_layers` / `unstack_layers` convert in memory), and `sav
 
 Modules: `config` (ClipConfig, presets), `model` (towers, encode_*), `checkpoint` (load,
 save_hf), `preprocess` (images), `tokenizer` (BPE), `contrastive` (pretraining loss/step).
-Importing this package does not import torch.
+Importing this package imports neither JAX nor torch: each name below loads its module on
+first use (as do the modules themselves, `slapjax.clip.model`), so the JAX-free users of one
+module, the torch predictor's `from slapjax.clip import tokenizer`, load that module alone.
 """
 
-from slapjax.clip.checkpoint import (
-    CheckpointError,
-    hf_state_dict,
-    load,
-    params_from_hf_state_dict,
-    save_hf,
-)
-from slapjax.clip.config import PRESETS, ClipConfig, TextConfig, VisionConfig, preset
-from slapjax.clip.contrastive import (
-    TrainState,
-    clip_logits,
-    contrastive_loss,
-    init_train_state,
-    make_train_step,
-)
-from slapjax.clip.model import (
-    REMAT_POLICIES,
-    count_params,
-    encode_image,
-    encode_text,
-    init_params,
-    param_counts,
-    param_shapes,
-    stack_layers,
-    unstack_layers,
-)
-from slapjax.clip.preprocess import CLIP_MEAN, CLIP_STD, preprocess_images
-from slapjax.clip.tokenizer import CONTEXT_LENGTH, Tokenizer, tokenize
+from __future__ import annotations
 
-__all__ = [
-    "CLIP_MEAN",
-    "CLIP_STD",
-    "CONTEXT_LENGTH",
-    "PRESETS",
-    "REMAT_POLICIES",
-    "CheckpointError",
-    "ClipConfig",
-    "TextConfig",
-    "Tokenizer",
-    "TrainState",
-    "VisionConfig",
-    "clip_logits",
-    "contrastive_loss",
-    "count_params",
-    "encode_image",
-    "encode_text",
-    "hf_state_dict",
-    "init_params",
-    "init_train_state",
-    "load",
-    "make_train_step",
-    "param_counts",
-    "param_shapes",
-    "params_from_hf_state_dict",
-    "preprocess_images",
-    "preset",
-    "save_hf",
-    "stack_layers",
-    "tokenize",
-    "unstack_layers",
-]
+import importlib
+
+_LAZY = {
+    "CheckpointError": "slapjax.clip.checkpoint",
+    "hf_state_dict": "slapjax.clip.checkpoint",
+    "load": "slapjax.clip.checkpoint",
+    "params_from_hf_state_dict": "slapjax.clip.checkpoint",
+    "save_hf": "slapjax.clip.checkpoint",
+    "PRESETS": "slapjax.clip.config",
+    "ClipConfig": "slapjax.clip.config",
+    "TextConfig": "slapjax.clip.config",
+    "VisionConfig": "slapjax.clip.config",
+    "preset": "slapjax.clip.config",
+    "TrainState": "slapjax.clip.contrastive",
+    "clip_logits": "slapjax.clip.contrastive",
+    "contrastive_loss": "slapjax.clip.contrastive",
+    "init_train_state": "slapjax.clip.contrastive",
+    "make_train_step": "slapjax.clip.contrastive",
+    "REMAT_POLICIES": "slapjax.clip.model",
+    "count_params": "slapjax.clip.model",
+    "encode_image": "slapjax.clip.model",
+    "encode_text": "slapjax.clip.model",
+    "init_params": "slapjax.clip.model",
+    "param_counts": "slapjax.clip.model",
+    "param_shapes": "slapjax.clip.model",
+    "stack_layers": "slapjax.clip.model",
+    "unstack_layers": "slapjax.clip.model",
+    "CLIP_MEAN": "slapjax.clip.preprocess",
+    "CLIP_STD": "slapjax.clip.preprocess",
+    "preprocess_images": "slapjax.clip.preprocess",
+    "CONTEXT_LENGTH": "slapjax.clip.tokenizer",
+    "Tokenizer": "slapjax.clip.tokenizer",
+    "tokenize": "slapjax.clip.tokenizer",
+}
+_SUBMODULES = sorted({module.rpartition(".")[2] for module in _LAZY.values()})
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    # Names and submodules load on first use, so that `import slapjax.clip` is free.
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value  # found directly from now on
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY, *_SUBMODULES})

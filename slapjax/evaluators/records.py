@@ -1,9 +1,9 @@
 """The records evaluation runs on, and their image and text embeddings, computed once.
 
 `Records` is every example of the dataset in record order with its metadata
-columns (`input_pipeline.example_metadata`) and the task table. `Embeddings`
-keeps one image embedding per record and one text embedding per string for
-each distinct tower: runs that share a tower (every run shares the frozen E_L;
+columns (`input_pipeline.example_metadata`, checked against `dataset_schema`) and the
+task table. `Embeddings` keeps one image embedding per record and one text embedding
+per string for each distinct tower: runs that share a tower (every run shares the frozen E_L;
 the E_V-frozen run and CLIP-NN share the pretrained E_V) share its embeddings.
 """
 
@@ -18,6 +18,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from slapjax import dataset_schema as schema
 from slapjax import input_pipeline, text_cache
 from slapjax import model as model_lib
 from slapjax.selection import Selection
@@ -32,7 +33,7 @@ class Records:
     """Every record of the dataset (record order) with its metadata columns."""
 
     data_dir: str
-    meta: dict  # columns from input_pipeline.example_metadata
+    meta: dict  # columns from input_pipeline.example_metadata (dataset_schema.METADATA_COLUMNS)
     table: dict  # tasks.json
 
     @classmethod
@@ -40,7 +41,13 @@ class Records:
         if not os.path.exists(data_dir):
             raise EvalError(f"data dir {data_dir!r} (config.data.dir of the run) does not exist")
         meta = dict(input_pipeline.example_metadata(data_dir))
-        table = input_pipeline.load_task_table(data_dir)
+        missing = [c for c in schema.REQUIRED_COLUMNS if c not in meta]
+        if missing:
+            raise EvalError(
+                f"{schema.dataset_dir(data_dir)}: the dataset has no {', '.join(missing)} "
+                "(not a `python -m data_pipeline build` dataset of this version?)"
+            )
+        table = schema.load_task_table(data_dir)
         return cls(data_dir, meta, table)
 
     @property

@@ -32,7 +32,7 @@ The export folder:
 
 Modules: `writer` (JAX side: writes the folder), `cli` (`python -m slapjax export`),
 `torch_predictor` (the PyTorch side, JAX-free; a service can vendor it together with
-`slapjax/clip/tokenizer.py`, the training tokenizer it loads by path),
+`slapjax/clip/tokenizer.py`, the training tokenizer it imports by name),
 `predict_cli` (`python -m slapjax predict`), `serve` and `serving/` (the reference HTTP
 service, `python -m slapjax.export.serve` or `python -m slapjax serve`). Importing this
 package imports neither JAX nor torch; the names below load their module on first use.

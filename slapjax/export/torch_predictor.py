@@ -9,11 +9,12 @@
     modes = predictor.predict_mixture(images, tasks)  # [b][t] = [(weight, mean, sigma), ...]
 
 Needs torch, transformers, safetensors, numpy and PIL, and for the text the trainer's own
-tokenizer: slapjax/clip/tokenizer.py (plain Python on ftfy, regex and numpy, reading CLIP's BPE
-file from the installed open-clip-torch wheel). That file is loaded by its path, because
-importing `slapjax.clip.tokenizer` would run `slapjax/clip/__init__.py`, which imports JAX;
-nothing else of slapjax is read, so a service can vendor the two files (tokenizer.py as
-`../clip/tokenizer.py` beside this one's folder).
+tokenizer: `slapjax.clip.tokenizer` (plain Python on ftfy, regex and numpy, reading CLIP's BPE
+file from the installed open-clip-torch wheel), imported by name: `slapjax/clip/__init__.py`
+loads its modules lazily, so this imports the tokenizer alone and no JAX. Nothing else of
+slapjax is read, so a service can vendor the two files with the package files above them
+(slapjax/__init__.py, slapjax/clip/__init__.py, slapjax/clip/tokenizer.py and
+slapjax/export/__init__.py beside this one).
 
 What it reproduces (the export's head.json and preprocess.json spell out the numbers):
 
@@ -59,10 +60,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import importlib.util
 import json
 import math
-import sys
 from collections.abc import MutableMapping, Sequence
 from pathlib import Path
 
@@ -71,6 +70,8 @@ import torch
 import torch.nn.functional as F
 import transformers
 from PIL import Image
+
+from slapjax.clip import tokenizer as clip_tokenizer
 
 FORMAT = "slapjax-export"
 FORMAT_VERSION = 1
@@ -97,25 +98,6 @@ ACTIVATIONS = {"gelu_tanh": lambda x: F.gelu(x, approximate="tanh"), "gelu": F.g
 MODE_LAYOUT = (
     "out(h).reshape(..., K, 5): [..., k, 0] logit, [..., k, 1:4] mean, [..., k, 4] raw sigma"
 )
-
-
-def _load_clip_tokenizer():
-    """slapjax/clip/tokenizer.py, executed by its path under a private module name.
-
-    `import slapjax.clip.tokenizer` would first run slapjax/clip/__init__.py, which imports
-    the JAX model; the tokenizer module itself needs only ftfy, regex and numpy.
-    """
-    name = "_slapjax_clip_tokenizer"
-    if name not in sys.modules:
-        path = Path(__file__).resolve().parent.parent / "clip" / "tokenizer.py"
-        spec = importlib.util.spec_from_file_location(name, path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        sys.modules[name] = module
-    return sys.modules[name]
-
-
-clip_tokenizer = _load_clip_tokenizer()
 
 
 class ExportError(ValueError):

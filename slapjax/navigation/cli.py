@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     # The run folder holds its experiment's config: --exp only names the default folder.
-    workdir = args.workdir or os.path.join("runs", args.exp)
+    workdir = args.workdir or config_lib.run_folder(args.exp)
     out = args.out or os.path.join(workdir, "navigation")
     command = "python -m slapjax navigate " + " ".join(argv if argv is not None else sys.argv[1:])
     try:

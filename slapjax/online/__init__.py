@@ -2,18 +2,32 @@
 
 `Adapter` (slapjax.online.adapter) takes `events` (frames, task segments) and keeps
 predicting; `checkpoint` saves and restores its state; `AdapterConfig` its budgets.
+
+Importing this package imports nothing else: the names below load their module on first
+use, so a producer of the stream (`data_pipeline.stream` imports `slapjax.online.events`,
+numpy only) never loads the adapter and its JAX, model and checkpoint modules.
 """
 
-from slapjax.online.adapter import Adapter, Published
-from slapjax.online.config import AdapterConfig
-from slapjax.online.events import Frame, StreamEnd, StreamStart, TaskEvent
+from __future__ import annotations
 
-__all__ = [
-    "Adapter",
-    "AdapterConfig",
-    "Frame",
-    "Published",
-    "StreamEnd",
-    "StreamStart",
-    "TaskEvent",
-]
+import importlib
+
+_LAZY = {
+    "Adapter": "slapjax.online.adapter",
+    "Published": "slapjax.online.adapter",
+    "AdapterConfig": "slapjax.online.config",
+    "Frame": "slapjax.online.events",
+    "StreamEnd": "slapjax.online.events",
+    "StreamStart": "slapjax.online.events",
+    "TaskEvent": "slapjax.online.events",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value  # found directly from now on
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
