@@ -9,8 +9,8 @@ import tensorflow_datasets as tfds
 
 from data_pipeline import builder, splits
 from data_pipeline.scene import load_scenes
-from slapjax import regions
-from slapjax.input_pipeline import TASK_TABLE
+from slapjax import dataset_schema, regions
+from slapjax.dataset_schema import TASK_TABLE
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +97,24 @@ def test_splits_and_side_table(built):
     assert info.metadata["seed"] == 3
     assert info.metadata["seen_fraction"] == 0.8 and info.metadata["heldout_fraction"] == 0.1
     assert path.parts[-3:] == ("slap_scenes", "seed3", "1.0.0")
+
+
+def test_the_dataset_has_the_schemas_features_and_files(built):
+    _, path = built
+    info = tfds.builder_from_directory(str(path)).info
+    sizes = {"S": info.metadata["image_size"], "T": info.metadata["num_targets"]}
+    sizes["K"] = info.metadata["num_modes"]
+    assert sorted(info.features) == sorted(dataset_schema.FEATURES)
+    for name, feature in dataset_schema.FEATURES.items():
+        built_feature = info.features[name]
+        want = np.dtype(object) if feature.dtype is str else np.dtype(feature.dtype)
+        assert np.dtype(built_feature.np_dtype) == want, name
+        assert tuple(built_feature.shape) == feature.resolved_shape(sizes), name
+    assert sorted(info.metadata) == sorted(dataset_schema.METADATA_KEYS)
+    for name in (dataset_schema.DATASET_INFO, dataset_schema.FEATURES_FILE, TASK_TABLE):
+        assert (path / name).is_file(), name
+    assert (path / dataset_schema.METADATA).is_file()
+    assert dataset_schema.dataset_dir(path.parents[2]) == path
 
 
 def test_splits_deterministic_and_independent_between_takes(tmp_path):
