@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import json
 import os
 import pathlib
@@ -186,13 +187,18 @@ def cycles(all_edges: list[Edge]) -> list[str]:
     return [f"import cycle: {c} -> back to the start" for c in found]
 
 
+@functools.cache
+def root_edges() -> tuple[Edge, ...]:
+    return tuple(edges(ROOT))
+
+
 def test_no_upward_imports():
-    problems = upward(edges(ROOT))
+    problems = upward(root_edges())
     assert not problems, "\n".join(problems)
 
 
 def test_no_import_cycles():
-    problems = cycles(edges(ROOT))
+    problems = cycles(list(root_edges()))
     assert not problems, "\n".join(problems)
 
 
@@ -216,7 +222,7 @@ def test_an_injected_upward_import_is_found_with_its_file_and_line(tree_copy):
     lines.insert(len(lines), "def _bad():\n    from data_pipeline import egoexo  # noqa\n")
     target.write_text("\n".join(lines) + "\n")
     line = len(lines) + 1
-    problems = sorted(set(upward(edges(tree_copy))) - set(upward(edges(ROOT))))
+    problems = sorted(set(upward(edges(tree_copy))) - set(upward(root_edges())))
     assert len(problems) == 1, problems
     assert problems[0].startswith(f"slapjax/geometry.py:{line}: slapjax.geometry (slapjax core)")
     assert "data_pipeline.egoexo (data_pipeline)" in problems[0]
@@ -231,7 +237,7 @@ def test_an_injected_cycle_is_found(tree_copy):
 
 
 def test_imports_are_resolved_to_modules_not_packages():
-    targets = {e.target for e in edges(ROOT) if e.source == "data_pipeline.egoexo"}
+    targets = {e.target for e in root_edges() if e.source == "data_pipeline.egoexo"}
     assert "slapjax.geometry" in targets and "slapjax" not in targets
 
 
@@ -290,16 +296,16 @@ def test_an_injected_importlib_string_is_found(tree_copy):
 
 
 def test_lazy_tables_and_literal_finder_calls_are_edges(tree_copy):
-    assert Edge("slapjax.online", "slapjax.online.adapter", "slapjax/online/__init__.py", 15) in [
-        dataclasses.replace(e, line=15) for e in edges(ROOT) if e.source == "slapjax.online"
-    ]
+    pairs = {(e.source, e.target) for e in root_edges()}
+    assert ("slapjax.online", "slapjax.online.adapter") in pairs  # its _LAZY table
+    assert ("slapjax.clip", "slapjax.clip.model") in pairs
     # A core module that loads an experiment by a literal name imports upward.
     target = tree_copy / "slapjax" / "baseline.py"
     target.write_text(
         target.read_text() + "\n\ndef _bad():\n    from slapjax import config\n\n"
         '    return config.load_experiment("smoke")\n'
     )
-    problems = sorted(set(upward(edges(tree_copy))) - set(upward(edges(ROOT))))
+    problems = sorted(set(upward(edges(tree_copy))) - set(upward(root_edges())))
     assert len(problems) == 1 and "imports experiments.smoke (experiments)" in problems[0]
 
 
