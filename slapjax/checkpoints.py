@@ -14,8 +14,10 @@ contract, kept together.)
     frozen/            the frozen parameters (orbax), written once: they never change
 
 A run's full parameter tree is the step's trainable leaves merged over the
-frozen ones. `restore` is the one reader: `slapjax.run.Run` (evaluation, export,
-the predictor, navigation) and fine-tuning's `init_from` go through it.
+frozen ones. `restore` is the one reader of a trained run: `slapjax.run.Run` (evaluation,
+export, the predictor, navigation) and fine-tuning's `init_from` go through it.
+`Checkpointer` is the trainer's side: it verifies a run folder before any work,
+makes it, restores the step a run resumes from, saves steps and seals them.
 
 orbax records no checksum, so a flipped byte would load silently: each finished
 step (and frozen/) carries a manifest of its files, checked before orbax reads
@@ -32,9 +34,10 @@ import json
 import os
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import ml_collections
@@ -550,3 +553,153 @@ def merge_params(trained, frozen):
         **traverse_util.flatten_dict(trained, sep="/"),
     }
     return traverse_util.unflatten_dict(flat, sep="/")
+
+
+# =============================================================================
+# The trainer's checkpointer
+# =============================================================================
+
+
+def manager(workdir, keep: int | None = None) -> ocp.CheckpointManager:
+    """The orbax manager of `workdir`/checkpoints, keeping the newest `keep` steps (None: all)."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True)
+    return ocp.CheckpointManager(
+        os.path.join(os.path.abspath(workdir), CHECKPOINTS), options=options
+    )
+
+
+def _abstract(tree):
+    """ShapeDtypeStructs with each array's sharding: an orbax restore target."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
+
+
+# The input iterator's state as the step's data/ item holds it: grain's is bytes, the
+# caches' a dict.
+def _encode_iter_state(state) -> dict:
+    if isinstance(state, bytes):
+        return {"bytes": state.decode()}
+    return {"json": state}
+
+
+def _decode_iter_state(blob: dict):
+    return blob["bytes"].encode() if "bytes" in blob else blob["json"]
+
+
+class Checkpointer:
+    """A training run's folder and checkpoints: verify, then make, restore, save and seal.
+
+    Made before any work, it writes nothing: it refuses (RunError) a workdir that is not a
+    writable folder or a config the run was not trained with, and picks the newest intact
+    step to resume from (`start`, None for a new run), naming damaged newer ones
+    (`damaged`, moved aside by `begin`). `begin` makes the folder once the inputs are good.
+    Each saved step is sealed with its manifest once orbax has finished writing it, at the
+    next `save` or at `seal`/`close`: between saves nothing writes. Used as a context, it
+    seals what was saved and closes the manager on the way out, also after a failure (the
+    steps saved before it are as good as any).
+    """
+
+    def __init__(self, workdir, config: ml_collections.ConfigDict, say=_say):
+        self.workdir, self.config, self.say = Path(workdir).absolute(), config, say
+        check_workdir(self.workdir)
+        self.changes = config_changes(config, self.workdir)
+        self.start: int | None = None
+        self.damaged: list[int] = []
+        if checkpoint_steps(self.workdir):
+            self.start, self.damaged, verified = pick_step(self.workdir, say=say)
+            if not verified:
+                say(unverified([step_dir(self.workdir, self.start)]))
+            check_frozen(self.workdir)  # only export reads it, but damaged is damaged
+        self._mngr: ocp.CheckpointManager | None = None
+        self._unsealed: list[int] = []  # saved steps whose files have no manifest yet
+
+    def begin(self, clip_config: clip_lib.ClipConfig, frozen) -> None:
+        """Makes the run folder: damaged steps set aside (they would stop those steps from
+        being saved again), config.json and clip_config.json written once (a resumed run
+        keeps them; its allowed changes go to config_history.jsonl), frozen/ saved once."""
+        os.makedirs(self.workdir, exist_ok=True)
+        if jax.process_index() == 0:
+            for step in self.damaged:
+                self.say(f"moved damaged step {step} to {set_aside(self.workdir, step)}")
+            for name, value in (
+                (CONFIG, self.config.to_dict()),
+                (CLIP_CONFIG, clip_config.to_hf()),
+            ):
+                if not (self.workdir / name).exists():
+                    files.atomic_write_json(self.workdir / name, value)
+            if self.changes:
+                when = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+                entry = {"time": when, "step": int(self.start or 0), "changes": self.changes}
+                record_config_change(self.workdir, entry)
+                shown = ", ".join(f"{k} {v['old']} -> {v['new']}" for k, v in self.changes.items())
+                self.say(f"resuming with {shown} (recorded in {CONFIG_HISTORY})")
+        self._mngr = manager(self.workdir, self.config.train.keep_checkpoints)
+        save_frozen(str(self.workdir), jax.tree.map(np.asarray, frozen))
+
+    def restore(self, state) -> tuple[Any, Any]:
+        """(`state` at step `start`, the input iterator's saved state).
+
+        The parameters and optimizer state are read straight into `state`'s shardings,
+        whatever mesh the step was saved on. RunError when a file is damaged (naming it) or
+        the saved trees do not match this run's.
+        """
+        folder = step_dir(self.workdir, self.start)
+        try:
+            with reading(folder, (ValueError,)):
+                restored = self._mngr.restore(
+                    self.start,
+                    args=ocp.args.Composite(
+                        params=ocp.args.StandardRestore(_abstract(state.params)),
+                        opt_state=ocp.args.StandardRestore(_abstract(state.opt_state)),
+                        data=ocp.args.JsonRestore(),
+                    ),
+                )
+        except ValueError as e:
+            raise RunError(
+                f"{folder}: cannot resume, the checkpoint's parameters or optimizer state do not "
+                f"match this run's ({str(e).splitlines()[0]}). It was written with another "
+                "config or an older slapjax (the optimizer state became "
+                "slapjax.optim.AdamWState); use a new --workdir, or start from its weights "
+                "with an experiment that reads a parent run's parameters (e.g. finetune_head's "
+                "from=)."
+            ) from e
+        state = state.replace(
+            step=np.asarray(self.start, np.int32),
+            params=restored["params"],
+            opt_state=restored["opt_state"],
+        )
+        return state, _decode_iter_state(restored["data"])
+
+    def save(self, step: int, state, data_state) -> None:
+        """Saves `state`'s parameters and optimizer state and the iterator's `data_state` as
+        `step` (orbax writes in the background); seals the previous save first."""
+        self.seal()  # orbax's save waits for the previous one anyway
+        self._unsealed.append(step)
+        self._mngr.save(
+            step,
+            args=ocp.args.Composite(
+                params=ocp.args.StandardSave(state.params),
+                opt_state=ocp.args.StandardSave(state.opt_state),
+                data=ocp.args.JsonSave(_encode_iter_state(data_state)),
+            ),
+        )
+
+    def seal(self) -> None:
+        """Waits for orbax, then writes the manifest of every step saved since the last seal."""
+        # Only between saves: orbax has finished (and deleted what it drops), nothing writes.
+        self._mngr.wait_until_finished()
+        for step in self._unsealed:
+            if jax.process_index() == 0 and step_dir(self.workdir, step).is_dir():
+                write_manifest(step_dir(self.workdir, step))
+        self._unsealed.clear()
+
+    def close(self) -> None:
+        if self._mngr is not None:
+            with contextlib.suppress(Exception):  # the error being raised is the one to report
+                self.seal()
+            self._mngr.close()
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

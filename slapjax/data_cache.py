@@ -17,13 +17,13 @@ device; otherwise it is *sharded* over the mesh's 'data' axis when one shard fit
 the loader refuses at once, naming both figures (`CacheBudgetError`). `host` checks the whole
 copy against the same budget (host memory).
 
-The order (`EpochOrder`) is train.py's `CachedImages` rule: epoch e of n examples is
+The order (`EpochOrder`): epoch e of n examples is
 `np.random.default_rng([seed, e]).permutation(n)`, step i takes its rows i*B..(i+1)*B-1 and the
 remainder of an epoch is dropped. Sharded over S devices, shard s holds the selection's
 positions s, s+S, s+2S, ... (m = n // S of them, the rest dropped like grain's
 `drop_remainder`) and draws B/S rows per step from its own `default_rng([seed + s, e])`
-permutation of m: the rule of `CachedImages` with the shard index where that class puts the
-process index. Either way step i's global batch is B positions, shard-major.
+permutation of m. Either way step i's global batch is B positions, shard-major. The trainer's
+E_V-frozen image embeddings are a `HostCache` sharded the same way, one shard per process.
 
 With gradient accumulation (`accum` micro-batches of B per update) the update's batch is
 accum x B positions, and micro-batch k takes B/S consecutive draws of each shard (replicated:
@@ -225,7 +225,15 @@ class _Resumable:
 
 
 class HostCache(_Resumable):
-    """Batches gathered from decoded numpy arrays of the whole selection (one shard)."""
+    """Batches gathered from numpy arrays on the host.
+
+    Unsharded (the `host` cache), every process holds the whole selection and yields its
+    rows of each global batch (`process_rows`). `sharded` (the E_V-frozen image embeddings,
+    which each process computes for its own part of the selection), the arrays are this
+    process's shard: shard p of P is positions p, p+P, ... of the selection, the order is
+    EpochOrder's with one shard per process, and process p yields shard p's draws.
+    `examples` may hold any fields (images, or embeddings), all of one length.
+    """
 
     def __init__(
         self,
@@ -235,18 +243,35 @@ class HostCache(_Resumable):
         process_index: int = 0,
         process_count: int = 1,
         accum: int = 1,
+        *,
+        sharded: bool = False,
     ):
         self.examples = examples
-        self.order = EpochOrder(len(examples["image"]), batch_size, seed, accum=accum)
-        self.process_index, self.process_count = process_index, process_count
+        local = len(next(iter(examples.values())))
+        shards = process_count if sharded else 1
+        self.order = EpochOrder(local * shards, batch_size, seed, shards, accum)
+        self.process_index, self.process_count, self.sharded = process_index, process_count, sharded
         self.position = 0
 
     def __next__(self) -> dict[str, np.ndarray]:
-        rows = self.order.global_positions(self.order.batch(self.position))
-        # Flat, process-local: the trainer's shard() makes [accum, B / P] of it again.
-        rows = process_rows(rows, self.process_index, self.process_count).reshape(-1)
+        o = self.order
+        local = o.batch(self.position)
+        if self.sharded:  # this process's own shard: its draws are rows of its arrays
+            rows = o.arrange(local[[self.process_index]])
+        else:
+            rows = process_rows(o.global_positions(local), self.process_index, self.process_count)
+        # Flat, process-local: the trainer makes [accum, B / P] of it again.
+        rows = rows.reshape(-1)
         self.position += 1
         return {k: v[rows] for k, v in self.examples.items()}
+
+    def set_state(self, state: dict) -> None:
+        if set(state) == {"position"}:
+            # What the E_V-frozen path saved before its embeddings were a HostCache (its
+            # own `CachedImages`, the same order): the number of steps drawn.
+            self.position = int(state["position"])
+            return
+        super().set_state(state)
 
 
 # =============================================================================

@@ -4,9 +4,10 @@
     python -m slapjax train --exp smoke            # or: make train EXP=smoke
     python -m slapjax train --exp base --arg data=DIR,clip=CKPT --set train.batch_size=32
 
-The loop and its surroundings, in sections: setup, data, cached image
-embeddings, checkpoints, the loop, the command line. The step itself (freeze
-rules, optimizer, loss, update, prediction) is `slapjax.train_step`.
+`train_and_evaluate` reads in one sitting; its pieces, in sections: setup, the model,
+the batches, the state and the step, evaluation, metrics, the loop, the command line. The
+step itself (freeze rules, optimizer, loss, update, prediction) is `slapjax.train_step`;
+the run folder (verify, make, restore, save, seal) is `slapjax.checkpoints.Checkpointer`.
 
 The update is a pure `update(state, batch, rng) -> (state, metrics)` under
 `jax.jit`, data parallel over a 1-D `Mesh(('data',))` of every device: the batch
@@ -22,6 +23,10 @@ are frozen, the image embeddings are computed once and the step is head-only.
 The text tower never runs in the step: its embeddings are cached
 (`slapjax.text_cache`) and gathered by task index.
 
+Whatever feeds the step (the grain loader, `data.cache` host or device, or the E_V-frozen
+embeddings, a `data_cache.HostCache` of them), the loop sees one `Batches`: the step's
+input on the devices, and the position a checkpoint saves.
+
 A run folder is made once the inputs are checked and keeps the config it was
 started with: resuming with another one is refused, naming each field, unless
 every change is one `checkpoints.RESUMABLE` lists (then it is recorded in
@@ -32,13 +37,13 @@ of checksums; a resume starts from the newest intact step.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import itertools
 import json
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
@@ -46,11 +51,10 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
-import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
-from slapjax import checkpoints, data_cache, files, input_pipeline, model, sharding, text_cache
+from slapjax import checkpoints, data_cache, input_pipeline, model, sharding, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax.checkpoints import merge_params
@@ -97,9 +101,10 @@ def maybe_initialize_distributed() -> None:
         jax.distributed.initialize()
 
 
-# =============================================================================
-# Data
-# =============================================================================
+def say(message: str) -> None:
+    """A line for the user, on stderr (stdout is the final metrics), from process 0 only."""
+    if jax.process_index() == 0:
+        print(message, file=sys.stderr, flush=True)
 
 
 def check_data_dir(config) -> str:
@@ -126,44 +131,106 @@ def check_data_dir(config) -> str:
     return data_dir
 
 
+def make_mesh(config):
+    """The (data, fsdp) mesh, once the micro-batch splits over every device."""
+    if config.train.batch_size % jax.device_count():
+        raise TrainingError(
+            f"train.batch_size={config.train.batch_size} is not divisible by the "
+            f"{jax.device_count()} devices"
+        )
+    try:
+        return sharding.make_mesh(config)
+    except sharding.MeshError as e:
+        raise TrainingError(str(e)) from None
+
+
 # =============================================================================
-# Cached image embeddings (E_V frozen)
+# The model
 # =============================================================================
 
 
-class CachedImages:
-    """Every training example with its image embedding, in memory.
+def init_params(config, head, rng) -> tuple[clip_lib.ClipConfig, dict]:
+    """(clip_config, {"clip", "head"}): from `config.init_from`'s run when fine-tuning,
+    else CLIP from `config.clip` and a new head."""
+    if config.init_from:
+        # Fine-tuning: every parameter (and the CLIP architecture) from that run.
+        try:
+            parent, clip_config, params = checkpoints.load_params(config.init_from)
+        except checkpoints.RunError as e:
+            raise TrainingError(str(e)) from e
+        if model.config_modes(parent) != head.modes:
+            raise TrainingError(
+                f"init_from {config.init_from!r} has a head of model.modes="
+                f"{model.config_modes(parent)}, this config model.modes={head.modes}: fine-tune "
+                "with the parent's recipe (e.g. parent=synthetic_modes for a mixture run)"
+            )
+        clip_config = clip_config.replace(**model.clip_options(config))
+        if clip_config.scan_layers:
+            params = {**params, "clip": clip_lib.stack_layers(params["clip"], clip_config)}
+    else:
+        clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
+        dummy = np.zeros((1, clip_config.projection_dim), np.float32)
+        head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
+        params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
+    counts = clip_lib.param_counts(clip_config)
+    how = f" (model.dtype auto on {jax.default_backend()})" if config.model.dtype == "auto" else ""
+    say(
+        f"model: E_V {counts['vision']:,}, E_L {counts['text']:,} and head "
+        f"{model.count_params(params['head']):,} parameters; computing in {clip_config.dtype}"
+        f"{how}, scan_layers={clip_config.scan_layers}, remat={clip_config.remat}"
+    )
+    return clip_config, params
 
-    With E_V frozen the image tower is a constant function, so it runs once per
-    image here and the step sees embeddings. Batches are drawn from a
-    permutation seeded by (seed, epoch), so the iterator state is the position.
+
+def load_tasks(data_dir, head, clip_config) -> list:
+    """The dataset's task table, saying how it meets the model (image size, mixture)."""
+    try:
+        task_table = input_pipeline.load_task_table(data_dir)
+    except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
+        raise TrainingError(str(e)) from None
+    notice = model.resize_notice(task_table.get("image_size"), clip_config.vision.image_size)
+    if notice:
+        say(notice)
+    if head.modes > 1:
+        found = task_table.get("num_modes")
+        say(
+            f"head: a mixture of {head.modes} modes per task, trained on "
+            + (
+                f"the dataset's target mixtures (up to {found} modes)"
+                if found
+                else "each task's single region as one mode (the dataset has no target_modes)"
+            )
+        )
+    return task_table["tasks"]
+
+
+# =============================================================================
+# The batches
+# =============================================================================
+
+
+class Batches:
+    """The step's batches for every `data.cache` mode, and the position a checkpoint keeps.
+
+    `source` is the grain loader's iterator (`none`), a `data_cache.HostCache` (`host`, and
+    the E_V-frozen image embeddings) or a `data_cache.DeviceCache` (`device`); `place` makes
+    one of its batches the step's input on the devices.
     """
 
-    def __init__(self, examples: dict[str, np.ndarray], batch_size: int, seed: int):
-        self.examples, self.batch_size, self.seed = examples, batch_size, seed
-        self.n = len(examples["image_emb"])
-        if self.n < batch_size:
-            raise TrainingError(
-                f"{self.n} training images, fewer than train.batch_size={batch_size}"
-            )
-        self.steps_per_epoch = self.n // batch_size
-        self.position = 0
+    def __init__(self, source: Iterator, steps_per_epoch: int, place: Callable[[Any], dict]):
+        self.source, self.steps_per_epoch, self.place = source, steps_per_epoch, place
 
     def __iter__(self):
         return self
 
-    def __next__(self):
-        epoch, i = divmod(self.position, self.steps_per_epoch)
-        order = np.random.default_rng([self.seed, epoch]).permutation(self.n)
-        idx = order[i * self.batch_size : (i + 1) * self.batch_size]
-        self.position += 1
-        return {k: v[idx] for k, v in self.examples.items()}
+    def __next__(self) -> dict:
+        return self.place(next(self.source))
 
-    def get_state(self) -> dict:
-        return {"position": self.position}
+    def get_state(self):
+        return self.source.get_state()
 
-    def set_state(self, state: dict) -> None:
-        self.position = int(state["position"])
+    def set_state(self, state) -> None:
+        self.source.set_state(state)
 
 
 def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]:
@@ -179,24 +246,146 @@ def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
+def make_batches(config, data_dir, mesh, clip_config, clip_params, *, cached_images: bool):
+    """The training `Batches` of one update (train.batch_size x train.accum_steps examples,
+    read in that order as consecutive micro-batches).
+
+    E_V frozen (`cached_images`): every image is embedded once, each process its own part of
+    the selection, and batches are drawn from those embeddings; otherwise `data.cache`
+    chooses the decoded images in host or device memory (`slapjax.data_cache`) or the grain
+    loader.
+    """
+    accum = int(config.train.get("accum_steps", 1))
+    batch_size, n_proc = config.train.batch_size * accum, jax.process_count()
+    # Fine-tuning on one demonstration uses all of its images (None: any block).
+    heldout = None if config.data.train_on_heldout_images else False
+    use_heldout = heldout is None
+    selection = Selection.from_config(config).loader_args()
+    data_sharding = sharding.batch_sharding(mesh, accum)
+
+    def from_host(batch):  # this process's rows [accum x B / P, ...] -> the global batch
+        batch = device_batch(batch, use_heldout=use_heldout)
+        if accum > 1:  # [accum x B, ...] -> [accum, B, ...]: consecutive micro-batches
+            batch = {k: v.reshape((accum, -1) + v.shape[1:]) for k, v in batch.items()}
+        return jax.tree.map(
+            lambda x: jax.make_array_from_process_local_data(data_sharding, x), batch
+        )
+
+    mode = config.data.get("cache", "none")
+    if cached_images:
+        loader = input_pipeline.make_eval_loader(
+            data_dir, batch_size=64 * n_proc, heldout=heldout, **selection
+        )
+        examples = embed_all_images(clip_params, clip_config, loader)
+        try:
+            source = data_cache.HostCache(
+                examples, batch_size, config.seed, jax.process_index(), n_proc, accum, sharded=True
+            )
+        except ValueError as e:  # fewer examples than one batch
+            raise TrainingError(str(e)) from None
+        return Batches(source, source.steps_per_epoch, from_host)
+    if mode != "none":
+        try:  # the decoded images in host memory or on the devices (slapjax.data_cache)
+            source = data_cache.from_config(
+                config, mesh=mesh, data_axis=sharding.BATCH_AXES, heldout=heldout, say=say
+            )
+        except ValueError as e:  # over data.cache_budget_gb, or too few examples
+            raise TrainingError(str(e)) from None
+        if mode == "host":
+            return Batches(source, source.steps_per_epoch, from_host)
+        # Already on the devices: only the pair mask is made, there.
+        place = lambda b: data_cache.step_batch(b, use_heldout=use_heldout)  # noqa: E731
+        return Batches(source, source.steps_per_epoch, place)
+    loader = input_pipeline.make_train_loader(
+        data_dir,
+        batch_size=batch_size,
+        seed=config.seed,
+        shuffle=True,
+        heldout=heldout,
+        worker_count=config.data.worker_count,
+        **selection,
+    )
+    n_train = len(input_pipeline.select_examples(data_dir, heldout=heldout, **selection))
+    if n_train < batch_size:
+        raise TrainingError(f"fewer training images than one batch of {batch_size}")
+    return Batches(iter(loader), n_train // batch_size, from_host)
+
+
 # =============================================================================
-# Checkpoints
+# The state and the step
 # =============================================================================
 
 
-# The run folder's layout, its frozen-parameter writer and its one reader (`restore`, and
-# `load_params` without the step: evaluation, export, `init_from`) are slapjax.checkpoints.
+def init_state(config, params, mask, text, total_steps: int, mesh):
+    """(state on the mesh, its shardings, the optimizer, the frozen parameters on the host).
+
+    The trainable parameters and their optimizer state are the state's `params` and
+    `opt_state`; the frozen ones ride along in `frozen`; the text tower's cached
+    embeddings are its `text` tables."""
+    train_params, frozen = split_params(params, mask)
+    optimizer = make_optimizer(config, total_steps, mask, params)
+    state = TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=train_params,
+        frozen=frozen,
+        opt_state=optimizer.init(train_params),
+        text=TextTables(
+            jnp.asarray(text.embeddings),
+            jnp.asarray(text.task_strings),
+            jnp.asarray(text.task_num_strings),
+        ),
+    )
+    # Mesh (data, fsdp): the batch over both axes, the state by the fsdp rule (replicated
+    # when mesh.fsdp is 1: data parallelism). See slapjax.sharding.
+    state_sharding = sharding.state_shardings(mesh, state, config)
+    return jax.device_put(state, state_sharding), state_sharding, optimizer, frozen
 
 
-def checkpoint_manager(workdir: str, config) -> ocp.CheckpointManager:
-    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
-    return ocp.CheckpointManager(
-        os.path.join(os.path.abspath(workdir), checkpoints.CHECKPOINTS), options=options
+def compile_update(config, clip_config, head, optimizer, mesh, state_sharding, cached_images):
+    """The jitted update(state, batch, rng): the state donated, the batch on the data axes."""
+    accum = int(config.train.get("accum_steps", 1))
+    replicated = sharding.replicated(mesh)
+    return jax.jit(
+        make_update(
+            clip_config,
+            head,
+            optimizer,
+            rephrase=config.data.rephrase,
+            cached_images=cached_images,
+            accum_steps=accum,
+        ),
+        in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
+        out_shardings=(state_sharding, replicated),
+        donate_argnums=(0,),
     )
 
 
 # =============================================================================
-# The loop
+# Evaluation
+# =============================================================================
+
+
+def make_evaluator(config, data_dir, clip_config, head, mesh) -> Callable[[TrainState], dict]:
+    """evaluate(state): d_F on the held-out images, for unseen and for seen tasks."""
+    predict = make_predict(clip_config, head, cached_images=False)
+    selection = Selection.from_config(config).loader_args()
+
+    def evaluate(state) -> dict:
+        batches = input_pipeline.make_eval_loader(
+            data_dir, batch_size=64 * jax.process_count(), heldout=True, **selection
+        )
+        if config.train.eval_batches:
+            batches = itertools.islice(batches, config.train.eval_batches)
+        # Whole on every host, also when 'fsdp' splits the state across hosts; placed once
+        # on this process's first device, not sent with every batch.
+        full = sharding.host_copy(mesh, (merge_params(state.params, state.frozen), state.text))
+        return evaluate_batches(predict, *jax.device_put(full), batches)
+
+    return evaluate
+
+
+# =============================================================================
+# Metrics
 # =============================================================================
 
 
@@ -226,10 +415,62 @@ class MetricWriter:
             self.tb.close()
 
 
-def say(message: str) -> None:
-    """A line for the user, on stderr (stdout is the final metrics), from process 0 only."""
-    if jax.process_index() == 0:
-        print(message, file=sys.stderr, flush=True)
+class TrainLog:
+    """The loop's record: every train.log_every steps (and the last), the step metrics are
+    checked finite, fetched and written with the parameter norm, the rate and the epoch;
+    a progress bar on process 0. `last` holds the newest metrics written."""
+
+    def __init__(self, workdir, config, start, total, steps_per_epoch, progress: bool):
+        self.writer, self.every, self.steps_per_epoch = (
+            MetricWriter(workdir),
+            config.train.log_every,
+            steps_per_epoch,
+        )
+        self.pending: list[tuple[int, Any]] = []  # (step, metrics on device) since the last log
+        self.last: dict = {}
+        self.bar = tqdm(
+            total=total,
+            initial=start,
+            desc="train",
+            disable=not progress or jax.process_index() != 0,
+            dynamic_ncols=True,
+        )
+        self.t0, self.s0 = time.perf_counter(), start
+        self.param_norm = jax.jit(optax.global_norm)
+
+    def step(self, done: int, metrics, params, *, last: bool) -> None:
+        self.pending.append((done, metrics))
+        if done % self.every == 0 or last:
+            # One host sync per log interval; the exact failing step is still known.
+            for s, m in self.pending:
+                loss = float(m["loss"])
+                if not np.isfinite(loss):
+                    raise TrainingError(f"non-finite loss {loss} at step {s}")
+            self.last = jax.device_get(self.pending[-1][1])
+            # Once per log interval, not in the step: a whole extra pass over the weights.
+            self.last["param_norm"] = float(self.param_norm(params))
+            rate = (done - self.s0) / max(time.perf_counter() - self.t0, 1e-9)
+            self.t0, self.s0 = time.perf_counter(), done
+            epoch = done / self.steps_per_epoch
+            self.writer.write(done, {**self.last, "steps_per_s": rate, "epoch": epoch})
+            self.bar.set_postfix(loss=f"{float(self.last['loss']):.3f}", steps_s=f"{rate:.2f}")
+            self.pending = []
+        self.bar.update(1)
+
+    def write(self, step: int, metrics: dict) -> None:
+        self.writer.write(step, metrics)
+
+    def __enter__(self) -> TrainLog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
+        self.writer.close()
+
+
+# =============================================================================
+# The loop
+# =============================================================================
 
 
 def train_and_evaluate(
@@ -246,18 +487,10 @@ def train_and_evaluate(
     """
     maybe_initialize_distributed()
     workdir = os.path.abspath(workdir)
-    # Before any work, and before the folder exists: a bad workdir, or a config the run
-    # folder was not trained with, stops here and leaves the folder as it was.
-    start, damaged = None, []
+    # Before any work, and before the folder exists: a bad workdir, a config the run folder
+    # was not trained with, or a damaged one, stops here and leaves the folder as it was.
     try:
-        checkpoints.check_workdir(workdir)
-        config_changes = checkpoints.config_changes(config, workdir)
-        if checkpoints.checkpoint_steps(workdir):
-            # The newest intact step; damaged newer ones are named (and moved aside below).
-            start, damaged, verified = checkpoints.pick_step(workdir, say=say)
-            if not verified:
-                say(checkpoints.unverified([checkpoints.step_dir(workdir, start)]))
-            checkpoints.check_frozen(workdir)  # only export reads it, but damaged is damaged
+        ckpt = checkpoints.Checkpointer(workdir, config, say=say)
     except checkpoints.RunError as e:
         raise TrainingError(str(e)) from None
     data_dir = check_data_dir(config)
@@ -265,325 +498,64 @@ def train_and_evaluate(
 
     # --- model, text cache, parameters -------------------------------------
     head = model.head_from_config(config)
-    if config.init_from:
-        # Fine-tuning: every parameter (and the CLIP architecture) from that run.
-        try:
-            parent, clip_config, params = checkpoints.load_params(config.init_from)
-        except checkpoints.RunError as e:
-            raise TrainingError(str(e)) from e
-        if model.config_modes(parent) != head.modes:
-            raise TrainingError(
-                f"init_from {config.init_from!r} has a head of model.modes="
-                f"{model.config_modes(parent)}, this config model.modes={head.modes}: fine-tune "
-                "with the parent's recipe (e.g. parent=synthetic_modes for a mixture run)"
-            )
-        clip_config = clip_config.replace(**model.clip_options(config))
-        if clip_config.scan_layers:
-            params = {**params, "clip": clip_lib.stack_layers(params["clip"], clip_config)}
-    else:
-        clip_config, clip_params = init_clip(config, jax.random.fold_in(rng, 1))
-        dummy = np.zeros((1, clip_config.projection_dim), np.float32)
-        head_params = head.init(jax.random.fold_in(rng, 2), dummy, dummy[:, None])["params"]
-        params = {"clip": clip_params, "head": jax.tree.map(np.asarray, head_params)}
-    counts = clip_lib.param_counts(clip_config)
-    how = f" (model.dtype auto on {jax.default_backend()})" if config.model.dtype == "auto" else ""
-    say(
-        f"model: E_V {counts['vision']:,}, E_L {counts['text']:,} and head "
-        f"{model.count_params(params['head']):,} parameters; computing in {clip_config.dtype}"
-        f"{how}, scan_layers={clip_config.scan_layers}, remat={clip_config.remat}"
-    )
-    try:
-        task_table = input_pipeline.load_task_table(data_dir)
-    except (OSError, ValueError) as e:  # not a dataset, or several: the message names it
-        raise TrainingError(str(e)) from None
-    tasks = task_table["tasks"]
-    notice = model.resize_notice(task_table.get("image_size"), clip_config.vision.image_size)
-    if notice:
-        say(notice)
-    if head.modes > 1:
-        found = task_table.get("num_modes")
-        say(
-            f"head: a mixture of {head.modes} modes per task, trained on "
-            + (
-                f"the dataset's target mixtures (up to {found} modes)"
-                if found
-                else "each task's single region as one mode (the dataset has no target_modes)"
-            )
-        )
+    clip_config, params = init_params(config, head, rng)
+    tasks = load_tasks(data_dir, head, clip_config)
     text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
-    train_params, frozen_params = split_params(params, mask)
 
     # --- data ----------------------------------------------------------------
-    n_devices, n_proc = jax.device_count(), jax.process_count()
-    # One update reads accum_steps micro-batches of train.batch_size: the next
-    # accum_steps x batch_size examples, in order (the loaders batch the effective batch).
-    accum = int(config.train.get("accum_steps", 1))
-    micro_batch = config.train.batch_size
-    batch_size = micro_batch * accum
-    if micro_batch % n_devices:
-        raise TrainingError(
-            f"train.batch_size={micro_batch} is not divisible by the {n_devices} devices"
-        )
-    local_batch = batch_size // n_proc
-    # Fine-tuning on one demonstration uses all of its images (None: any block).
-    train_heldout = None if config.data.train_on_heldout_images else False
-    # Mesh (data, fsdp): the batch over both axes, the state by the fsdp rule (replicated
-    # when mesh.fsdp is 1: data parallelism). See slapjax.sharding.
-    try:
-        mesh = sharding.make_mesh(config)
-    except sharding.MeshError as e:
-        raise TrainingError(str(e)) from None
-    cache_mode = config.data.get("cache", "none")
-    if cached_images:
-        batches = input_pipeline.make_eval_loader(
-            data_dir,
-            batch_size=64 * n_proc,
-            heldout=train_heldout,
-            **Selection.from_config(config).loader_args(),
-        )
-        examples = embed_all_images(params["clip"], clip_config, batches)
-        train_iter = CachedImages(examples, local_batch, config.seed + jax.process_index())
-        steps_per_epoch = train_iter.n * n_proc // batch_size
-    elif cache_mode != "none":
-        try:  # the decoded images in host memory or on the devices (slapjax.data_cache)
-            train_iter = data_cache.from_config(
-                config, mesh=mesh, data_axis=sharding.BATCH_AXES, heldout=train_heldout, say=say
-            )
-        except ValueError as e:  # over data.cache_budget_gb, or too few examples
-            raise TrainingError(str(e)) from None
-        steps_per_epoch = train_iter.steps_per_epoch
-    else:
-        loader = input_pipeline.make_train_loader(
-            data_dir,
-            batch_size=batch_size,
-            seed=config.seed,
-            shuffle=True,
-            heldout=train_heldout,
-            worker_count=config.data.worker_count,
-            **Selection.from_config(config).loader_args(),
-        )
-        n_train = len(
-            input_pipeline.select_examples(
-                data_dir, heldout=train_heldout, **Selection.from_config(config).loader_args()
-            )
-        )
-        steps_per_epoch = n_train // batch_size
-        train_iter = iter(loader)
-    if steps_per_epoch < 1:
-        raise TrainingError(f"fewer training images than one batch of {batch_size}")
-    total_steps = config.train.epochs * steps_per_epoch
-
-    # --- optimizer and state --------------------------------------------------
-    optimizer = make_optimizer(config, total_steps, mask, params)
-    text_tables = TextTables(
-        jnp.asarray(text.embeddings),
-        jnp.asarray(text.task_strings),
-        jnp.asarray(text.task_num_strings),
+    mesh = make_mesh(config)
+    batches = make_batches(
+        config, data_dir, mesh, clip_config, params["clip"], cached_images=cached_images
     )
-    state = TrainState(
-        step=jnp.zeros((), jnp.int32),
-        params=train_params,
-        frozen=frozen_params,
-        opt_state=optimizer.init(train_params),
-        text=text_tables,
+    total_steps = config.train.epochs * batches.steps_per_epoch
+
+    # --- state and step --------------------------------------------------------
+    state, state_sharding, optimizer, frozen = init_state(
+        config, params, mask, text, total_steps, mesh
     )
-
-    # --- sharding ------------------------------------------------------------
-    replicated = sharding.replicated(mesh)
-    data_sharding = sharding.batch_sharding(mesh, accum)
-    state_sharding = sharding.state_shardings(mesh, state, config)
-    state = jax.device_put(state, state_sharding)
-    update = jax.jit(
-        make_update(
-            clip_config,
-            head,
-            optimizer,
-            rephrase=config.data.rephrase,
-            cached_images=cached_images,
-            accum_steps=accum,
-        ),
-        in_shardings=(state_sharding, data_sharding, replicated),
-        out_shardings=(state_sharding, replicated),
-        donate_argnums=(0,),
+    update = compile_update(
+        config, clip_config, head, optimizer, mesh, state_sharding, cached_images
     )
+    evaluate = make_evaluator(config, data_dir, clip_config, head, mesh)
 
-    def shard(batch):
-        if accum > 1:  # [accum x B, ...] -> [accum, B, ...]: consecutive micro-batches
-            batch = {k: v.reshape((accum, -1) + v.shape[1:]) for k, v in batch.items()}
-        return jax.tree.map(
-            lambda x: jax.make_array_from_process_local_data(data_sharding, x), batch
-        )
-
-    # --- checkpoint restore ---------------------------------------------------
-    # The folder is made only now, once the inputs are good. Damaged steps are moved aside:
-    # they would stop those steps from being saved again.
-    os.makedirs(workdir, exist_ok=True)
-    if jax.process_index() == 0:
-        for step in damaged:
-            say(f"moved damaged step {step} to {checkpoints.set_aside(workdir, step)}")
-        for name, value in (
-            (checkpoints.CONFIG, config.to_dict()),
-            (checkpoints.CLIP_CONFIG, clip_config.to_hf()),
-        ):  # written once: a resumed run keeps them (changes go to config_history.jsonl)
-            if not os.path.exists(os.path.join(workdir, name)):
-                files.atomic_write_json(os.path.join(workdir, name), value)
-        if config_changes:
-            when = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-            entry = {"time": when, "step": int(start or 0), "changes": config_changes}
-            checkpoints.record_config_change(workdir, entry)
-            shown = ", ".join(f"{k} {v['old']} -> {v['new']}" for k, v in config_changes.items())
-            say(f"resuming with {shown} (recorded in {checkpoints.CONFIG_HISTORY})")
-    mngr = checkpoint_manager(workdir, config)
-    checkpoints.save_frozen(workdir, jax.tree.map(np.asarray, frozen_params))
-    if start is not None:
+    # --- run folder, and resume --------------------------------------------------
+    ckpt.begin(clip_config, frozen)  # the folder is made only now, once the inputs are good
+    if ckpt.start is not None:
         try:
-            with checkpoints.reading(checkpoints.step_dir(workdir, start), (ValueError,)):
-                # Straight into this run's shardings, whatever mesh the step was saved on.
-                restored = mngr.restore(
-                    start,
-                    args=ocp.args.Composite(
-                        params=ocp.args.StandardRestore(abstract(state.params)),
-                        opt_state=ocp.args.StandardRestore(abstract(state.opt_state)),
-                        data=ocp.args.JsonRestore(),
-                    ),
-                )
-        except checkpoints.CheckpointCorrupt as e:
-            raise TrainingError(str(e)) from None
-        except ValueError as e:
-            raise TrainingError(
-                f"{os.path.join(workdir, 'checkpoints', str(start))}: cannot resume, the "
-                "checkpoint's parameters or optimizer state do not match this run's "
-                f"({str(e).splitlines()[0]}). It was written with another config or an older "
-                "slapjax (the optimizer state became slapjax.optim.AdamWState); use a new "
-                "--workdir, or start from its weights with an experiment that reads a parent "
-                "run's parameters (e.g. finetune_head's from=)."
-            ) from e
-        state = jax.device_put(
-            state.replace(
-                step=jnp.asarray(start, jnp.int32),
-                params=restored["params"],
-                opt_state=restored["opt_state"],
-            ),
-            state_sharding,
-        )
-        train_iter.set_state(_decode_iter_state(restored["data"]))
-    start = int(start or 0)
-
-    unsealed: list[int] = []  # saved steps whose files have no manifest yet
-
-    def seal() -> None:
-        # Only between saves: orbax has finished (and deleted what it drops), nothing writes.
-        mngr.wait_until_finished()
-        for step in unsealed:
-            if jax.process_index() == 0 and checkpoints.step_dir(workdir, step).is_dir():
-                checkpoints.write_manifest(checkpoints.step_dir(workdir, step))
-        unsealed.clear()
-
-    def save(step: int):
-        seal()  # orbax's save waits for the previous one anyway
-        unsealed.append(step)
-        mngr.save(
-            step,
-            args=ocp.args.Composite(
-                params=ocp.args.StandardSave(state.params),
-                opt_state=ocp.args.StandardSave(state.opt_state),
-                data=ocp.args.JsonSave(_encode_iter_state(train_iter.get_state())),
-            ),
-        )
-
-    # --- evaluation -------------------------------------------------------------
-    predict = make_predict(clip_config, head, cached_images=False)
-
-    def run_eval(step: int) -> dict:
-        """d_F on the held-out images, for unseen and for seen tasks."""
-        batches = input_pipeline.make_eval_loader(
-            data_dir,
-            batch_size=64 * n_proc,
-            heldout=True,
-            **Selection.from_config(config).loader_args(),
-        )
-        if config.train.eval_batches:
-            batches = itertools.islice(batches, config.train.eval_batches)
-        # Whole on every host, also when 'fsdp' splits the state across hosts; placed once
-        # on this process's first device, not sent with every batch.
-        full = sharding.host_copy(mesh, (merge_params(state.params, state.frozen), state.text))
-        return evaluate_batches(predict, *jax.device_put(full), batches)
+            state, data_state = ckpt.restore(state)
+        except checkpoints.RunError as e:
+            raise TrainingError(str(e)) from e
+        state = jax.device_put(state, state_sharding)
+        batches.set_state(data_state)
+    start = int(ckpt.start or 0)
 
     # --- loop -----------------------------------------------------------------
-    writer = MetricWriter(workdir)
     end = total_steps if stop_after is None else min(total_steps, start + stop_after)
-    pending: list[tuple[int, Any]] = []  # (step, metrics on device) since the last log
-    last = {}
-    bar = tqdm(
-        total=total_steps,
-        initial=start,
-        desc="train",
-        disable=not progress or jax.process_index() != 0,
-        dynamic_ncols=True,
-    )
-    t0, s0 = time.perf_counter(), start
-    param_norm = jax.jit(optax.global_norm)
-    try:
+    tc = config.train
+    with (
+        ckpt,
+        TrainLog(workdir, config, start, total_steps, batches.steps_per_epoch, progress) as log,
+    ):
         for step in range(start, end):
-            if isinstance(train_iter, data_cache.DeviceCache):  # already on the devices
-                batch = data_cache.step_batch(next(train_iter), use_heldout=train_heldout is None)
-            else:
-                batch = shard(device_batch(next(train_iter), use_heldout=train_heldout is None))
-            state, metrics = update(state, batch, rng)
-            pending.append((step + 1, metrics))
+            state, metrics = update(state, next(batches), rng)
             done = step + 1
-            if done % config.train.log_every == 0 or done == end:
-                # One host sync per log interval; the exact failing step is still known.
-                for s, m in pending:
-                    loss = float(m["loss"])
-                    if not np.isfinite(loss):
-                        raise TrainingError(f"non-finite loss {loss} at step {s}")
-                last = jax.device_get(pending[-1][1])
-                # Once per log interval, not in the step: a whole extra pass over the weights.
-                last["param_norm"] = float(param_norm(state.params))
-                rate = (done - s0) / max(time.perf_counter() - t0, 1e-9)
-                t0, s0 = time.perf_counter(), done
-                writer.write(done, {**last, "steps_per_s": rate, "epoch": done / steps_per_epoch})
-                bar.set_postfix(loss=f"{float(last['loss']):.3f}", steps_s=f"{rate:.2f}")
-                pending = []
-            bar.update(1)
-            if done % config.train.checkpoint_every == 0 and done != end:
-                save(done)
-            if config.train.eval_every and done % config.train.eval_every == 0 and done != end:
-                writer.write(done, run_eval(done))
+            log.step(done, metrics, state.params, last=done == end)
+            if done % tc.checkpoint_every == 0 and done != end:
+                ckpt.save(done, state, batches.get_state())
+            if tc.eval_every and done % tc.eval_every == 0 and done != end:
+                log.write(done, evaluate(state))
         if end > start or start == 0:
-            save(end)
-        seal()
-        final = {k: float(v) for k, v in last.items()}
+            ckpt.save(end, state, batches.get_state())
+        ckpt.seal()
+        final = {k: float(v) for k, v in log.last.items()}
         if end == total_steps:
-            evals = run_eval(end)
-            writer.write(end, evals)
+            evals = evaluate(state)
+            log.write(end, evals)
             final.update(evals)
-    finally:
-        bar.close()
-        writer.close()
-        with contextlib.suppress(Exception):  # the error being raised is the one to report
-            seal()  # the steps saved before a failure are as good as any
-        mngr.close()
     final["step"] = end
     return final
-
-
-def abstract(tree):
-    """ShapeDtypeStructs with each array's sharding: an orbax restore target."""
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), tree)
-
-
-def _encode_iter_state(state) -> dict:
-    if isinstance(state, bytes):
-        return {"bytes": state.decode()}
-    return {"json": state}
-
-
-def _decode_iter_state(blob: dict):
-    return blob["bytes"].encode() if "bytes" in blob else blob["json"]
 
 
 # =============================================================================

@@ -48,7 +48,7 @@ def take(it, n, key="example_index"):
 
 
 def expected_epoch(indices, batch_size, seed, epoch):
-    """train.CachedImages' rule: the (seed, epoch) permutation, remainder dropped."""
+    """The cache's rule: the (seed, epoch) permutation, remainder dropped."""
     order = np.random.default_rng([seed, epoch]).permutation(len(indices))
     steps = len(indices) // batch_size
     return indices[order[: steps * batch_size]].reshape(steps, batch_size)
@@ -127,6 +127,48 @@ def test_process_rows_split_the_global_batch(tfds_dir):
     for _ in range(one.steps_per_epoch + 1):
         halves = [next(t)["example_index"] for t in two]
         np.testing.assert_array_equal(np.concatenate(halves), next(one)["example_index"])
+
+
+def cached_images_rule(n, batch_size, seed, steps):
+    """The E_V-frozen path's order before its embeddings were a HostCache (train.CachedImages,
+    per process, with the process index added to the seed): step i of epoch e takes rows
+    i*B..(i+1)*B-1 of `default_rng([seed, e]).permutation(n)`."""
+    per_epoch = n // batch_size
+    out = []
+    for position in range(steps):
+        epoch, i = divmod(position, per_epoch)
+        order = np.random.default_rng([seed, epoch]).permutation(n)
+        out.append(order[i * batch_size : (i + 1) * batch_size])
+    return out
+
+
+@pytest.mark.parametrize("processes, accum", [(1, 1), (1, 2), (2, 1), (2, 2)])
+def test_sharded_host_cache_keeps_the_frozen_paths_order(processes, accum):
+    """Each process its own rows (as the eval loader reads them), each its own permutation."""
+    n, batch = 29, 8  # per process; the global batch of one update
+    for p in range(processes):
+        rows = {"row": np.arange(n) * 10 + p, "emb": np.arange(2 * n, dtype=np.float32)[::2]}
+        cache = dc.HostCache(rows, batch, 4, p, processes, accum, sharded=True)
+        assert cache.steps_per_epoch == n // (batch // processes)
+        steps = 2 * cache.steps_per_epoch + 1  # across two epoch boundaries
+        want = cached_images_rule(n, batch // processes, 4 + p, steps)
+        for w in want:
+            got = next(cache)
+            np.testing.assert_array_equal(got["row"], w * 10 + p)
+            np.testing.assert_array_equal(got["emb"], rows["emb"][w])
+        state = cache.get_state()  # one state for every process: the global order's
+        assert state["seed"] == 4 and state["shards"] == processes
+        assert state["examples"] == n * processes and state["batch_size"] == batch
+
+
+def test_a_saved_cached_images_position_resumes_a_sharded_host_cache():
+    rows = {"row": np.arange(21)}
+    whole = dc.HostCache(rows, 4, 1, sharded=True)
+    take(whole, 7, "row")
+    resumed = dc.HostCache(rows, 4, 1, sharded=True)
+    resumed.set_state({"position": 7})  # what train.CachedImages saved: the steps drawn
+    np.testing.assert_array_equal(next(resumed)["row"], next(whole)["row"])
+    assert resumed.get_state() == whole.get_state()
 
 
 def test_sharded_order_draws_each_shard_from_its_own_permutation():

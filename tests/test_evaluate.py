@@ -11,10 +11,10 @@ import pytest
 from scipy import stats
 
 from data_pipeline import builder
+from slapjax import checkpoints, geometry, model, regions
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax import evaluate as ev
-from slapjax import geometry, model, regions, train
 
 sys.path.insert(0, os.path.dirname(__file__))
 import scene_fixture  # noqa: E402
@@ -187,7 +187,7 @@ def write_run(workdir, config, clip_config, params):
         json.dump(config.to_dict(), f)
     with open(os.path.join(workdir, "clip_config.json"), "w") as f:
         json.dump(clip_config.to_hf(), f)
-    mngr = train.checkpoint_manager(workdir, config)
+    mngr = checkpoints.manager(workdir, config.train.keep_checkpoints)
     mngr.save(0, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
     mngr.wait_until_finished()
     mngr.close()

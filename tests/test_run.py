@@ -9,7 +9,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from slapjax import checkpoints, model, predictor, train
+from slapjax import checkpoints, model, predictor
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax.run import Run, RunError
@@ -35,7 +35,7 @@ def write_run(workdir, config, clip_config, steps: dict):
         json.dump(config.to_dict(), f)
     with open(os.path.join(workdir, checkpoints.CLIP_CONFIG), "w") as f:
         json.dump(clip_config.to_hf(), f)
-    mngr = train.checkpoint_manager(workdir, config)
+    mngr = checkpoints.manager(workdir, config.train.keep_checkpoints)
     for step, params in steps.items():
         mngr.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
     mngr.wait_until_finished()

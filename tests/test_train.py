@@ -81,12 +81,12 @@ def test_resuming_a_mismatched_checkpoint_says_which_and_why(tfds_dir, tmp_path)
         train.train_and_evaluate(other, str(tmp_path), progress=False)
 
 
-@pytest.mark.parametrize("cache", ["none", "host", "device"])
+@pytest.mark.parametrize("cache", ["none", "host", "device", "frozen"])
 def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path, cache):
-    # none: grain's iterator state; host and device: the decoded cache's (epoch, position).
-    config = smoke_config(
-        tfds_dir, "train.epochs=2", "train.checkpoint_every=5", f"data.cache={cache}"
-    )
+    # none: grain's iterator state; host and device: the decoded cache's (epoch, position);
+    # frozen: E_V frozen, batches of cached image embeddings (a HostCache of them).
+    which = ["model.train_vision=false"] if cache == "frozen" else [f"data.cache={cache}"]
+    config = smoke_config(tfds_dir, "train.epochs=2", "train.checkpoint_every=5", *which)
     train.train_and_evaluate(config, str(tmp_path / "whole"), progress=False)
     # "Killed" after 7 steps: the last checkpoint is step 5, so 2 steps are redone.
     train.train_and_evaluate(config, str(tmp_path / "split"), stop_after=7, progress=False)
