@@ -10,8 +10,8 @@ step itself (freeze rules, optimizer, loss, update, prediction) is `slapjax.trai
 the run folder (verify, make, restore, save, seal) is `slapjax.checkpoints.Checkpointer`.
 
 The update is a pure `update(state, batch, rng) -> (state, metrics)` under
-`jax.jit`, data parallel over a 1-D `Mesh(('data',))` of every device: the batch
-is sharded on 'data' and the state replicated (what `pmap` used to do). On
+`jax.jit`, over a `Mesh(('data', 'fsdp'))` of every device (`slapjax.sharding`): the
+batch split over both axes, the state replicated unless `mesh.fsdp` splits it. On
 several hosts `jax.distributed.initialize()` runs first and each process reads
 its own shard of the data.
 
