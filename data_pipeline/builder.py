@@ -24,6 +24,8 @@ moved into that image's egocentric frame (docs/conventions.md, "Pairs"):
   position       float32 [3]      camera centre, world frame
   yaw            float32          egocentric frame's yaw (rad)
   heldout        bool             in the take's held-out consecutive block
+  still          bool             the frame is still (scene.json frames[].still;
+                                  True for scenes prepared with --images still)
   target_mean    float32 [T, 3]   task region means in this image's ego frame
   target_sigma   float32 [T]      task region sigmas (a yaw + shift keeps them)
   task_index     int32 [T]        global index into tasks.json "tasks"
@@ -56,7 +58,9 @@ would give. A take prepared in two of them is an error naming both; TFDS_DIR
 folder (so it appears with the dataset, atomically), is the side table of task
 texts (its fields: `data_pipeline.splits`), plus "num_modes" (K) and each
 task's world-frame "modes" ([{weight, mean, sigma}], as in scene.json). The
-split parameters are also in the dataset's metadata (metadata.json).
+split parameters are also in the dataset's metadata (metadata.json), with
+"images" ("all" when some scene was prepared with --images all, else "still")
+and "num_still_images".
 `max_modes` is not part of the config name: building another K into the same
 TFDS_DIR needs --overwrite.
 """
@@ -82,7 +86,13 @@ from absl import logging
 from etils import epath
 from PIL import Image
 
-from data_pipeline.scene import SceneError, load_scenes, missing_folders, task_modes
+from data_pipeline.scene import (
+    SceneError,
+    frame_still,
+    load_scenes,
+    missing_folders,
+    task_modes,
+)
 from data_pipeline.splits import (
     DEFAULT_HELDOUT_FRACTION,
     DEFAULT_SEEN_FRACTION,
@@ -203,6 +213,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 "position": tfds.features.Tensor(shape=(3,), dtype=np.float32),
                 "yaw": tfds.features.Scalar(np.float32),
                 "heldout": tfds.features.Scalar(np.bool_),
+                "still": tfds.features.Scalar(np.bool_),
                 "target_mean": tfds.features.Tensor(shape=(T, 3), dtype=np.float32),
                 "target_sigma": tfds.features.Tensor(shape=(T,), dtype=np.float32),
                 "task_index": tfds.features.Tensor(shape=(T,), dtype=np.int32),
@@ -223,6 +234,8 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             num_kitchens=len(self._plan.kitchens),
             num_takes=len(self._plan.scenes),
             num_tasks=len(self._plan.table["tasks"]),
+            images=images_setting(self._plan.scenes),
+            num_still_images=sum(frame_still(f) for s in self._plan.scenes for f in s["frames"]),
             task_table=TASK_TABLE,
         )
         return tfds.core.DatasetInfo(
@@ -288,6 +301,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                         "position": origin.astype(np.float32),
                         "yaw": np.float32(frame["yaw"]),
                         "heldout": start <= pos < stop,
+                        "still": frame_still(frame),
                         "target_mean": target_mean,
                         "target_sigma": target_sigma,
                         "task_index": task_index,
@@ -304,6 +318,11 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 "their active_target is -1",
                 unknown,
             )
+
+
+def images_setting(scenes: list[dict]) -> str:
+    """The scenes' `prepare --images`: "all" when some frame records `still`, else "still"."""
+    return "all" if any("still" in f for s in scenes for f in s["frames"]) else "still"
 
 
 def _check_num_modes(scenes: list[dict], max_modes: int) -> None:

@@ -4,13 +4,14 @@
         [--scenario-filter cooking] [--takes NAME ...] [--rephrasings FILE] \\
         [--image-size 224] [--frame-stride N | --sample-fps F] \\
         [--min-still-frames 10] [--velocity-threshold 0.1] [--video auto|full|448] \\
-        [--mode-radius 0.5] [--max-modes 3] [--jobs N] [--shard i/n]
+        [--mode-radius 0.5] [--max-modes 3] [--images still|all] [--jobs N] [--shard i/n]
 
     summary = prepare(root, out, PrepareOptions(image_size=224), takes=None)
 
 It reads takes.json and the keystep train/val files, matches each annotation
 to its take (by take_uid, then by name), selects the takes and prepares each
-one (`data_pipeline.take_to_scene`: still frames, one region per task and
+one (`data_pipeline.take_to_scene`: its images, the still frames or with
+`--images all` every frame with a pose, moving or not; one region per task and
 its modes, the places it is done in: visits of one segment each, merged within
 `--mode-radius` m, at most `--max-modes`) into
 `DATA_DIR/scenes/<take_name>/` = `scene.json` (schema: `data_pipeline.scene`)
@@ -65,7 +66,7 @@ from tqdm import tqdm
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
 from data_pipeline.scene import SCENES_DIR, missing_folders
-from data_pipeline.take_to_scene import VIDEOS, PrepareOptions, prepare_take
+from data_pipeline.take_to_scene import IMAGES, VIDEOS, PrepareOptions, prepare_take
 from slapjax import cli
 
 
@@ -364,7 +365,7 @@ def _parser() -> argparse.ArgumentParser:
         "--frame-stride",
         type=int,
         default=defaults.frame_stride,
-        help="keep every N-th video frame (of the still ones)",
+        help="keep every N-th video frame (of those --images keeps)",
     )
     rate.add_argument(
         "--sample-fps",
@@ -408,6 +409,14 @@ def _parser() -> argparse.ArgumentParser:
         "(default %(default)s)",
     )
     p.add_argument(
+        "--images",
+        choices=IMAGES,
+        default=defaults.images,
+        help="which frames become images: the still ones (the paper's, default) or all with a "
+        "pose, moving or not (each then records `still`); the regions are fitted to the still "
+        "frames either way",
+    )
+    p.add_argument(
         "--jobs",
         type=int,
         default=defaults.jobs,
@@ -436,6 +445,7 @@ def main(argv=None) -> int:
             rephrasings=args.rephrasings,
             mode_radius=args.mode_radius,
             max_modes=args.max_modes,
+            images=args.images,
             jobs=args.jobs,
             shard=cli.parse_shard(args.shard),
         )

@@ -19,7 +19,8 @@ scene.json (every position in the world frame, metres, +z up):
   aria_id                  str, the ego camera id (e.g. "aria01")
   source                   {video, trajectory, calibration, timesync}: the
                            input files, relative to --root (calibration may be null)
-  frames                   kept frames, by index:
+  frames                   kept frames (the still ones, or with `prepare --images
+                           all` every frame with a pose), by index:
       index                int, video frame index
       time_s               float, index / fps (the keystep time base)
       file                 str, "frames/<index:06d>.jpg" relative to the scene
@@ -27,6 +28,8 @@ scene.json (every position in the world frame, metres, +z up):
       yaw                  float rad, the egocentric frame's heading
                            (`slapjax.geometry.ego_frame`)
       speed                float m/s, device speed
+      still                bool, speed < velocity_threshold (only in scenes
+                           prepared with --images all; absent: the frame is still)
       task                 str id of the task whose segment covers the frame
                            (several: the segment that starts first), or null
   tasks                    kept tasks, by first segment start:
@@ -54,11 +57,13 @@ scene.json (every position in the world frame, metres, +z up):
   stats                    counts: video_frames, timesync_frames, frames
                            (= the smaller two), frames_without_pose,
                            still_frames, kept_frames, frame_stride,
-                           velocity_threshold, min_still_frames
+                           velocity_threshold, min_still_frames, and
+                           images ("all"; only in scenes prepared with --images all)
 
 What the builder needs is checked (`check_scene`): the fields take_name,
 take_uid, kitchen, image_size, frames and tasks; per frame index, file (a
-path inside the scene folder), position and yaw; per task id, description,
+path inside the scene folder), position and yaw (and still, when present, a
+bool); per task id, description,
 mean and sigma (rephrasings and modes optional; modes, when present, as
 above). Every other field is informative.
 """
@@ -170,6 +175,8 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
         check_vec(f"{where}.position", f["position"])
         if not _is_number(f["yaw"]):
             problems.append(f"{path}: {where}.yaw must be a finite number, got {f['yaw']!r}")
+        if "still" in f and not isinstance(f["still"], bool):
+            problems.append(f"{path}: {where}.still must be true or false, got {f['still']!r}")
         if f.get("task") is not None and not isinstance(f["task"], str):
             problems.append(
                 f"{path}: {where}.task must be a task id string or null, got {f['task']!r}"
@@ -195,6 +202,11 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
         if "modes" in t:
             problems.extend(check_modes(t["modes"], f"{path}: {where}.modes"))
     return problems
+
+
+def frame_still(frame: dict) -> bool:
+    """Whether a checked frame is still: its `still`, or True (a scene of still frames only)."""
+    return bool(frame.get("still", True))
 
 
 def task_modes(task: dict) -> list[dict]:

@@ -11,9 +11,12 @@ Frames. A frame is still when the device speed (the norm of the trajectory's
 device-frame velocity at the frame's nearest trajectory sample) is below
 `velocity_threshold` m/s. Frames without a pose (no trajectory sample
 within max(50 ms, the trajectory's sampling interval), or no timesync time)
-are never still. The kept frames are the still frames whose video index is a
+are never still. The kept frames are the frames whose video index is a
 multiple of the stride (`frame_stride`, or round(fps / `sample_fps`),
-default 2 frames per second, at least 1). Images are resized as CLIP
+default 2 frames per second, at least 1) among the still frames (`images`
+"still", the default and the paper's images) or among every frame with a pose,
+moving or not (`images` "all": the walking views between stations, what a
+robot sees; each such frame also records `still`). Images are resized as CLIP
 preprocesses: the shorter side to `image_size` (bicubic), then a centre
 crop to a square.
 
@@ -21,7 +24,8 @@ Tasks. Keystep segments are grouped by `step_unique_id`; all their segments
 are pooled. Segments are clipped to the video, [0, num_frames / fps]; a frame
 at time t = index / fps is in a segment when start <= t <= end. A task's
 region is fitted to the camera positions of *all* still frames in its
-segments, before sub-sampling; a task with fewer than `min_still_frames`
+segments, before sub-sampling (whichever `images`: the regions and modes
+never change with it); a task with fewer than `min_still_frames`
 such frames is dropped (listed in `dropped_tasks`). The same frames are also
 fitted as a mixture (`slapjax.regions.fit_modes`, the task's `modes`): each
 segment's still frames are one visit (a frame inside two of the task's
@@ -59,6 +63,8 @@ from data_pipeline.scene import POSE_DEVICE, POSE_RGB, SCENE_FILE, SCENES_DIR, m
 from slapjax import geometry, regions
 
 VIDEOS = ("auto", "full", "448")
+# Which frames become images (`--images`): the still ones (the paper's), or every posed one.
+IMAGES = ("still", "all")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +83,7 @@ class PrepareOptions:
     shard: tuple[int, int] = (1, 1)  # (i, n): only the takes i, i + n, i + 2n, ... (1-based)
     mode_radius: float = regions.MODE_RADIUS  # m: visits closer than this are one mode
     max_modes: int = regions.MAX_MODES  # modes per task, at most
+    images: str = "still"  # "still": still frames only; "all": every frame with a pose
 
     def stride(self, fps: float) -> int:
         if self.frame_stride is not None:
@@ -92,6 +99,8 @@ class PrepareOptions:
                 "--sample-fps, --velocity-threshold must be positive, "
                 "--min-still-frames non-negative"
             )
+        if self.images not in IMAGES:
+            raise ValueError(f"--images must be one of {', '.join(IMAGES)}, got {self.images!r}")
         if self.video not in VIDEOS:
             raise ValueError(f"--video must be one of {', '.join(VIDEOS)}, got {self.video!r}")
         if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 1:
@@ -238,6 +247,9 @@ def prepare_take(
     traj_path, timesync_path = poses.trajectory_path, poses.timesync_path
     position, yaw, speed, has_pose = poses.position, poses.yaw, poses.speed, poses.has_pose
     still = has_pose & (speed < options.velocity_threshold)
+    every = options.images == "all"
+    # The frames that may become images; the regions are fitted to `still` either way.
+    imaged = has_pose if every else still
 
     scenes_dir = Path(out_dir) / SCENES_DIR
     created = missing_folders(scenes_dir)  # removed again, if still empty, when the take fails
@@ -245,7 +257,7 @@ def prepare_take(
     try:
         scenes_dir.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{take.take_name}.", suffix=".tmp", dir=scenes_dir))
-        # Decode once: save the still, sub-sampled frames, count the frames.
+        # Decode once: save the sub-sampled frames that may be images, count the frames.
         (tmp / "frames").mkdir()
         video_path = choose_video(take, options)
         with egoexo.RgbVideo(video_path) as video:
@@ -254,7 +266,7 @@ def prepare_take(
             num_video = 0
             for i, frame in video.frames():
                 num_video += 1
-                if i < len(still) and still[i] and i % stride == 0:
+                if i < len(imaged) and imaged[i] and i % stride == 0:
                     clip_resize(frame.to_image(), options.image_size).save(
                         tmp / "frames" / f"{i:06d}.jpg", quality=95
                     )
@@ -278,8 +290,8 @@ def prepare_take(
                 f"{traj_path}: {int(no_sample.sum())} of {n} frames have no pose (no sample "
                 f"within {traj.max_gap_s() * 1e3:.0f} ms of their time)"
             )
-        still = still[:n]
-        kept = np.flatnonzero(still & (np.arange(n) % stride == 0))
+        still, imaged = still[:n], imaged[:n]
+        kept = np.flatnonzero(imaged & (np.arange(n) % stride == 0))
 
         tasks, dropped = _tasks(segments, still, kept, fps, position, options, rephrasings)
         frame_task = _frame_tasks(tasks, kept, fps)
@@ -291,6 +303,8 @@ def prepare_take(
                 "position": [float(v) for v in position[i]],
                 "yaw": float(yaw[i]),
                 "speed": float(speed[i]),
+                # Only with --images all: a still-only scene stays byte for byte as before.
+                **({"still": bool(still[i])} if every else {}),
                 "task": frame_task.get(int(i)),
             }
             for i in kept
@@ -325,6 +339,7 @@ def prepare_take(
                 "frame_stride": stride,
                 "velocity_threshold": options.velocity_threshold,
                 "min_still_frames": options.min_still_frames,
+                **({"images": options.images} if every else {}),
             },
         }
         (tmp / SCENE_FILE).write_text(json.dumps(scene, indent=1))

@@ -10,6 +10,12 @@ task region rectified into the image's egocentric frame, 150 epochs, tasks split
 80/20 into seen/unseen per take, a consecutive 10% block of each take's images
 held out, still frames below 0.1 m/s.
 
+`images=` says which frames of the takes are the dataset's images: `still`
+(the default, the paper's: prepare's still frames) or `all` (every frame with a
+pose, moving or not: `python -m data_pipeline prepare --images all`). The
+regions are fitted to the still frames either way. The dataset records which
+it holds (metadata `images`), and training checks that it agrees (`prepare`).
+
 Switches in `arg`: `runlocal` shrinks everything to run on a laptop CPU;
 `data=` the TFDS directory written by `python -m data_pipeline build`;
 `clip=` a CLIP checkpoint (Hugging Face folder or OpenAI .pt) for the towers;
@@ -21,9 +27,14 @@ import ml_collections
 
 from slapjax.config import ConfigError, parse_arg
 
+# `prepare --images`: the still frames (the paper's images), or every frame with a pose.
+IMAGES = ("still", "all")
+
 
 def get_config(arg=None):
-    arg = parse_arg(arg, runlocal=False, data="", clip="", clip_preset="")
+    arg = parse_arg(arg, runlocal=False, data="", clip="", clip_preset="", images="still")
+    if arg.images not in IMAGES:
+        raise ConfigError(f"--arg images={arg.images!r}: expected one of {', '.join(IMAGES)}")
     if arg.clip and arg.clip_preset:
         raise ConfigError(
             f"experiment arguments clip={arg.clip!r} and clip_preset={arg.clip_preset!r}: a "
@@ -37,6 +48,7 @@ def get_config(arg=None):
     # --seen-fraction --heldout-fraction --seed`) and recorded in its metadata, not here.
     c.data = dict(
         dir=arg.data,  # TFDS dir from `python -m data_pipeline build`
+        images=arg.images,  # the dataset's images: "still" | "all" (prepare --images)
         egoexo_root="",  # only for messages: where raw takes come from
         image_size=224,
         rephrase=True,  # sample rephrasings as the task text when training
@@ -122,3 +134,24 @@ def get_config(arg=None):
         c.train.log_every = 1
         c.data.worker_count = 0
     return c
+
+
+def prepare(config):
+    """Checks that the dataset holds the images the config names (`data.images`)."""
+    import json
+    import os
+
+    from slapjax import input_pipeline
+
+    try:
+        folder = input_pipeline.dataset_dir(config.data.dir)
+        metadata = json.loads((folder / "metadata.json").read_text())
+    except (FileNotFoundError, ValueError, OSError):
+        return  # no dataset (yet), or an unreadable one: the trainer names what is wrong
+    found = metadata.get("images", "still")  # built before the field: still frames only
+    if found != config.data.images:
+        raise ConfigError(
+            f"{os.fspath(folder)}: its images are {found!r} (prepare --images {found}) "
+            f"but config.data.images is {config.data.images!r}; give --arg images={found} "
+            f"or prepare and build the data with --images {config.data.images}"
+        )

@@ -1,7 +1,7 @@
 """The paper's ablation: E_V frozen (original CLIP image features), only the head trains.
 
     make train EXP=ev_frozen ARG='data=DIR,clip=CKPT'          # on top of `base`
-    python -m slapjax train --exp ev_frozen --arg parent=synthetic
+    python -m slapjax train --exp ev_frozen --arg parent=synthetic[,images=all]
 
 With every CLIP parameter frozen, image embeddings are computed once and
 cached, so a step costs only the head.
@@ -13,9 +13,9 @@ from slapjax.config import parse_arg
 
 
 def get_config(arg=None):
-    arg = parse_arg(arg, parent="base", data="", clip="")
+    arg = parse_arg(arg, parent="base", data="", clip="", images="")
     parent = importlib.import_module(f"experiments.{arg.parent}")
-    c = parent.get_config(None)
+    c = parent.get_config(f"images={arg.images}" if arg.images else None)
     if arg.data:
         c.data.dir = arg.data
     if arg.clip:

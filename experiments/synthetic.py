@@ -3,7 +3,7 @@
 (7 minutes of training measured.)
 
     make train EXP=synthetic
-    python -m slapjax train --exp synthetic [--arg epochs=40]
+    python -m slapjax train --exp synthetic [--arg epochs=40] [--arg images=all]
 
 Data: 12 synthetic kitchens (data/synthetic/, generated, prepared and built on
 first use); two kitchens are held out of training for the per-scene
@@ -13,25 +13,46 @@ pretrained contrastively on the kitchens' frames and captions
 folder and loaded through `slapjax.clip.load`, like a real checkpoint).
 Everything else is `base`: E_V trained, E_L frozen, the 4-layer head, the
 Fréchet loss, 80/20 task split, 10% held-out image block.
+
+`images=still` (the default, the paper's images) trains on the still frames
+(data/synthetic/tfds); `images=all` on every posed frame, moving or not
+(`prepare --images all`), a dataset of the same kitchens prepared beside it in
+data/synthetic_all/ (`data_root`); the regions are the same in both.
 """
 
 import ml_collections
 
 from experiments import base
-from slapjax.config import parse_arg
+from slapjax.config import ConfigError, parse_arg
 
 ROOT = "data/synthetic"
 CLIP_RUN = "runs/clip_synthetic"
 HELDOUT_KITCHENS = "synth/1011,synth/1012"
 
 
+def data_root(root: str, images: str) -> str:
+    """Where the prepared scenes and the TFDS dataset of `images` go: ROOT for the still frames,
+    ROOT_all for every posed frame (both prepared from the one ROOT/egoexo)."""
+    return root if images == "still" else f"{root}_{images}"
+
+
 def get_config(arg=None):
-    arg = parse_arg(arg, root=ROOT, clip_run=CLIP_RUN, epochs=60, kitchens=12, image_size=64)
-    c = base.get_config()
+    arg = parse_arg(
+        arg,
+        root=ROOT,
+        clip_run=CLIP_RUN,
+        epochs=60,
+        kitchens=12,
+        image_size=64,
+        images="still",
+    )
+    if arg.images not in base.IMAGES:
+        raise ConfigError(f"--arg images={arg.images!r}: expected one of {', '.join(base.IMAGES)}")
+    c = base.get_config(f"images={arg.images}")
     c.synthetic = ml_collections.ConfigDict(
         dict(root=arg.root, clip_run=arg.clip_run, kitchens=arg.kitchens, takes_per_kitchen=3)
     )
-    c.data.dir = f"{arg.root}/tfds"
+    c.data.dir = f"{data_root(arg.root, arg.images)}/tfds"
     c.data.image_size = arg.image_size
     c.data.exclude_kitchens = HELDOUT_KITCHENS
     c.data.worker_count = 0
@@ -57,5 +78,7 @@ def prepare(config):
         takes_per_kitchen=config.synthetic.takes_per_kitchen,
         image_size=config.data.image_size,
         seed=config.seed,
+        images=config.data.images,
+        out=data_root(config.synthetic.root, config.data.images),
     )
     synthetic_data.ensure_clip(config.synthetic.root, config.synthetic.clip_run)

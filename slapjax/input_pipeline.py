@@ -22,7 +22,10 @@ not, and their batches stay as they were), `target_modes` float32
 `example_index` int32 [B] (the record's position in the dataset, -1 for
 padding) and `valid` bool [B] (False only for evaluation padding). The
 string features (`kitchen`, `take_name`) are left out, so a batch can go to
-the device as is; `load_task_table` maps the indices back to names.
+the device as is; `load_task_table` maps the indices back to names. The
+`still` flag (a moving frame of a dataset prepared with `--images all` is
+not still) is a metadata column (`example_metadata`, True throughout for
+datasets without it), not a batch field: select by it with `example_filter`.
 
 `batch_size` is the global batch size: each JAX process yields
 batch_size // process_count examples per batch from its own shard, ready for
@@ -96,6 +99,9 @@ _DTYPES = {
 # exactly when the dataset has them.
 MODE_FEATURES = ("target_modes", "target_mode_mask")
 _OPTIONAL_DTYPES = {"target_modes": np.float32, "target_mode_mask": np.bool_}
+# Metadata columns that are not batch fields, with their value in datasets built before them:
+# `still` (the frame is still; datasets of still frames only lack it).
+_METADATA_DEFAULTS = {"still": (np.bool_, True)}
 
 
 # ----------------------------------------------------------------------------
@@ -178,13 +184,20 @@ def _metadata_columns(path: str, stamp: float) -> dict[str, np.ndarray]:
         values = [r[key] for r in rows]
         if key in _STRING_FEATURES:
             columns[key] = np.array([v.decode() if isinstance(v, bytes) else v for v in values])
+        elif key in _METADATA_DEFAULTS:
+            columns[key] = np.asarray(values, _METADATA_DEFAULTS[key][0])
         else:
             columns[key] = np.asarray(values, {**_DTYPES, **_OPTIONAL_DTYPES}[key])
+    for key, (dtype, value) in _METADATA_DEFAULTS.items():
+        columns.setdefault(key, np.full(len(rows), value, dtype))
     return columns
 
 
 def example_metadata(data_dir) -> dict[str, np.ndarray]:
-    """Every feature but `image`, as columns over the dataset's records (cached)."""
+    """Every feature but `image`, as columns over the dataset's records (cached).
+
+    `still` is always a column: True throughout for a dataset built before the feature.
+    """
     path = dataset_dir(data_dir)
     return _metadata_columns(os.fspath(path.resolve()), (path / _INFO).stat().st_mtime)
 

@@ -7,6 +7,10 @@ Each step runs only when its output is missing, so a second `make demo` or
     ROOT/prepared/   prepared scenes (`data_pipeline prepare`, the real reader)
     ROOT/tfds/       the TFDS dataset of rectified examples (`data_pipeline build`)
 
+With `images="all"` (every posed frame, `prepare --images all`) the prepared
+scenes and the dataset go to another folder (`out`, e.g. ROOT_all/), prepared
+from the same ROOT/egoexo/.
+
 The data steps call the functions behind those commands
 (`data_pipeline.synth.dataset.generate`, `data_pipeline.prepare.prepare`,
 `data_pipeline.builder.build`) and print what the commands print, each after a
@@ -64,16 +68,19 @@ def make_kitchens(
     print(synth.summary_line(summary, raw, time.time() - t0))
 
 
-def prepare_scenes(raw: str, prepared: str, *, image_size: int) -> None:
+def prepare_scenes(raw: str, prepared: str, *, image_size: int, images: str = "still") -> None:
     """`python -m data_pipeline prepare` of `raw` (with its rephrasings) into `prepared`."""
     what = "prepare scenes"
     rephrasings = os.path.join(raw, layout.REPHRASINGS_JSON)
     _announce(
         what,
         ["--root", raw, "--out", prepared, "--image-size", str(image_size)]
-        + ["--rephrasings", rephrasings],
+        + ["--rephrasings", rephrasings]
+        + (["--images", images] if images != "still" else []),
     )
-    options = prepare_lib.PrepareOptions(image_size=image_size, rephrasings=rephrasings)
+    options = prepare_lib.PrepareOptions(
+        image_size=image_size, rephrasings=rephrasings, images=images
+    )
     try:
         summary = prepare_lib.prepare(raw, prepared, options)
     except (ValueError, egoexo.EgoExoError) as e:
@@ -104,9 +111,15 @@ def ensure_data(
     takes_per_kitchen: int,
     image_size: int,
     seed: int = 0,
+    images: str = "still",
+    out: str | None = None,
 ) -> str:
-    """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir."""
-    raw, prepared, tfds_dir = (os.path.join(root, d) for d in ("egoexo", "prepared", "tfds"))
+    """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir.
+
+    `images`: prepare's `--images`; `out` (default `root`) holds prepared/ and tfds/.
+    """
+    raw = os.path.join(root, "egoexo")
+    prepared, tfds_dir = (os.path.join(out or root, d) for d in ("prepared", "tfds"))
     if not os.path.exists(os.path.join(raw, layout.TAKES_JSON)):
         make_kitchens(
             raw,
@@ -116,7 +129,7 @@ def ensure_data(
             seed=seed,
         )
     if not os.path.exists(os.path.join(prepared, SCENES_DIR)):
-        prepare_scenes(raw, prepared, image_size=image_size)
+        prepare_scenes(raw, prepared, image_size=image_size, images=images)
     if not _has_dataset(tfds_dir):
         build_dataset(prepared, tfds_dir, seed=seed)
     return tfds_dir
