@@ -80,5 +80,6 @@ def prepare(config):
         seed=config.seed,
         images=config.data.images,
         out=data_root(config.synthetic.root, config.data.images),
+        robot_views=True,
     )
     synthetic_data.ensure_clip(config.synthetic.root, config.synthetic.clip_run)

@@ -3,9 +3,12 @@
     make eval EXP=synthetic
     python -m slapjax eval --exp synthetic [--workdir runs/synthetic] \
         [--frozen runs/synthetic_ev_frozen] [--finetune runs/synthetic_ft] \
-        [--modes runs/synthetic_modes]
+        [--modes runs/synthetic_modes] [--only localization ...]
 
-writes `report.md`, `report.json` and PNG plots into the run's workdir. The
+writes `report.md`, `report.json` and PNG plots into the run's workdir
+(`--only SECTION ...`: those sections alone, into report_<sections>.json/.md;
+`--only localization` is Table I with the novel-view cells, in under a minute
+on the demo's run). The
 run's own `config.json` says which data, kitchens and pretrained CLIP it used;
 `--frozen` (default `<workdir>_ev_frozen`) is the E_V-frozen ablation run and
 `--finetune` (default `<workdir>_ft`) a folder of per-scene fine-tuning runs
@@ -20,7 +23,7 @@ Sets and rules (each also stated in the report):
   `data.exclude_kitchens`). Pairs fall in the paper's three cells by the
   dataset's splits: unseen image (the take's held-out block) x unseen task,
   seen image x unseen task, unseen image x seen task.
-* Affordance grounding: every held-out image of a test kitchen whose frame has
+* Affordance grounding: every held-out still image of a test kitchen whose frame has
   an active task, in a take with at least three tasks. Three tasks of the take
   are drawn (the active one and two others, seeded by the record index, order
   shuffled). SLAP answers the task whose predicted region is nearest the
@@ -29,10 +32,15 @@ Sets and rules (each also stated in the report):
   CLIP-NN answers the highest cosine similarity between the image's pretrained
   CLIP embedding and the task's text embedding. The same rule applied to the
   true regions is reported as the ceiling the rule allows.
-* Task localization: d_F of every pair in a cell; the per-kitchen table is
+* Task localization: d_F of every pair in a cell (the three over still frames,
+  the paper's images); the per-kitchen table is
   mean +- std over pairs; the paired t-test (scipy.stats.ttest_rel) is across
   the unseen tasks of the test kitchens, each task's d_F averaged over the
-  held-out images of its take.
+  held-out images of its take. Two more cells score the views a robot has
+  (`novel_view_seen_task`, `novel_view_unseen_task`; `evaluators.novel_views`):
+  robot views rendered anywhere on the free floor of each test kitchen (the
+  synthetic kitchens), else a real dataset's held-out moving frames; the
+  report names the source.
 * Rephrasing stability: for every (held-out image, unseen task) pair, the
   task's description and rephrasings are predicted; the spread is the RMS
   horizontal distance of the predicted positions to their mean,
@@ -79,7 +87,7 @@ from slapjax.evaluators.grounding import choose, draw_candidates
 from slapjax.evaluators.methods import ClipNN, Prediction, Slap, d_f
 from slapjax.evaluators.records import Embeddings, EvalError, Records
 from slapjax.evaluators.rephrasing import phrase_spread
-from slapjax.evaluators.report import evaluate, render_markdown
+from slapjax.evaluators.report import SECTION_NAMES, evaluate, render_markdown
 from slapjax.regions import frechet_distance_np as frechet
 
 __all__ = [
@@ -147,6 +155,16 @@ def main(argv=None) -> int:
     parser.add_argument("--data", default=None, help="TFDS dir (default: the run's data.dir)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the grounding draws")
     parser.add_argument("--batch-size", type=int, default=64)
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        default=None,
+        choices=SECTION_NAMES,
+        metavar="SECTION",
+        help="run only these sections (e.g. localization: Table I with the novel-view cells) "
+        "and write report_<sections>.json/.md, leaving report.json as it is; "
+        f"sections: {', '.join(SECTION_NAMES)}",
+    )
     args = parser.parse_args(argv)
     workdir = (args.workdir or os.path.join("runs", args.exp)).rstrip("/")
 
@@ -168,6 +186,7 @@ def main(argv=None) -> int:
             data_dir=args.data,
             seed=args.seed,
             batch_size=args.batch_size,
+            only=args.only,
         )
     except (EvalError, FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)

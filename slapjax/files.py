@@ -45,6 +45,12 @@ def atomic_write_text(path, text: str) -> None:
         f.write(text)
 
 
+def atomic_write_bytes(path, data: bytes) -> None:
+    """Writes `data` to `path` through a temporary sibling and a rename."""
+    with _temporary_sibling(path) as tmp, open(tmp, "wb") as f:
+        f.write(data)
+
+
 def atomic_write_json(path, obj, *, indent: int | None = 2, sort_keys: bool = False) -> None:
     """`json.dumps(obj, indent=indent, sort_keys=sort_keys)` written atomically."""
     atomic_write_text(path, json.dumps(obj, indent=indent, sort_keys=sort_keys))

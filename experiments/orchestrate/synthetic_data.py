@@ -6,6 +6,8 @@ Each step runs only when its output is missing, so a second `make demo` or
     ROOT/egoexo/      the kitchens in the Ego-Exo4D layout (`data_pipeline synth`)
     ROOT/prepared/   prepared scenes (`data_pipeline prepare`, the real reader)
     ROOT/tfds/       the TFDS dataset of rectified examples (`data_pipeline build`)
+    ROOT/tfds/robot_views/   the evaluation's robot views of every kitchen (`robot_views`:
+                     `slapjax.evaluators.novel_views.prerender`), so evaluating only reads them
 
 With `images="all"` (every posed frame, `prepare --images all`) the prepared
 scenes and the dataset go to another folder (`out`, e.g. ROOT_all/), prepared
@@ -104,6 +106,17 @@ def build_dataset(prepared: str, tfds_dir: str, *, seed: int) -> None:
     print(builder.summary_line(path))
 
 
+def render_robot_views(tfds_dir: str, raw: str) -> None:
+    """The novel-view cells' robot views of every kitchen, rendered into the dataset's folder."""
+    from slapjax.evaluators import novel_views  # the evaluation's own rule and cache
+
+    _announce("render the evaluation's robot views", [novel_views.cache_folder(tfds_dir)])
+    t0 = time.time()
+    n = novel_views.prerender(tfds_dir, raw)
+    print(f"rendered {n} robot views into {novel_views.cache_folder(tfds_dir)} in "
+          f"{time.time() - t0:.0f} s")  # fmt: skip
+
+
 def ensure_data(
     root: str,
     *,
@@ -113,10 +126,12 @@ def ensure_data(
     seed: int = 0,
     images: str = "still",
     out: str | None = None,
+    robot_views: bool = False,
 ) -> str:
     """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir.
 
-    `images`: prepare's `--images`; `out` (default `root`) holds prepared/ and tfds/.
+    `images`: prepare's `--images`; `out` (default `root`) holds prepared/ and tfds/;
+    `robot_views`: also render the evaluation's robot views (`render_robot_views`).
     """
     raw = os.path.join(root, "egoexo")
     prepared, tfds_dir = (os.path.join(out or root, d) for d in ("prepared", "tfds"))
@@ -132,6 +147,8 @@ def ensure_data(
         prepare_scenes(raw, prepared, image_size=image_size, images=images)
     if not _has_dataset(tfds_dir):
         build_dataset(prepared, tfds_dir, seed=seed)
+    if robot_views and not os.path.isdir(os.path.join(tfds_dir, "robot_views")):
+        render_robot_views(tfds_dir, raw)
     return tfds_dir
 
 

@@ -5,6 +5,7 @@
     methods       SLAP runs (the E_V-frozen ablation is one) and the CLIP-NN baseline
     grounding     affordance grounding: which of three tasks is done here
     localization  task localization (Table I): d_F per cell, per kitchen, paired t-tests
+    novel_views   Table I's cells on the views a robot has (rendered, or moving frames)
     rephrasing    rephrasing stability: spread of the predictions over phrasings
     finetune      per-scene fine-tuning on one demonstration (Table III)
     modes         tasks done in more than one place: K = 1 against a mixture run

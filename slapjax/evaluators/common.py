@@ -68,13 +68,19 @@ def summary(values) -> dict:
     }
 
 
-def cell_masks(heldout, task_seen, task_mask, rows=None) -> dict[str, np.ndarray]:
-    """[N, T] pair masks of the three cells; `rows` [N] bool restricts the images."""
+def cell_masks(heldout, task_seen, task_mask, rows=None, still=None) -> dict[str, np.ndarray]:
+    """[N, T] pair masks of the three cells; `rows` [N] bool restricts the images.
+
+    `still` [N] bool (the records' metadata column): the cells hold only still frames, the
+    paper's images, also in a dataset prepared with --images all.
+    """
     heldout = np.asarray(heldout, bool)[:, None]
     seen = np.asarray(task_seen, bool)
     base = np.asarray(task_mask, bool)
     if rows is not None:
         base = base & np.asarray(rows, bool)[:, None]
+    if still is not None:
+        base = base & np.asarray(still, bool)[:, None]
     return {
         name: base & (heldout == image_heldout) & (seen == task_is_seen)
         for name, (image_heldout, task_is_seen) in CELLS.items()

@@ -60,7 +60,7 @@ def choose(scores, lowest: bool) -> np.ndarray:
 
 def grounding(records, preds: dict, test_rows, seed: int) -> dict:
     """Accuracy of every method's scores (and of the true regions) on the drawn sets."""
-    rows = np.flatnonzero(test_rows & records.meta["heldout"])
+    rows = np.flatnonzero(test_rows & records.meta["heldout"] & records.meta["still"])
     kept, cand, answer = draw_candidates(
         records.meta["active_target"], records.meta["task_mask"], rows, seed
     )

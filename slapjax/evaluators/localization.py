@@ -1,10 +1,16 @@
 """Task localization (the paper's Table I): how far is each predicted region from the truth?
 
 d_F of every (image, task) pair in each of the three cells (unseen image x
-unseen task, seen image x unseen task, unseen image x seen task; `common.CELLS`).
-The per-kitchen table is mean +- std over the pairs of the first cell. The
-paired t-test (scipy.stats.ttest_rel) is across the unseen tasks of the test
-kitchens, each task's d_F averaged over the held-out images of its take.
+unseen task, seen image x unseen task, unseen image x seen task; `common.CELLS`),
+over the still frames (the paper's images, also in a dataset prepared with
+--images all). The per-kitchen table is mean +- std over the pairs of the first
+cell. The paired t-test (scipy.stats.ttest_rel) is across the unseen tasks of
+the test kitchens, each task's d_F averaged over the held-out images of its take.
+
+Two more cells, `novel_view_seen_task` and `novel_view_unseen_task`, score the
+views a robot has (`evaluators.novel_views`: rendered robot views of the
+synthetic kitchens, or a real dataset's held-out moving frames); their source,
+views and paired tests are `localization.novel_view`.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ import os
 
 import numpy as np
 
-from slapjax.evaluators import common
+from slapjax.evaluators import common, novel_views
 from slapjax.evaluators.common import CELL_TITLES, METHOD_COLOURS, METHOD_LABELS, fmt_stat
 from slapjax.evaluators.methods import d_f
 from slapjax.evaluators.records import Context
@@ -26,7 +32,11 @@ TESTS = (("clip_nn", "slap"), ("clip_nn", "slap_ev_frozen"), ("slap_ev_frozen", 
 def errors_and_masks(records, preds: dict, test_rows) -> tuple[dict, dict]:
     """({method: d_F [N, T]}, {cell: pair mask [N, T]}) over the test records."""
     masks = common.cell_masks(
-        records.meta["heldout"], records.meta["task_seen"], records.meta["task_mask"], test_rows
+        records.meta["heldout"],
+        records.meta["task_seen"],
+        records.meta["task_mask"],
+        test_rows,
+        records.meta["still"],
     )
     return {k: d_f(p, records) for k, p in preds.items()}, masks
 
@@ -59,26 +69,37 @@ def localization(records, preds: dict, test_rows) -> dict:
 
 def compute(ctx: Context, report: dict) -> dict:
     ctx.say("task localization")
-    return {"localization": localization(ctx.records, ctx.preds, ctx.test_rows)}
+    out = localization(ctx.records, ctx.preds, ctx.test_rows)
+    novel = novel_views.compute(ctx)
+    out["cells"].update(novel.pop("cells"))
+    out["novel_view"] = novel
+    return {"localization": out}
 
 
 def plot(ctx: Context, report: dict) -> dict:
     errors, masks = errors_and_masks(ctx.records, ctx.preds, ctx.test_rows)
-    draw(errors, masks, os.path.join(ctx.workdir, PLOT))
-    return {"localization": PLOT}
+    data = {c: {k: e[m] for k, e in errors.items()} for c, m in masks.items()}
+    if "novel_views" in ctx.cache:
+        views, errs = ctx.cache["novel_views"]
+        for cell, seen in novel_views.CELLS.items():
+            data[cell] = {k: e[views.seen == seen] for k, e in errs.items()}
+    draw(data, os.path.join(ctx.workdir, PLOT))
+    return {"localization": PLOT, **novel_views.plot(ctx)}
 
 
-def draw(errors: dict, masks: dict, path: str) -> None:
-    """Box plots of d_F per cell, one box per method."""
+def draw(data: dict, path: str) -> None:
+    """Box plots of d_F per cell, one box per method: `data` is {cell: {method: d_F [P]}}."""
     plt = common.pyplot()
-    names = [k for k in ("clip_nn", "slap_ev_frozen", "slap") if k in errors]
-    fig, ax = plt.subplots(figsize=(8, 4))
+    first = next(iter(data.values()))
+    names = [k for k in ("clip_nn", "slap_ev_frozen", "slap") if k in first]
+    fig, ax = plt.subplots(figsize=(8 + 2 * max(0, len(data) - 3), 4))
     width = 0.8 / len(names)
     for j, name in enumerate(names):
-        data = [errors[name][m][np.isfinite(errors[name][m])] for m in masks.values()]
-        pos = np.arange(len(masks)) + (j - (len(names) - 1) / 2) * width
+        data_j = [np.asarray(per[name]) for per in data.values()]
+        data_j = [d[np.isfinite(d)] for d in data_j]
+        pos = np.arange(len(data)) + (j - (len(names) - 1) / 2) * width
         bp = ax.boxplot(
-            [d if len(d) else [np.nan] for d in data],
+            [d if len(d) else [np.nan] for d in data_j],
             positions=pos,
             widths=width * 0.85,
             patch_artist=True,
@@ -89,9 +110,12 @@ def draw(errors: dict, masks: dict, path: str) -> None:
         for box in bp["boxes"]:
             box.set_facecolor(METHOD_COLOURS[name])
         ax.plot([], [], "s", color=METHOD_COLOURS[name], label=METHOD_LABELS[name])
-    ax.set_xticks(np.arange(len(masks)))
-    ax.set_xticklabels([CELL_TITLES[c].replace(", ", "\n") for c in masks])
+    titles = {**CELL_TITLES, **novel_views.CELL_TITLES}
+    ax.set_xticks(np.arange(len(data)))
+    ax.set_xticklabels([titles[c].replace(", ", "\n") for c in data])
     ax.axvline(0.5, ls="--", color="0.5", lw=1)
+    if len(data) > 3:  # the robot's views apart from the dataset's frames
+        ax.axvline(2.5, ls="-", color="0.3", lw=1)
     ax.set_ylabel("Fréchet distance d_F (m)")
     ax.set_title("Task localization error per image-task pair")
     ax.legend(frameon=False)
@@ -140,18 +164,26 @@ def markdown(r: dict) -> list[str]:
             ]
         )
     out += [common.markdown_table(["comparison", "mean d_F (m)", "t", "p"], rows), ""]
-    out += ["All three cells, mean ± std (median) over pairs:", ""]
+    titles = {**CELL_TITLES, **novel_views.CELL_TITLES}
+    out += [f"All {len(loc['cells'])} cells, mean ± std (median) over pairs:", ""]
     rows = []
     for cell, per in loc["cells"].items():
         rows.append(
-            [CELL_TITLES[cell]]
-            + [f"{fmt_stat(per[c])} ({per[c]['median']:.2f})" if per[c]["n"] else "—" for c in cols]
-            + [str(per[cols[0]]["n"])]
+            [titles[cell]]
+            + [
+                f"{fmt_stat(per[c])} ({per[c]['median']:.2f})" if per.get(c, {}).get("n") else "—"
+                for c in cols
+            ]
+            + [str(per[cols[0]]["n"]) if cols[0] in per else "0"]
         )
-    return [
-        *out,
+    out += [
         common.markdown_table(["cell"] + [METHOD_LABELS[c] for c in cols] + ["pairs"], rows),
         "",
         f"![localization]({r['plots']['localization']})",
         "",
     ]
+    if "novel_view" in loc:
+        out += novel_views.markdown(loc["novel_view"])
+        if "novel_views" in r["plots"]:
+            out += [f"![robot views]({r['plots']['novel_views']})", ""]
+    return out

@@ -3,8 +3,9 @@
 * `Slap`: a trained SLAP run (`slapjax.run.Run`); the E_V-frozen ablation is
   one too, loaded from its own folder. Its grounding score is minus the d_F
   from the predicted region to a point region at the viewer.
-* `ClipNN`: the whole-scene baseline over the pretrained CLIP (`slapjax.baseline`).
-  Its grounding score is the image-text cosine similarity.
+* `ClipNN`: the whole-scene baseline over the pretrained CLIP (`slapjax.baseline`),
+  choosing among the still frames of the task's take. Its grounding score is the
+  image-text cosine similarity.
 
 Both read their embeddings through one shared `records.Embeddings`, so every
 image is embedded once per distinct image tower.
@@ -126,8 +127,14 @@ class ClipNN:
         self.clip_config, self.params = baseline.load_clip(path, dtype)
 
     def _best(self, emb: Embeddings, records: Records, strings, string_take):
-        """World position of the best frame for each string within its take; similarity."""
-        takes_needed = np.isin(records.meta["take_index"], np.unique(string_take))
+        """World position of the best frame for each string within its take; similarity.
+
+        Only still frames are candidates (a dataset prepared with --images all has moving ones
+        too): the paper's scene images, so the baseline does not change with --images.
+        """
+        takes_needed = np.isin(records.meta["take_index"], np.unique(string_take)) & np.asarray(
+            records.meta["still"], bool
+        )
         e_img = emb.images(self.params, self.clip_config, takes_needed)
         rows = np.flatnonzero(takes_needed)
         e_txt = emb.texts(self.params, self.clip_config, list(strings))
@@ -136,13 +143,19 @@ class ClipNN:
         )
         return records.meta["position"][rows[best]], rows[best], sim
 
-    def grid(self, emb: Embeddings, records: Records, rows: np.ndarray) -> Prediction:
+    def task_regions(self, emb: Embeddings, records: Records) -> tuple[np.ndarray, np.ndarray]:
+        """(world [M, 3], sigma [M]) of every task of the table: the viewer's position at the
+        task's best frame of its take, and the take's mean sigma. Sets `best_rows`."""
         tasks = records.tasks
         take_of_task = np.array([t["take_index"] for t in tasks], np.int64)
         world, self.best_rows, _ = self._best(
             emb, records, [t["description"] for t in tasks], take_of_task
         )
-        sig = baseline.take_sigmas(tasks, len(records.table["takes"]))[take_of_task]
+        return world, baseline.take_sigmas(tasks, len(records.table["takes"]))[take_of_task]
+
+    def grid(self, emb: Embeddings, records: Records, rows: np.ndarray) -> Prediction:
+        tasks = records.tasks
+        world, sig = self.task_regions(emb, records)
         mask, ri, ti, g = _pair_grid(records, rows)
         mu_p, sigma_p = baseline.predict_ego(
             world[g], sig[g], records.meta["position"][ri], records.meta["yaw"][ri]

@@ -201,7 +201,11 @@ def compare(records: Records, preds: dict, test_rows, obstacles=None) -> dict:
     `preds`: {method: Prediction over the test records}, the methods of METHODS present.
     """
     cells = common.cell_masks(
-        records.meta["heldout"], records.meta["task_seen"], records.meta["task_mask"], test_rows
+        records.meta["heldout"],
+        records.meta["task_seen"],
+        records.meta["task_mask"],
+        test_rows,
+        records.meta["still"],
     )
     test = np.any(list(cells.values()), axis=0)
     counts = records.mode_counts()

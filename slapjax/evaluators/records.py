@@ -35,6 +35,12 @@ class Records:
     meta: dict  # columns from input_pipeline.example_metadata
     table: dict  # tasks.json
 
+    def __post_init__(self):
+        # Columns made by hand (tests) may lack `still`: every frame is then still, as in a
+        # dataset built before the flag.
+        if "still" not in self.meta and "kitchen" in self.meta:
+            self.meta = dict(self.meta, still=np.ones(len(self.meta["kitchen"]), bool))
+
     @classmethod
     def load(cls, data_dir: str) -> Records:
         if not os.path.exists(data_dir):
@@ -165,6 +171,23 @@ class Embeddings:
             emb[idx[ok]] = out[ok]
             done[idx[ok]] = True
         return emb
+
+    def embed_images(self, clip_params, clip_config, images) -> np.ndarray:
+        """[N, D] normalised E_V embeddings of images that are not records (uint8 [N, S, S, 3],
+        e.g. rendered robot views), `batch_size` at a time (each batch padded to it)."""
+        images = np.asarray(images, np.uint8)
+        fn_key = repr(clip_config)
+        if fn_key not in self._fns:
+            self._fns[fn_key] = jax.jit(
+                lambda p, im: model_lib.image_embeddings(p, clip_config, im)
+            )
+        fn, b = self._fns[fn_key], self.batch_size
+        out = np.zeros((len(images), clip_config.projection_dim), np.float32)
+        for i in range(0, len(images), b):
+            chunk = images[i : i + b]
+            padded = np.concatenate([chunk, np.zeros((b - len(chunk), *chunk.shape[1:]), np.uint8)])
+            out[i : i + len(chunk)] = np.asarray(fn(clip_params, padded))[: len(chunk)]
+        return out
 
     def texts(self, clip_params, clip_config, strings: list[str]) -> np.ndarray:
         """[len(strings), D] normalised E_L embeddings, each distinct string embedded once."""

@@ -34,7 +34,11 @@ def phrase_spread(positions, valid) -> np.ndarray:
 def rephrasing(records, methods: dict, emb, test_rows) -> dict:
     """Spread summary per method over the (held-out image, unseen task) pairs."""
     mask = common.cell_masks(
-        records.meta["heldout"], records.meta["task_seen"], records.meta["task_mask"], test_rows
+        records.meta["heldout"],
+        records.meta["task_seen"],
+        records.meta["task_mask"],
+        test_rows,
+        records.meta["still"],
     )["unseen_image_unseen_task"]
     ri, ti = np.nonzero(mask)
     g = records.meta["task_index"][ri, ti]

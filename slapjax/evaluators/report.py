@@ -30,6 +30,14 @@ from slapjax.selection import Selection
 SECTIONS = (grounding, localization, rephrasing, fine_tuning, online, multimode, maps)
 
 
+def section_name(section) -> str:
+    """A section's name for `evaluate(only=...)` and `eval --only`: its module's."""
+    return section.__name__.rsplit(".", 1)[-1]
+
+
+SECTION_NAMES = tuple(section_name(s) for s in SECTIONS)
+
+
 def evaluate(
     workdir: str,
     *,
@@ -42,8 +50,13 @@ def evaluate(
     seed: int = 0,
     batch_size: int = 64,
     progress: bool = True,
+    only=None,
 ) -> dict:
     """Evaluates the run in `workdir`; writes report.md, report.json and plots there.
+
+    `only`: names of sections (`SECTION_NAMES`) to run, e.g. ("localization",), Table I with
+    the novel-view cells; then the report is written as report_<names>.json / .md beside
+    the full one, which is left as it was.
 
     `frozen`: the E_V-frozen run; `finetune`: a folder of fine-tuning runs;
     `clip`: the pretrained CLIP for CLIP-NN (default: the run's clip.init);
@@ -53,6 +66,15 @@ def evaluate(
     Returns the report dict (what report.json holds).
     """
     t0 = time.time()
+    sections = SECTIONS
+    if only is not None:
+        only = [only] if isinstance(only, str) else list(only)
+        unknown = sorted(set(only) - set(SECTION_NAMES))
+        if unknown or not only:
+            raise ValueError(
+                f"evaluate: unknown section(s) {unknown or only}; known: {', '.join(SECTION_NAMES)}"
+            )
+        sections = tuple(s for s in SECTIONS if section_name(s) in only)
 
     def say(msg):
         if progress:
@@ -111,19 +133,22 @@ def evaluate(
         say=say,
         modes_dir=modes,
     )
-    for section in SECTIONS:
+    for section in sections:
         report.update(section.compute(ctx, report))
     say("plots")
     plots = {}
-    for section in SECTIONS:
+    for section in sections:
         plots.update(section.plot(ctx, report))
     report["plots"] = plots
     report["seconds"] = round(time.time() - t0, 1)
 
     report = jsonable(report)
-    files.atomic_write_text(os.path.join(workdir, "report.json"), json.dumps(report, indent=2))
-    files.atomic_write_text(os.path.join(workdir, "report.md"), render_markdown(report))
-    say(f"report: {os.path.join(workdir, 'report.md')}")
+    name = "report" if only is None else "report_" + "+".join(section_name(s) for s in sections)
+    if only is not None:
+        report["sections"] = [section_name(s) for s in sections]
+    files.atomic_write_text(os.path.join(workdir, f"{name}.json"), json.dumps(report, indent=2))
+    files.atomic_write_text(os.path.join(workdir, f"{name}.md"), render_markdown(report, sections))
+    say(f"report: {os.path.join(workdir, name + '.md')}")
     return report
 
 
@@ -142,7 +167,7 @@ def jsonable(x):
     return x
 
 
-def render_markdown(r: dict) -> str:
+def render_markdown(r: dict, sections=SECTIONS) -> str:
     """report.md from the report dict: a header, then every section's part."""
     out = [
         f"# SLAP evaluation: {os.path.basename(r['run'])}",
@@ -153,7 +178,7 @@ def render_markdown(r: dict) -> str:
         f"- CLIP-NN uses the pretrained CLIP `{r['clip']}`",
         "",
     ]
-    for section in SECTIONS:
+    for section in sections:
         out += section.markdown(r)
     out += [f"Evaluation took {r['seconds']:.0f} s.", ""]
     return "\n".join(out)

@@ -5,7 +5,8 @@ Modules: `world` (the kitchen: rooms, stations, free space), `furniture`
 walls and islands), `motion` (the
 person's head motion and keystep segments), `render` (the jitted box ray
 caster), `language` (keysteps, rephrasings, activities, captions), `views`
-(captioned novel views for CLIP pretraining), `ground_truth` (the one loader
+(captioned novel views for CLIP pretraining), `robot_views` (poses anywhere
+on the free floor, rendered: the evaluation's novel-view cells), `ground_truth` (the one loader
 of the ground-truth file) and `draw` (the kitchen seen from above, for plots).
 Navigation and CLIP pretraining use it directly; `data_pipeline.synth` turns
 simulated takes into the Ego-Exo4D layout.
