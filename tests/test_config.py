@@ -47,7 +47,8 @@ def test_overrides_are_typed():
         (lambda: cfg.load_experiment("nope"), r"unknown experiment 'nope'; valid: .*base"),
         (
             lambda: cfg.load_experiment("base", "runlokal"),
-            r"unknown experiment argument 'runlokal'; valid: clip, clip_preset, data, runlocal",
+            r"unknown experiment argument 'runlokal'; "
+            r"valid: clip, clip_preset, data, images, runlocal",
         ),
         (lambda: cfg.load_experiment("base", "data"), r"needs a value"),
         (

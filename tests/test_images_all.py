@@ -215,3 +215,23 @@ def test_a_dataset_without_still_reads_as_all_still(prepared, tmp_path):
     assert "still" not in tfds.builder_from_directory(str(path)).info.features
     assert meta["still"].dtype == np.bool_ and meta["still"].all()
     assert len(meta["still"]) == len(meta["kitchen"])
+
+
+def test_experiments_name_the_images_and_check_the_dataset(prepared, tmp_path):
+    from experiments import base, synthetic
+    from slapjax import config as cfg
+
+    c = cfg.load_experiment("synthetic", "images=all")
+    assert c.data.images == "all" and c.data.dir == "data/synthetic_all/tfds"
+    assert cfg.load_experiment("synthetic").data.dir == "data/synthetic/tfds"
+    assert synthetic.data_root("data/synthetic", "all") == "data/synthetic_all"
+    assert cfg.load_experiment("ev_frozen", "parent=synthetic,images=all").data.images == "all"
+    with pytest.raises(cfg.ConfigError, match="images='moving'"):
+        cfg.load_experiment("base", "images=moving")
+    # base's prepare hook: the dataset's metadata must say what data.images says.
+    path = builder.build(prepared["synthetic"][2], tmp_path / "tfds")
+    config = cfg.load_experiment("base", f"data={path},images=all")
+    base.prepare(config)
+    with pytest.raises(cfg.ConfigError, match="its images are 'all'.*data.images is 'still'"):
+        base.prepare(cfg.load_experiment("base", f"data={path}"))
+    base.prepare(cfg.load_experiment("base", f"data={tmp_path / 'missing'}"))  # trainer's job

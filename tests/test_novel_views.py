@@ -129,8 +129,12 @@ def test_views_are_deterministic_and_cached(data, views, tmp_path, monkeypatch):
         records, truth, key, views_per_kitchen=VIEWS, cache_dir=cache
     )
     np.testing.assert_array_equal(cached.images, first.images)
-    rendered, _ = render.render_frames(truth.kitchens[key], cached.T_world_rgb, 32)
+    kitchen = truth.kitchens[key]
+    rendered, _ = render.render_frames(kitchen, cached.T_world_rgb, 32, cull=False)
     np.testing.assert_array_equal(rendered, cached.images)  # the same program: the same bits
+    # Culling drops only boxes out of view: the same images, up to rounding.
+    culled, _ = render.render_frames(kitchen, cached.T_world_rgb, 32)
+    assert np.abs(culled.astype(int) - cached.images).mean() < 0.5
     # Another seed, other views.
     monkeypatch.undo()
     other = novel_views.kitchen_views(records, truth, key, views_per_kitchen=VIEWS, seed=1)

@@ -411,8 +411,8 @@ def _visible_boxes(scene, T_world_rgb) -> np.ndarray:
     return np.flatnonzero(~outside.all(0))
 
 
-def _box_subset(scene, idx):
-    size = max(_CULL_PAD, -(-len(idx) // _CULL_PAD) * _CULL_PAD)
+def _box_subset(scene, idx, size: int | None = None):
+    size = size or max(_CULL_PAD, -(-len(idx) // _CULL_PAD) * _CULL_PAD)
     # Padding rows point at the first padding box of the table: invalid, never hit.
     full = np.concatenate([idx, np.full(size - len(idx), scene["n_boxes"])]).astype(np.int32)
     return {
@@ -445,10 +445,15 @@ def render_frames(
     ss: int = 1,
     batch: int = 32,
     progress=None,
+    cull: bool = True,
 ):
     """Renders poses [N, 4, 4]: (rgb uint8 [N, H, W, 3], station ids int16 [N, H, W]).
 
-    `progress` (e.g. a tqdm bar) gets `.update(count)` after each batch.
+    `progress` (e.g. a tqdm bar) gets `.update(count)` after each batch. `cull`: test each
+    batch's rays only against the boxes in its view (fast for many frames of one kitchen,
+    but every new number of boxes in view compiles again); False tests every box, in
+    shapes that depend only on the packed table's size, so a few views of each of many
+    kitchens compile once.
     """
     poses = np.asarray(T_world_rgb, np.float32)
     if poses.ndim != 3 or poses.shape[1:] != (4, 4):
@@ -457,6 +462,14 @@ def render_frames(
     tables = {
         name: v for name, v in scene.items() if name not in ("lo", "hi", "valid", "sid", "n_boxes")
     }
+    every = None
+    if not cull:
+        # The floor-contact boxes padded to the table's size too, with far-away boxes as pack does.
+        size = len(scene["lo"])
+        far = np.full((size - tables["floor_lo"].shape[0], 2), 1e6, np.float32)
+        tables["floor_lo"] = jnp.concatenate([tables["floor_lo"], far])
+        tables["floor_hi"] = jnp.concatenate([tables["floor_hi"], far + 1])
+        every = _box_subset(scene, np.arange(scene["n_boxes"]), size)
     rgbs, sids, pending = [], [], []
 
     def collect():
@@ -475,7 +488,7 @@ def render_frames(
             if count < batch
             else chunk
         )
-        boxes = _box_subset(scene, _visible_boxes(scene, chunk.astype(np.float64)))
+        boxes = every or _box_subset(scene, _visible_boxes(scene, chunk.astype(np.float64)))
         pending.append(
             (*_render_batch(tables, boxes, jnp.asarray(chunk), int(image_size), int(ss)), count)
         )

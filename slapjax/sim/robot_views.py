@@ -8,7 +8,8 @@ uniformly on the walkable floor (a person's centre fits there,
 demonstrations' still positions), any heading, the camera at the given head
 height, pitched down within the demonstrators' range (`PITCH_RANGE`), no roll
 (a robot's camera is upright). `robot_views` renders them with the kitchens'
-renderer (`render.render_frames`), as navigation does.
+renderer (`render.render_frames`, every box tested, so that one compiled
+program serves every kitchen), as navigation does.
 
 Draws are deterministic: the stream is keyed by the seed and the kitchen's
 name (crc32), so a kitchen's views do not depend on which other kitchens are
@@ -122,5 +123,6 @@ def robot_views(
         avoid_xy=avoid_xy,
         min_distance=min_distance,
     )
-    images, _ = render.render_frames(kitchen, T, image_size)
+    # Unculled: every kitchen of one table size renders with one compiled program.
+    images, _ = render.render_frames(kitchen, T, image_size, cull=False)
     return RobotViews(kitchen.key, T, images)
