@@ -432,20 +432,22 @@ SOURCE_WORDS = {
 
 
 def markdown(nv: dict) -> list[str]:
-    out = ["### Views a robot has", ""]
-    out.append(f"Source: {SOURCE_WORDS[nv['source']]}.")
+    text = f"Source: {SOURCE_WORDS[nv['source']]}."
     if nv["source"] == "rendered":
-        out.append(
+        text += (
             f" {nv['views']} views, {nv['views_per_kitchen']} per kitchen in "
             f"{len(nv['kitchens'])} kitchens (seed {nv['seed']}): anywhere on the free floor at "
             f"least {nv['min_distance']:g} m from every still position of the demonstrations, "
             "any heading, at head height, pitched down "
             f"{nv['pitch_range'][0]:.2f}-{nv['pitch_range'][1]:.2f} rad; every task of the "
-            "kitchen is a target."
+            "kitchen is a target. CLIP-NN is given each view's true pose to move its "
+            "prediction into the view's frame; SLAP sees only the image."
         )
+    if nv["source"] == "moving_frames":
+        text += f" {nv['views']} frames of {len(nv['kitchens'])} kitchens."
     for line in nv.get("skipped_kitchens", []):
-        out.append(f" Skipped {line}.")
-    out += ["", ""]
+        text += f" Skipped {line}."
+    out = ["### Views a robot has", "", text, ""]
     rows = []
     for cell, tests in nv["tests"].items():
         for key, t in tests.items():
