@@ -61,19 +61,25 @@ FEATURES = {
         np.float32, ("T", "K", 5), "per slot and mode: weight, ego mean x, y, z, sigma"
     ),
     "target_mode_mask": Feature(np.bool_, ("T", "K"), "real mode (False: padding)"),
+    "still": Feature(np.bool_, (), "the frame is still (True for scenes of still frames only)"),
 }
 # Text features: left out of batches, so a batch can go to a device as is.
 STRING_FEATURES = tuple(k for k, f in FEATURES.items() if f.dtype is str)
 # The mixture targets: datasets built before mixture regions lack them, and batches have
 # them exactly when the dataset does.
 MODE_FEATURES = ("target_modes", "target_mode_mask")
+# Metadata columns that are not batch fields, with their value in datasets built before them:
+# `still` (scenes prepared with `--images still`, or before the flag, hold still frames only).
+METADATA_ONLY = {"still": True}
 # Columns the input pipeline adds to every batch: the record's position in the dataset
 # (-1 for padding) and whether the row is real (False only for evaluation padding).
 BATCH_EXTRAS = {"example_index": np.int32, "valid": np.bool_}
 # `input_pipeline.example_metadata`'s columns: every feature but the image.
 METADATA_COLUMNS = tuple(k for k in FEATURES if k != "image")
 # Those every dataset has (the mixture targets are optional).
-REQUIRED_COLUMNS = tuple(k for k in METADATA_COLUMNS if k not in MODE_FEATURES)
+REQUIRED_COLUMNS = tuple(
+    k for k in METADATA_COLUMNS if k not in MODE_FEATURES and k not in METADATA_ONLY
+)
 # The builder's TFDS metadata (METADATA): split parameters, sizes and the table's file name.
 METADATA_KEYS = (
     "seed",
@@ -86,6 +92,8 @@ METADATA_KEYS = (
     "num_takes",
     "num_tasks",
     "task_table",
+    "images",
+    "num_still_images",
 )
 
 

@@ -23,7 +23,10 @@ not, and their batches stay as they were), `target_modes` float32
 `example_index` int32 [B] (the record's position in the dataset, -1 for
 padding) and `valid` bool [B] (False only for evaluation padding). The
 string features (`kitchen`, `take_name`) are left out, so a batch can go to
-the device as is; `load_task_table` maps the indices back to names.
+the device as is; `load_task_table` maps the indices back to names. The
+`still` flag (a moving frame of a dataset prepared with `--images all` is
+not still) is a metadata column (`example_metadata`, True throughout for
+datasets without it), not a batch field: select by it with `example_filter`.
 
 `batch_size` is the global batch size: each JAX process yields
 batch_size // process_count examples per batch from its own shard, ready for
@@ -84,13 +87,15 @@ _DTYPES = {
     **{
         k: f.dtype
         for k, f in schema.FEATURES.items()
-        if k not in _STRING_FEATURES and k not in MODE_FEATURES
+        if k not in _STRING_FEATURES and k not in MODE_FEATURES and k not in schema.METADATA_ONLY
     },
     **schema.BATCH_EXTRAS,
 }
 # Features only some datasets have: the mixture targets, in batches exactly when the dataset
 # has them.
 _OPTIONAL_DTYPES = {k: schema.FEATURES[k].dtype for k in MODE_FEATURES}
+# Metadata columns that are not batch fields, with their value in older datasets.
+_METADATA_DEFAULTS = {k: (schema.FEATURES[k].dtype, v) for k, v in schema.METADATA_ONLY.items()}
 
 
 # ----------------------------------------------------------------------------
@@ -128,13 +133,20 @@ def _metadata_columns(path: str, stamp: float) -> dict[str, np.ndarray]:
         values = [r[key] for r in rows]
         if key in _STRING_FEATURES:
             columns[key] = np.array([v.decode() if isinstance(v, bytes) else v for v in values])
+        elif key in _METADATA_DEFAULTS:
+            columns[key] = np.asarray(values, _METADATA_DEFAULTS[key][0])
         else:
             columns[key] = np.asarray(values, {**_DTYPES, **_OPTIONAL_DTYPES}[key])
+    for key, (dtype, value) in _METADATA_DEFAULTS.items():
+        columns.setdefault(key, np.full(len(rows), value, dtype))
     return columns
 
 
 def example_metadata(data_dir) -> dict[str, np.ndarray]:
-    """Every feature but `image`, as columns over the dataset's records (cached)."""
+    """Every feature but `image`, as columns over the dataset's records (cached).
+
+    `still` is always a column: True throughout for a dataset built before the feature.
+    """
     path = dataset_dir(data_dir)
     return _metadata_columns(os.fspath(path.resolve()), (path / _INFO).stat().st_mtime)
 

@@ -6,6 +6,12 @@ Each step runs only when its output is missing, so a second `make demo` or
     ROOT/egoexo/      the kitchens in the Ego-Exo4D layout (`data_pipeline synth`)
     ROOT/prepared/   prepared scenes (`data_pipeline prepare`, the real reader)
     ROOT/tfds/       the TFDS dataset of rectified examples (`data_pipeline build`)
+    ROOT/tfds/robot_views/   the evaluation's robot views of every kitchen (`robot_views`:
+                     `slapjax.evaluators.novel_views.prerender`), so evaluating only reads them
+
+With `images="all"` (every posed frame, `prepare --images all`) the prepared
+scenes and the dataset go to another folder (`out`, e.g. ROOT_all/), prepared
+from the same ROOT/egoexo/.
 
 The data steps call the functions behind those commands
 (`data_pipeline.synth.dataset.generate`, `data_pipeline.prepare.prepare`,
@@ -64,16 +70,19 @@ def make_kitchens(
     print(synth.summary_line(summary, raw, time.time() - t0))
 
 
-def prepare_scenes(raw: str, prepared: str, *, image_size: int) -> None:
+def prepare_scenes(raw: str, prepared: str, *, image_size: int, images: str = "still") -> None:
     """`python -m data_pipeline prepare` of `raw` (with its rephrasings) into `prepared`."""
     what = "prepare scenes"
     rephrasings = os.path.join(raw, layout.REPHRASINGS_JSON)
     _announce(
         what,
         ["--root", raw, "--out", prepared, "--image-size", str(image_size)]
-        + ["--rephrasings", rephrasings],
+        + ["--rephrasings", rephrasings]
+        + (["--images", images] if images != "still" else []),
     )
-    options = prepare_lib.PrepareOptions(image_size=image_size, rephrasings=rephrasings)
+    options = prepare_lib.PrepareOptions(
+        image_size=image_size, rephrasings=rephrasings, images=images
+    )
     try:
         summary = prepare_lib.prepare(raw, prepared, options)
     except (ValueError, egoexo.EgoExoError) as e:
@@ -97,6 +106,17 @@ def build_dataset(prepared: str, tfds_dir: str, *, seed: int) -> None:
     print(builder.summary_line(path))
 
 
+def render_robot_views(tfds_dir: str, raw: str) -> None:
+    """The novel-view cells' robot views of every kitchen, rendered into the dataset's folder."""
+    from slapjax.evaluators import novel_views  # the evaluation's own rule and cache
+
+    _announce("render the evaluation's robot views", [novel_views.cache_folder(tfds_dir)])
+    t0 = time.time()
+    n = novel_views.prerender(tfds_dir, raw)
+    print(f"rendered {n} robot views into {novel_views.cache_folder(tfds_dir)} in "
+          f"{time.time() - t0:.0f} s")  # fmt: skip
+
+
 def ensure_data(
     root: str,
     *,
@@ -104,9 +124,17 @@ def ensure_data(
     takes_per_kitchen: int,
     image_size: int,
     seed: int = 0,
+    images: str = "still",
+    out: str | None = None,
+    robot_views: bool = False,
 ) -> str:
-    """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir."""
-    raw, prepared, tfds_dir = (os.path.join(root, d) for d in ("egoexo", "prepared", "tfds"))
+    """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir.
+
+    `images`: prepare's `--images`; `out` (default `root`) holds prepared/ and tfds/;
+    `robot_views`: also render the evaluation's robot views (`render_robot_views`).
+    """
+    raw = os.path.join(root, "egoexo")
+    prepared, tfds_dir = (os.path.join(out or root, d) for d in ("prepared", "tfds"))
     if not os.path.exists(os.path.join(raw, layout.TAKES_JSON)):
         make_kitchens(
             raw,
@@ -116,9 +144,11 @@ def ensure_data(
             seed=seed,
         )
     if not os.path.exists(os.path.join(prepared, SCENES_DIR)):
-        prepare_scenes(raw, prepared, image_size=image_size)
+        prepare_scenes(raw, prepared, image_size=image_size, images=images)
     if not _has_dataset(tfds_dir):
         build_dataset(prepared, tfds_dir, seed=seed)
+    if robot_views and not os.path.isdir(os.path.join(tfds_dir, "robot_views")):
+        render_robot_views(tfds_dir, raw)
     return tfds_dir
 
 
