@@ -3,7 +3,7 @@
 (7 minutes of training measured.)
 
     make train EXP=synthetic
-    python -m slapjax train --exp synthetic [--arg epochs=40] [--arg images=all]
+    python -m slapjax train --exp synthetic [--arg epochs=40] [--arg images=still]
 
 Data: 12 synthetic kitchens (data/synthetic/, generated, prepared and built on
 first use); two kitchens are held out of training for the per-scene
@@ -14,10 +14,11 @@ folder and loaded through `slapjax.clip.load`, like a real checkpoint).
 Everything else is `base`: E_V trained, E_L frozen, the 4-layer head, the
 Fréchet loss, 80/20 task split, 10% held-out image block.
 
-`images=still` (the default, the paper's images) trains on the still frames
-(data/synthetic/tfds); `images=all` on every posed frame, moving or not
-(`prepare --images all`), a dataset of the same kitchens prepared beside it in
-data/synthetic_all/ (`data_root`); the regions are the same in both.
+`images=all` (the default) trains on every posed frame, moving or not
+(`prepare --images all`), a dataset prepared in data/synthetic_all/ (`data_root`)
+from the same kitchens; `images=still` on the still frames only (the paper's
+images, data/synthetic/tfds). The regions are the same in both. `epochs=0` is the
+recipe's budget for the chosen images (`EPOCHS`: the same number of steps).
 """
 
 import ml_collections
@@ -28,6 +29,10 @@ from slapjax.config import ConfigError, parse_arg
 ROOT = "data/synthetic"
 CLIP_RUN = "runs/clip_synthetic"
 HELDOUT_KITCHENS = "synth/1011,synth/1012"
+
+
+# The recipe's epochs per `images` setting (the same number of steps).
+EPOCHS = {"still": 60, "all": 42}
 
 
 def data_root(root: str, images: str) -> str:
@@ -41,10 +46,10 @@ def get_config(arg=None):
         arg,
         root=ROOT,
         clip_run=CLIP_RUN,
-        epochs=60,
+        epochs=0,
         kitchens=12,
         image_size=64,
-        images="still",
+        images="all",
     )
     if arg.images not in base.IMAGES:
         raise ConfigError(f"--arg images={arg.images!r}: expected one of {', '.join(base.IMAGES)}")
@@ -60,7 +65,9 @@ def get_config(arg=None):
     c.model.head_width = 256
     c.optim.lr = 1e-3
     c.optim.vision_lr_mult = 0.1
-    c.train.epochs = arg.epochs
+    # 0: the recipe's budget, the same ~5400 steps either way: 60 epochs over the still frames,
+    # 42 over every posed frame (43% more images).
+    c.train.epochs = arg.epochs or EPOCHS[arg.images]
     c.train.batch_size = 32
     c.train.log_every = 10
     c.train.checkpoint_every = 200
