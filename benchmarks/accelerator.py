@@ -22,17 +22,15 @@ Writes accelerator.json and accelerator.md under `--out`.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 import tempfile
-import time
 
 import jax
 import numpy as np
 
+from benchmarks import common, matmul_peak
 from benchmarks import input_pipeline as bench_ip
-from benchmarks import matmul_peak
 from benchmarks import train_step as ts
 from slapjax import clip as clip_lib
 from slapjax import data_cache, model
@@ -105,21 +103,26 @@ def make_setup(preset: str, dtype: str) -> ts.Setup:
     return ts.Setup(f"{preset}", config, clip_config, f"preset {preset}", head, params, text, slots)
 
 
-def feeders(step: ts.StepFn, data_dir, batch: int) -> tuple[dict, dict]:
-    """{mode: a zero-argument callable running one fed step}, and decode figures."""
+def feeders(step: ts.StepFn, data_dir, batch: int) -> tuple[dict, dict, dict]:
+    """({mode: a zero-argument callable running one fed step}, decode figures, one batch of
+    the dataset already on the device)."""
     run = step.run_compiled
     info = {}
-    start = time.perf_counter()
-    dev = data_cache.make_cached_loader(
-        data_dir, mode="device", batch_size=batch, seed=0, budget_gb=8.0, heldout=None,
-        mesh=step.mesh,
-    )  # fmt: skip
-    info["decode_s"] = time.perf_counter() - start
+    with common.timer() as decode:
+        dev = data_cache.make_cached_loader(
+            data_dir, mode="device", batch_size=batch, seed=0, budget_gb=8.0, heldout=None,
+            mesh=step.mesh,
+        )  # fmt: skip
+    info["decode_s"] = decode.s
     info["examples"] = dev.order.n
     host = data_cache.make_cached_loader(
         data_dir, mode="host", batch_size=batch, seed=0, budget_gb=8.0, heldout=None
     )
     grain = iter(ip.make_train_loader(data_dir, batch_size=batch, seed=0, heldout=None))
+    # The pre-made batch is one of the dataset's own: a batch made up here lacked the mixture
+    # targets (`target_modes`, `target_mode_mask`) that every dataset now carries and the
+    # trainer feeds, so each fed step had another input tree and traced the step again.
+    premade = step.shard(data_cache.step_batch(next(host)))
 
     def batches(it, on_device):
         if on_device:
@@ -128,36 +131,50 @@ def feeders(step: ts.StepFn, data_dir, batch: int) -> tuple[dict, dict]:
 
     make = {"device": batches(dev, True), "host": batches(host, False)}
     make["none"] = batches(grain, False)
-    # A batch alone, ready on the device: what each mode adds to a step that waits for it.
     for mode, fn in make.items():
-        fn()
-        info[f"batch_s_{mode}"] = min(
-            ts.interleaved_times({mode: lambda fn=fn: jax.block_until_ready(fn())}, 1)[mode]
-            for _ in range(5)
-        )
+        same_inputs(premade, fn(), mode)
+        # A batch alone, ready on the device: what each mode adds to a step that waits for it.
+        info[f"batch_s_{mode}"] = common.fastest_time(lambda fn=fn: jax.block_until_ready(fn()), 5)
     fed = {mode: lambda fn=fn: jax.block_until_ready(run(fn())) for mode, fn in make.items()}
-    return fed, info
+    return fed, info, premade
+
+
+def signature(batch: dict) -> dict:
+    """{key: (shape, dtype, weak type)}: what decides whether a jitted step traces again."""
+    return {
+        k: (tuple(v.shape), str(v.dtype), bool(getattr(v, "weak_type", False)))
+        for k, v in batch.items()
+    }
+
+
+def same_inputs(premade: dict, fed: dict, mode: str) -> None:
+    """Raises, naming the difference, when a fed batch would not reuse the pre-made batch's
+    compiled step."""
+    a, b = signature(premade), signature(fed)
+    if a != b:
+        diff = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+        raise ValueError(
+            f"data.cache={mode}: the fed batch differs from the pre-made one in "
+            + ", ".join(f"{k} ({a.get(k, 'absent')} vs {b.get(k, 'absent')})" for k in diff)
+        )
 
 
 def measure(preset: str, dtype: str, batch: int, repeats: int, data_dir=None) -> dict:
     setup = make_setup(preset, dtype)
     step = ts.StepFn(setup)
-    grouped, _ = ts.make_batches(setup, batch)
-    premade = step.shard(grouped)
-    start = time.perf_counter()
-    compiled = step.compile(premade)
     out = {"preset": preset, "dtype": dtype, "batch": batch}
-    out["compile_s"] = time.perf_counter() - start
-    out["flops"] = ts.compiled_flops(compiled)
-    jax.block_until_ready(step.run_compiled(premade))
-    fns = {"premade": lambda: jax.block_until_ready(step.run_compiled(premade))}
     if data_dir is not None:
-        feed, info = feeders(step, data_dir, batch)
-        for fn in feed.values():
-            fn()  # warm: the gathers compile, grain starts
-        fns.update(feed)
+        feed, info, premade = feeders(step, data_dir, batch)
         out.update(info)
-    times = ts.interleaved_times(fns, repeats)
+    else:
+        feed, premade = {}, step.shard(ts.make_batches(setup, batch)[0])
+    with common.timer() as compile_time:
+        compiled = step.compile(premade)
+    out["compile_s"] = compile_time.s
+    out["flops"] = ts.compiled_flops(compiled)
+    # One warm-up round: the pre-made step runs once, the gathers compile, grain starts.
+    fns = {"premade": lambda: jax.block_until_ready(step.run_compiled(premade)), **feed}
+    times = common.fastest(fns, repeats, warmup=1)
     out["step_s"] = times.pop("premade")
     out["feed_s"] = times
     assert step.traces == 1, f"the step was traced {step.traces} times"
@@ -272,52 +289,73 @@ def markdown(rep: dict) -> str:
 # =============================================================================
 
 
-def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--small", action="store_true", help="batch 4, 2 rounds: a CPU run")
-    parser.add_argument("--batch", type=int, default=None, help="images per step")
-    parser.add_argument("--repeats", type=int, default=None, help="timed rounds")
-    parser.add_argument("--out", default="runs/benchmarks")
-    args = parser.parse_args(argv)
+def run(
+    *,
+    small: bool = False,
+    batch: int | None = None,
+    repeats: int | None = None,
+    presets: tuple[str, ...] | None = None,
+    dtypes: tuple[str, ...] | None = None,
+) -> dict:
+    """The report (`build_report`) of every preset and dtype; the first preset's first dtype
+    is also fed by each `data.cache` mode. Defaults: ViT-B/32 (and ViT-L/14 on a card with
+    40 GB), both dtypes, float32 first on a CPU (its bf16 dots are slow emulations)."""
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
-    batch = args.batch or (4 if args.small else 8 if on_cpu else 256)
+    batch = batch or (4 if small else 8 if on_cpu else 256)
     batch = max(jax.device_count(), batch - batch % jax.device_count())
-    repeats = args.repeats or (2 if args.small else 5)
+    repeats = repeats or (2 if small else 5)
     peak = measured_peak() if on_cpu else device_peak(dev.device_kind)
     if peak is None:
         print(f"{dev.device_kind}: no published peak listed; using the measured matmul peak")
         peak = measured_peak()
     runs = []
-    # float32 first on a CPU (its bf16 dots are slow emulations), bfloat16 first elsewhere.
-    dtypes = ("float32", "bfloat16") if on_cpu else ("bfloat16", "float32")
-    presets = ["vit_b32"]
-    memory = (dev.memory_stats() or {}).get("bytes_limit", 0) if not on_cpu else 0
-    if memory >= 40e9:
-        presets.append("vit_l14")
+    dtypes = dtypes or (("float32", "bfloat16") if on_cpu else ("bfloat16", "float32"))
+    if presets is None:
+        memory = (dev.memory_stats() or {}).get("bytes_limit", 0) if not on_cpu else 0
+        presets = ("vit_b32", "vit_l14") if memory >= 40e9 else ("vit_b32",)
     with tempfile.TemporaryDirectory() as tmp:
-        data_dir = dataset(pathlib.Path(tmp), batch, 224)
-        for preset in presets:
+        size = clip_lib.preset(presets[0]).vision.image_size
+        data_dir = dataset(pathlib.Path(tmp), batch, size)
+        for j, preset in enumerate(presets):
             for i, dtype in enumerate(dtypes):
-                b = batch if preset == "vit_b32" else max(jax.device_count(), batch // 4)
-                feed = data_dir if (i == 0 and preset == "vit_b32") else None
-                start = time.perf_counter()
-                try:
-                    runs.append(measure(preset, dtype, b, repeats, feed))
-                except Exception as e:  # ViT-L/14 out of memory: report what was measured
-                    if preset == "vit_b32":
-                        raise
-                    print(f"{preset} {dtype}: skipped ({str(e).splitlines()[0][:200]})")
-                print(f"{preset} {dtype}: {time.perf_counter() - start:.0f} s", file=sys.stderr)
+                b = batch if j == 0 else max(jax.device_count(), batch // 4)
+                feed = data_dir if (i == 0 and j == 0) else None
+                with common.timer() as took:
+                    try:
+                        runs.append(measure(preset, dtype, b, repeats, feed))
+                    except Exception as e:  # ViT-L/14 out of memory: report what was measured
+                        if j == 0:
+                            raise
+                        print(f"{preset} {dtype}: skipped ({str(e).splitlines()[0][:200]})")
+                print(f"{preset} {dtype}: {took.s:.0f} s", file=sys.stderr)
     m = {"device_kind": dev.device_kind, "platform": dev.platform, "peak": peak, "runs": runs}
-    rep = build_report(m)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "accelerator.json").write_text(json.dumps(rep, indent=2, default=str))
+    return build_report(m)
+
+
+def figures(rep: dict) -> dict:
+    """The figures `benchmarks.run_all` spreads over processes."""
+    out = {}
+    for r in rep["runs"]:
+        name = f"{r['preset']} {r['dtype']}"
+        out[f"{name} step s"] = r["step_s"]
+        out.update({f"{name} fed {k} / pre-made": v for k, v in r["feed_ratio"].items()})
+    return out
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--small", action="store_true", help="batch 4, 2 rounds: a CPU run")
+    parser.add_argument("--batch", type=int, default=None, help="images per step")
+    parser.add_argument("--repeats", type=int, default=None, help="timed rounds")
+    parser.add_argument("--preset", nargs="+", default=None, help="CLIP presets (the first fed)")
+    common.add_output_args(parser)
+    args = parser.parse_args(argv)
+    presets = tuple(args.preset) if args.preset else None
+    rep = run(small=args.small, batch=args.batch, repeats=args.repeats, presets=presets)
     text = markdown(rep)
-    (out / "accelerator.md").write_text(text)
     print(text)
-    return rep
+    return common.finish(args, "accelerator", rep, text)
 
 
 if __name__ == "__main__":

@@ -7,17 +7,17 @@ Both frameworks get the same random weights (the transformers model's, converted
 first checks that they agree. Measured: forward (projected image embedding) and
 forward+backward (gradient of the mean squared embedding with respect to every vision-tower
 parameter). Each number is the median wall time of `--repeats` runs after one warm-up run
-(which includes JAX's compilation, reported separately). The last column is
-PyTorch time / JAX time: above 1 means JAX is faster.
+(which includes JAX's compilation, reported separately), the four timed round-robin. The
+last column is PyTorch time / JAX time: above 1 means JAX is faster.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import time
+import statistics
 
-from benchmarks.timing import median_time
+from benchmarks import common
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
@@ -49,17 +49,10 @@ def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 
     loss = lambda p, x: jnp.mean(clip.encode_image(p, config, x) ** 2)
     forward_backward = jax.jit(jax.value_and_grad(loss))
 
-    start = time.perf_counter()
-    ours = np.asarray(jax.block_until_ready(forward(vision, pixels_jax)))
-    compile_fwd = time.perf_counter() - start
-    start = time.perf_counter()
-    jax.block_until_ready(forward_backward(vision, pixels_jax))
-    compile_bwd = time.perf_counter() - start
-
-    jax_fwd = median_time(lambda: jax.block_until_ready(forward(vision, pixels_jax)), repeats)
-    jax_bwd = median_time(
-        lambda: jax.block_until_ready(forward_backward(vision, pixels_jax)), repeats
-    )
+    with common.timer() as compile_fwd:
+        ours = np.asarray(jax.block_until_ready(forward(vision, pixels_jax)))
+    with common.timer() as compile_bwd:
+        jax.block_until_ready(forward_backward(vision, pixels_jax))
 
     # ---------------------------------------------------------------- PyTorch
     def torch_forward():
@@ -72,9 +65,18 @@ def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 
         (out**2).mean().backward()
 
     reference = torch_forward().numpy()
-    torch_forward_backward()  # warm-up
-    torch_fwd = median_time(torch_forward, repeats)
-    torch_bwd = median_time(torch_forward_backward, repeats)
+    # Round-robin, after one warm-up round, so that load hits both frameworks alike.
+    wall, _ = common.interleaved(
+        {
+            "jax_fwd": lambda: jax.block_until_ready(forward(vision, pixels_jax)),
+            "jax_bwd": lambda: jax.block_until_ready(forward_backward(vision, pixels_jax)),
+            "torch_fwd": torch_forward,
+            "torch_bwd": torch_forward_backward,
+        },
+        repeats,
+        warmup=1,
+    )
+    t = {k: statistics.median(v) for k, v in wall.items()}
 
     return {
         "preset": preset,
@@ -84,9 +86,35 @@ def run(batch: int = 32, repeats: int = 3, preset: str = "vit_b32", seed: int = 
         "torch_threads": torch.get_num_threads(),
         "torch_attention": model.config._attn_implementation,
         "max_abs_diff": float(np.abs(ours - reference).max()),
-        "jax_compile_s": (compile_fwd, compile_bwd),
-        "forward_s": (jax_fwd, torch_fwd),
-        "forward_backward_s": (jax_bwd, torch_bwd),
+        "jax_compile_s": (compile_fwd.s, compile_bwd.s),
+        "forward_s": (t["jax_fwd"], t["torch_fwd"]),
+        "forward_backward_s": (t["jax_bwd"], t["torch_bwd"]),
+    }
+
+
+def markdown(r: dict) -> str:
+    lines = [
+        f"CLIP image tower {r['preset']}, batch {r['batch']}, median of {r['repeats']}; "
+        f"JAX on {r['jax_device']}, PyTorch {r['torch_threads']} threads "
+        f"({r['torch_attention']} attention); max abs(JAX - PyTorch) = {r['max_abs_diff']:.2e}; "
+        f"JAX compile: forward {r['jax_compile_s'][0]:.1f} s, "
+        f"forward+backward {r['jax_compile_s'][1]:.1f} s",
+        "",
+        "| pass | JAX ms | PyTorch ms | PyTorch / JAX |",
+        "|---|---|---|---|",
+    ]
+    for label, key in (("forward", "forward_s"), ("forward+backward", "forward_backward_s")):
+        jax_s, torch_s = r[key]
+        lines.append(
+            f"| {label} | {jax_s * 1e3:.1f} | {torch_s * 1e3:.1f} | {torch_s / jax_s:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def figures(r: dict) -> dict:
+    return {
+        "forward PyTorch / JAX": r["forward_s"][1] / r["forward_s"][0],
+        "forward+backward PyTorch / JAX": r["forward_backward_s"][1] / r["forward_backward_s"][0],
     }
 
 
@@ -95,22 +123,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--preset", default="vit_b32")
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
     r = run(args.batch, args.repeats, args.preset)
-    print(
-        f"CLIP image tower {r['preset']}, batch {r['batch']}, median of {r['repeats']}; "
-        f"JAX on {r['jax_device']}, PyTorch {r['torch_threads']} threads "
-        f"({r['torch_attention']} attention); max |JAX - PyTorch| = {r['max_abs_diff']:.2e}"
-    )
-    print(
-        f"JAX compile: forward {r['jax_compile_s'][0]:.1f} s, "
-        f"forward+backward {r['jax_compile_s'][1]:.1f} s"
-    )
-    print(f"{'':18} {'JAX ms':>10} {'PyTorch ms':>11} {'PyTorch/JAX':>12}")
-    for label, key in (("forward", "forward_s"), ("forward+backward", "forward_backward_s")):
-        jax_s, torch_s = r[key]
-        print(f"{label:18} {jax_s * 1e3:10.1f} {torch_s * 1e3:11.1f} {torch_s / jax_s:12.2f}")
-    return r
+    text = markdown(r)
+    print(text)
+    return common.finish(args, "clip_tower", r, text)
 
 
 if __name__ == "__main__":

@@ -28,9 +28,8 @@ import pathlib
 import re
 import subprocess
 import sys
-import time
 
-from benchmarks import compile_scan, timing
+from benchmarks import common, compile_scan
 from slapjax import files
 
 VMODULE = "cpu_compiler=1,thunk_emitter=1"
@@ -69,15 +68,13 @@ def _child(preset: str, remat: str | None) -> dict:
         overrides += ["model.scan_layers=True", f"model.remat={remat}"]
     _, clip_config, state, update = model_scale.setup(preset, overrides)
     shapes = model_scale.batch_shapes(clip_config, 2)
-    start = time.perf_counter()
-    lowered = jax.jit(update, donate_argnums=(0,)).lower(state, shapes, jax.random.key(0))
-    lower_s = time.perf_counter() - start
-    start = time.perf_counter()
-    compiled = lowered.compile()
-    compile_s = time.perf_counter() - start
+    with common.timer() as lower:
+        lowered = jax.jit(update, donate_argnums=(0,)).lower(state, shapes, jax.random.key(0))
+    with common.timer() as compile_time:
+        compiled = lowered.compile()
     return {
-        "lower_s": lower_s,
-        "compile_s": compile_s,
+        "lower_s": lower.s,
+        "compile_s": compile_time.s,
         "fusions": len(re.findall(r" fusion\(", compiled.as_text())),
     }
 
@@ -111,6 +108,34 @@ def _table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def run_report(*, presets=("vit_b32", "vit_l14_336"), remat=("none",)) -> dict:
+    """{"presets": {preset: {variant: figures}}, "loadavg", "machine"}, each variant measured
+    in its own process."""
+    results = {}
+    for preset in presets:
+        results[preset] = {"unrolled": measure(preset, None)}
+        for r in remat:
+            results[preset][compile_scan.variant_label(r)] = measure(preset, r)
+        print(f"{preset}: measured", flush=True)
+    return {"loadavg": common.loadavg(), "machine": common.machine(), "presets": results}
+
+
+def markdown(report: dict) -> str:
+    return (
+        f"```\n{_table(report['presets'])}\n```\n\n"
+        "passes: XLA's HLO optimisation; codegen: the rest of compile (kernel emission and "
+        "LLVM); kernels: distinct kernels compiled; reused: fusions served by an identical one\n"
+    )
+
+
+def figures(report: dict) -> dict:
+    return {
+        f"{preset} {label}: compile s": f["compile_s"]
+        for preset, variants in report["presets"].items()
+        for label, f in variants.items()
+    }
+
+
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["--child"]:
@@ -125,21 +150,11 @@ def main(argv=None) -> dict:
     )  # fmt: skip
     parser.add_argument("--out", default="runs/benchmarks/compile_breakdown.json")
     args = parser.parse_args(argv)
-    results = {}
-    for preset in args.presets:
-        results[preset] = {"unrolled": measure(preset, None)}
-        for remat in args.remat:
-            results[preset][compile_scan.variant_label(remat)] = measure(preset, remat)
-        print(f"{preset}: measured", flush=True)
-    print(_table(results))
-    print(
-        "passes: XLA's HLO optimisation; codegen: the rest of compile (kernel emission and "
-        "LLVM); kernels: distinct kernels compiled; reused: fusions served by an identical one"
-    )
+    results = run_report(presets=args.presets, remat=args.remat)
+    print(markdown(results))
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    report = {"loadavg": timing.loadavg(), **results}
-    files.atomic_write_text(out, json.dumps(report, indent=2) + "\n")
+    files.atomic_write_text(out, json.dumps(results, indent=2) + "\n")
     print(f"wrote {out}")
     return results
 

@@ -47,10 +47,9 @@ import functools
 import json
 import os
 import pathlib
-import platform
 import time
 
-from benchmarks import timing
+from benchmarks import common
 from slapjax import files
 
 
@@ -104,12 +103,12 @@ def _lower_and_compile(make_jitted, args, compile_repeats: int):
     lower_s, compile_s = [], []
     for _ in range(compile_repeats):
         jax.clear_caches()
-        start = time.perf_counter()
-        lowered = make_jitted().lower(*args)
-        lower_s.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        compiled = lowered.compile()
-        compile_s.append(time.perf_counter() - start)
+        with common.timer() as lower:
+            lowered = make_jitted().lower(*args)
+        with common.timer() as compile_time:
+            compiled = lowered.compile()
+        lower_s.append(lower.s)
+        compile_s.append(compile_time.s)
     memory = compiled.memory_analysis()
     figures = {
         "lower_s": min(lower_s),
@@ -179,7 +178,7 @@ def run_train(
             calls[label] = functools.partial(step, compiled, args)
             calls[label]()  # first call: allocations, not the step's cost
             print(f"{name}: {label} compiled in {figures[label]['compile_s']:.1f} s", flush=True)
-        _ratios(figures, *timing.interleaved(calls, repeats))
+        _ratios(figures, *common.interleaved(calls, repeats))
         results[name] = _entry("train", clip.preset(name), figures)
         del calls
     return results
@@ -272,7 +271,7 @@ def run(
             label: functools.partial(run_one, executables[label], p, pixels)
             for label, (_, p) in variants.items()
         }
-        _ratios(figures, *timing.interleaved(calls, repeats))
+        _ratios(figures, *common.interleaved(calls, repeats))
         results[name] = _entry("tower", config, figures)
         del executables, calls
     return results
@@ -299,6 +298,83 @@ def _table(results: dict) -> str:
                 f"{f['step_s'] * 1e3:8.0f} {f['step_cpu_s'] * 1e3:8.0f} {temp} {ratios}"
             )
     return "\n".join(lines)
+
+
+def run_report(
+    *,
+    presets=("vit_b32", "vit_l14"),
+    programs=("tower",),
+    batch: int | None = None,
+    repeats: int = 3,
+    compile_repeats: int = 2,
+    remat=("none",),
+    small: bool = False,
+    layers=None,
+    dtype: str = "float32",
+) -> dict:
+    """Every program's figures with the run's setting and machine: what `markdown` shows."""
+    import jax
+
+    batch = batch or (1 if small else 2)
+    load_before = common.loadavg()
+    start = time.perf_counter()
+    results = {}
+    for program in programs:
+        if program == "tower":
+            results[program] = run(
+                presets, batch, repeats, compile_repeats, remat, small, layers=layers
+            )
+        else:
+            results[program] = run_train(
+                presets, batch, repeats, compile_repeats, remat, dtype=dtype
+            )
+    return {
+        "batch": batch,
+        "repeats": repeats,
+        "compile_repeats": compile_repeats,
+        "dtype": dtype,
+        "small": small,
+        "device": str(jax.devices()[0]),
+        "cpus": os.cpu_count(),
+        "machine": common.machine(),
+        "loadavg_before": load_before,
+        "loadavg_after": common.loadavg(),
+        "wall_s": time.perf_counter() - start,
+        "programs": results,
+    }
+
+
+def markdown(report: dict) -> str:
+    what = {"tower": "E_V forward+backward", "train": "the train step (E_V trained)"}
+    lines = []
+    for program, results in report["programs"].items():
+        lines += [
+            f"{what[program]}, batch {report['batch']}, fastest of {report['repeats']} steps, "
+            f"on {report['device']} ({report['cpus']} CPUs, load "
+            f"{' '.join(report['loadavg_before'])} -> {' '.join(report['loadavg_after'])})"
+            f"{' [--small]' if report['small'] else ''}",
+            "",
+            "```",
+            _table(results),
+            "```",
+            "",
+        ]
+    lines.append(
+        "compile x, lower+c x: unrolled time / this variant's (compile alone, lower+compile); "
+        "step, cpu: this variant's step / unrolled step (wall, process CPU)"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def figures(report: dict) -> dict:
+    out = {}
+    for program, results in report["programs"].items():
+        for name, r in results.items():
+            for label, f in r["variants"].items():
+                if "step_ratio" in f:
+                    out[f"{program} {name} {label}: compile x"] = f["compile_speedup"]
+                    out[f"{program} {name} {label}: step ratio"] = f["step_ratio"]
+    return out
 
 
 def main(argv=None) -> dict:
@@ -328,51 +404,12 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if args.small and "train" in args.program:
         parser.error("--small shrinks the tower program only; the train step is the preset's")
-    batch = args.batch or (1 if args.small else 2)
-    load_before = timing.loadavg()
-    start = time.perf_counter()
-    programs = {}
-    for program in args.program:
-        if program == "tower":
-            programs[program] = run(
-                args.presets,
-                *(batch, args.repeats, args.compile_repeats, args.remat, args.small),
-                layers=args.layers,
-            )
-        else:
-            programs[program] = run_train(
-                args.presets,
-                *(batch, args.repeats, args.compile_repeats, args.remat),
-                dtype=args.dtype,
-            )
-    import jax
-
-    report = {
-        "batch": batch,
-        "repeats": args.repeats,
-        "compile_repeats": args.compile_repeats,
-        "dtype": args.dtype,
-        "small": args.small,
-        "device": str(jax.devices()[0]),
-        "cpus": os.cpu_count(),
-        "machine": platform.machine(),
-        "loadavg_before": load_before,
-        "loadavg_after": timing.loadavg(),
-        "wall_s": time.perf_counter() - start,
-        "programs": programs,
-    }
-    what = {"tower": "E_V forward+backward", "train": "the train step (E_V trained)"}
-    for program, results in programs.items():
-        print(
-            f"\n{what[program]}, batch {batch}, fastest of {args.repeats} steps, on "
-            f"{report['device']} ({report['cpus']} CPUs, load {' '.join(load_before)} -> "
-            f"{' '.join(report['loadavg_after'])}){' [--small]' if args.small else ''}"
-        )
-        print(_table(results))
-    print(
-        "compile x, lower+c x: unrolled time / this variant's (compile alone, lower+compile); "
-        "step, cpu: this variant's step / unrolled step (wall, process CPU)"
-    )
+    report = run_report(
+        presets=args.presets, programs=args.program, batch=args.batch, repeats=args.repeats,
+        compile_repeats=args.compile_repeats, remat=args.remat, small=args.small,
+        layers=args.layers, dtype=args.dtype,
+    )  # fmt: skip
+    print(markdown(report))
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     files.atomic_write_text(out, json.dumps(report, indent=2) + "\n")

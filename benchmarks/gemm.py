@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import common
 from benchmarks import train_step as ts
 
 
@@ -123,18 +124,55 @@ def report(r: dict) -> list[str]:
     return lines
 
 
-def main(argv=None) -> list[dict]:
+def run_recipes(recipes=("vit_b32", "synthetic"), *, batches=None, repeats: int = 15) -> dict:
+    """{"recipes": [run(recipe) for each]}: the form `benchmarks.run_all` reports."""
+    batches = batches or {}
+    return {"recipes": [run(r, batch=batches.get(r), repeats=repeats) for r in recipes]}
+
+
+def markdown(result: dict) -> str:
+    lines = [
+        "| recipe | matmul | pass | m x k x n | JAX GFLOP/s | PyTorch GFLOP/s | JAX / PyTorch |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for g in result["recipes"]:
+        for q in g["rows"]:
+            lines.append(
+                f"| {g['recipe']} | {q['name']} | {q['pass']} | {q['m']}x{q['k']}x{q['n']} | "
+                f"{q['flops'] / q['jax_s'] / 1e9:.0f} | {q['flops'] / q['torch_s'] / 1e9:.0f} "
+                f"| {q['jax_s'] / q['torch_s']:.2f} |"
+            )
+        lines.append(
+            f"| {g['recipe']} | one encoder layer (projections x4) | all | | | | "
+            f"**{g['jax_s'] / g['torch_s']:.2f}** |"
+        )
+    lines += [
+        "",
+        "`python -m benchmarks.gemm`: each matmul jitted alone in JAX and as `torch.matmul` "
+        "(transposes as views), float32, at the step's sizes (m = images x tokens), "
+        "fastest of the repeats.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def figures(result: dict) -> dict:
+    return {
+        f"{g['recipe']}: layer JAX / PyTorch": g["jax_s"] / g["torch_s"] for g in result["recipes"]
+    }
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--recipe", nargs="+", default=list(ts.RECIPES), choices=ts.RECIPES)
+    parser.add_argument("--recipe", nargs="+", default=list(ts.RECIPES[:2]), choices=ts.RECIPES)
     parser.add_argument("--batch", type=int, default=None, help="images per step")
     parser.add_argument("--repeats", type=int, default=15)
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
-    results = []
-    for recipe in args.recipe:
-        r = run(recipe, batch=args.batch, repeats=args.repeats)
+    batches = dict.fromkeys(args.recipe, args.batch) if args.batch else None
+    result = run_recipes(args.recipe, batches=batches, repeats=args.repeats)
+    for r in result["recipes"]:
         print("\n".join(report(r)), flush=True)
-        results.append(r)
-    return results
+    return common.finish(args, "gemm", result, markdown(result))
 
 
 if __name__ == "__main__":

@@ -20,35 +20,30 @@ input_pipeline.md under `--out`.
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import pathlib
-import platform
 import sys
 import tempfile
-import time
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests"))
-
-from data_pipeline import builder  # noqa: E402
-from slapjax import input_pipeline as ip  # noqa: E402
+from benchmarks import common
+from data_pipeline import builder, fake_scenes
+from slapjax import input_pipeline as ip
 
 
 def generate(root: pathlib.Path, *, takes: int, frames: int, tasks: int, image_size: int):
-    import scene_fixture  # the tests' writer of prepared scenes
-
+    """A TFDS dataset under `root` of `takes` fake scenes of noisy JPEGs (flat images would
+    decode unrealistically fast); returns what `builder.build` returns."""
     spec = [(f"bench_k{t % 2}_{t}", f"bench/{t % 2}", frames, tasks) for t in range(takes)]
-    scene_fixture.write_scenes(root / "data", spec, image_size=image_size, noise=40.0)
+    fake_scenes.write_scenes(root / "data", spec, image_size=image_size, noise=40.0)
     return builder.build(root / "data", root / "tfds")
 
 
 def time_source(data_dir, n: int) -> float:
     source = ip.data_source(data_dir)
     n = min(n, len(source))
-    start = time.perf_counter()
-    for i in range(n):
-        source[i]
-    return n / (time.perf_counter() - start)
+    with common.timer() as t:
+        for i in range(n):
+            source[i]
+    return n / t.s
 
 
 def time_loader(
@@ -74,24 +69,16 @@ def time_loader(
         process_count=1,
     )
     it = iter(loader)
-    start = time.perf_counter()
-    next(it)
-    first = time.perf_counter() - start
-    cpu = time.process_time()  # this process, every thread of it
-    start = time.perf_counter()
-    for _ in range(batches):
+    with common.timer() as first:
         next(it)
-    rate = batches * batch_size / (time.perf_counter() - start)
+    with common.timer() as rest:  # CPU time: this process, every thread of it
+        for _ in range(batches):
+            next(it)
+    rate = batches * batch_size / rest.s
     if stats is not None:
-        stats["main_cpu_ms_per_example"] = (
-            1e3 * (time.process_time() - cpu) / (batches * batch_size)
-        )
+        stats["main_cpu_ms_per_example"] = 1e3 * rest.cpu_s / (batches * batch_size)
     del it  # stops the worker processes
-    return first, rate
-
-
-def cores() -> int:
-    return len(os.sched_getaffinity(0))
+    return first.s, rate
 
 
 def markdown(result: dict) -> str:
@@ -118,6 +105,92 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run(
+    *,
+    data=None,
+    workers=None,
+    buffer: int = 2,
+    read_threads: int = 8,
+    batch_size: int = 32,
+    batches: int = 20,
+    repeats: int = 1,
+    takes: int = 4,
+    frames: int = 80,
+    tasks: int = 8,
+    image_size: int = 224,
+) -> dict:
+    """The data source's rate and the loader's at each worker count (default 0, 1, 2 and the
+    cores), on `data` or a generated dataset."""
+    workers = sorted(set(workers if workers is not None else [0, 1, 2, common.cores()]))
+    with tempfile.TemporaryDirectory() as tmp:
+        if data is None:
+            with common.timer() as t:
+                data = generate(
+                    pathlib.Path(tmp), takes=takes, frames=frames, tasks=tasks,
+                    image_size=image_size,
+                )  # fmt: skip
+            print(f"generated and built {takes * frames} examples in {t.s:.1f}s")
+            generated = True
+        else:
+            generated = False
+        table = ip.load_task_table(data)
+        dataset = (
+            f"dataset {ip.dataset_dir(data)}: image {table['image_size']}px, "
+            f"T={table['num_targets']}, batch {batch_size}"
+        )
+        if generated:
+            dataset = (
+                f"generated dataset: {takes * frames} examples, image "
+                f"{table['image_size']}px, T={table['num_targets']}"
+            )
+        print(dataset)
+        ratio = f"x w={workers[0]}"
+        print(f"{'stage':<28}{'first batch s':>14}{'examples/s':>12}{ratio:>8}{'main ms/ex':>12}")
+        before = common.loadavg()[0]
+        source_rate = max(time_source(data, batches * batch_size) for _ in range(repeats))
+        print(f"{'data source (1 thread)':<28}{'':>14}{source_rate:>12.0f}")
+        rows = []
+        for w in workers:
+            runs = []
+            for _ in range(repeats):
+                stats = {}
+                first, rate = time_loader(
+                    data, batch_size=batch_size, batches=batches, workers=w, buffer=buffer,
+                    read_threads=read_threads, stats=stats,
+                )  # fmt: skip
+                runs.append({"workers": w, "first_batch_s": first, "rate": rate, **stats})
+            best = max(runs, key=lambda r: r["rate"])
+            best["ratio"] = best["rate"] / (rows[0]["rate"] if rows else best["rate"])
+            rows.append(best)
+            stage = f"loader, worker_count={w}"
+            print(
+                f"{stage:<28}{best['first_batch_s']:>14.2f}{best['rate']:>12.0f}"
+                f"{best['ratio']:>7.2f}x{best['main_cpu_ms_per_example']:>12.2f}"
+            )
+        after = common.loadavg()[0]
+    return {
+        "setup": {
+            "batch_size": batch_size,
+            "batches": batches,
+            "buffer": buffer,
+            "read_threads": read_threads,
+            "repeats": repeats,
+            "workers": workers,
+        },
+        "dataset": dataset,
+        "machine": common.machine(),
+        "loadavg": [before, after],
+        "source_rate": source_rate,
+        "rows": rows,
+    }
+
+
+def figures(result: dict) -> dict:
+    out = {"data source examples/s": result["source_rate"]}
+    out.update({f"loader w={r['workers']} examples/s": r["rate"] for r in result["rows"]})
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=None, help="a built TFDS dataset (default: generate one)")
@@ -134,88 +207,22 @@ def main(argv=None) -> int:
     parser.add_argument("--frames", type=int, default=None, help="default 80 (--small: 40)")
     parser.add_argument("--tasks", type=int, default=8)
     parser.add_argument("--image-size", type=int, default=224)
-    parser.add_argument("--out", default="runs/benchmarks", help="folder for the .json and .md")
+    common.add_output_args(parser)
     args = parser.parse_args(argv)
-    workers = sorted(set(args.workers if args.workers is not None else [0, 1, 2, cores()]))
-    batches = args.batches or (6 if args.small else 20)
-    frames = args.frames or (40 if args.small else 80)
-
-    with tempfile.TemporaryDirectory() as tmp:
-        if args.data is None:
-            start = time.perf_counter()
-            data = generate(
-                pathlib.Path(tmp),
-                takes=args.takes,
-                frames=frames,
-                tasks=args.tasks,
-                image_size=args.image_size,
-            )
-            print(
-                f"generated and built {args.takes * frames} examples in "
-                f"{time.perf_counter() - start:.1f}s"
-            )
-        else:
-            data = args.data
-        table = ip.load_task_table(data)
-        dataset = (
-            f"dataset {ip.dataset_dir(data)}: image {table['image_size']}px, "
-            f"T={table['num_targets']}, batch {args.batch_size}"
-        )
-        if args.data is None:
-            dataset = (
-                f"generated dataset: {args.takes * frames} examples, image "
-                f"{table['image_size']}px, T={table['num_targets']}"
-            )
-        print(dataset)
-        ratio = f"x w={workers[0]}"
-        print(f"{'stage':<28}{'first batch s':>14}{'examples/s':>12}{ratio:>8}{'main ms/ex':>12}")
-        before = os.getloadavg()[0]
-        source_rate = max(time_source(data, batches * args.batch_size) for _ in range(args.repeats))
-        print(f"{'data source (1 thread)':<28}{'':>14}{source_rate:>12.0f}")
-        rows = []
-        for w in workers:
-            runs = []
-            for _ in range(args.repeats):
-                stats = {}
-                first, rate = time_loader(
-                    data,
-                    batch_size=args.batch_size,
-                    batches=batches,
-                    workers=w,
-                    buffer=args.buffer,
-                    read_threads=args.read_threads,
-                    stats=stats,
-                )
-                runs.append({"workers": w, "first_batch_s": first, "rate": rate, **stats})
-            best = max(runs, key=lambda r: r["rate"])
-            best["ratio"] = best["rate"] / (rows[0]["rate"] if rows else best["rate"])
-            rows.append(best)
-            stage = f"loader, worker_count={w}"
-            print(
-                f"{stage:<28}{best['first_batch_s']:>14.2f}{best['rate']:>12.0f}"
-                f"{best['ratio']:>7.2f}x{best['main_cpu_ms_per_example']:>12.2f}"
-            )
-        after = os.getloadavg()[0]
-    result = {
-        "setup": {
-            "batch_size": args.batch_size,
-            "batches": batches,
-            "buffer": args.buffer,
-            "read_threads": args.read_threads,
-            "repeats": args.repeats,
-            "workers": workers,
-        },
-        "dataset": dataset,
-        "machine": {"cores": cores(), "python": platform.python_version()},
-        "loadavg": [round(before, 2), round(after, 2)],
-        "source_rate": source_rate,
-        "rows": rows,
-    }
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "input_pipeline.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "input_pipeline.md").write_text(markdown(result))
-    print(f"wrote {out / 'input_pipeline.md'} and {out / 'input_pipeline.json'}")
+    result = run(
+        data=args.data,
+        workers=args.workers,
+        buffer=args.buffer,
+        read_threads=args.read_threads,
+        batch_size=args.batch_size,
+        batches=args.batches or (6 if args.small else 20),
+        repeats=args.repeats,
+        takes=args.takes,
+        frames=args.frames or (40 if args.small else 80),
+        tasks=args.tasks,
+        image_size=args.image_size,
+    )
+    common.finish(args, "input_pipeline", result, markdown(result))
     return 0
 
 

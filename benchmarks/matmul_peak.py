@@ -17,12 +17,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.timing import wall_times
+from benchmarks import common
 
 
 def _best(fn, repeats: int) -> float:
     # The fastest repeat: the peak is what the machine can do, not what the load left.
-    times = wall_times(fn, repeats)
+    times = common.wall_times(fn, repeats)
     return min(times), statistics.median(times)
 
 
@@ -46,16 +46,33 @@ def run(n: int = 2048, repeats: int = 5, dtypes=("float32", "bfloat16")) -> dict
     return out
 
 
+def markdown(r: dict) -> str:
+    lines = [
+        f"matmul {r['n']}x{r['n']}, fastest (median) of {r['repeats']}, GFLOP/s:",
+        "",
+        "| product | GFLOP/s |",
+        "|---|---|",
+    ]
+    for key in ("jax_float32", "jax_bfloat16", "numpy_float32"):
+        if key in r:
+            lines.append(f"| {key} | {r[key] / 1e9:.1f} ({r[key + '_median'] / 1e9:.1f}) |")
+    return "\n".join(lines) + "\n"
+
+
+def figures(r: dict) -> dict:
+    return {f"{k} GFLOP/s": r[k] / 1e9 for k in ("jax_float32", "jax_bfloat16", "numpy_float32")}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--n", type=int, default=2048)
     parser.add_argument("--repeats", type=int, default=5)
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
     r = run(args.n, args.repeats)
-    print(f"matmul {r['n']}x{r['n']}, best (median) of {r['repeats']}, GFLOP/s:")
-    for key in ("jax_float32", "jax_bfloat16", "numpy_float32"):
-        print(f"  {key:<16}{r[key] / 1e9:8.1f} ({r[key + '_median'] / 1e9:.1f})")
-    return r
+    text = markdown(r)
+    print(text)
+    return common.finish(args, "matmul_peak", r, text)
 
 
 if __name__ == "__main__":

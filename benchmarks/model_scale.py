@@ -1,7 +1,9 @@
 """Model scale on fake CPU devices: per-device memory of the ViT-L/14 step, bf16 step time.
 
-    XLA_FLAGS=--xla_force_host_platform_device_count=8 \\
-        .venv/bin/python -m benchmarks.model_scale [--preset vit_l14_336] [--skip-time]
+    .venv/bin/python -m benchmarks.model_scale [--preset vit_l14_336] [--skip-time]
+
+On fewer than 8 devices it runs itself again on 8 fake CPU devices
+(XLA_FLAGS=--xla_force_host_platform_device_count=8).
 
 1. Peak memory per device of the ViT-L/14 (336 px) train step, E_V trained, scanned towers,
    one image per device, from the compiled step's memory analysis (arguments + outputs +
@@ -15,12 +17,12 @@
 from __future__ import annotations
 
 import argparse
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks import common
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax import model, sharding, train_step
@@ -135,43 +137,90 @@ def random_batch(clip_config, batch: int, r: np.random.Generator) -> dict:
 def step_time(preset: str, dtype: str, batch: int, repeats: int) -> float:
     config, clip_config, state, update = setup(preset, [f"model.dtype={dtype}"])
     r = np.random.default_rng(0)
-    real, b = random_state(state, r), random_batch(clip_config, batch, r)
+    box = [random_state(state, r)]
+    b = random_batch(clip_config, batch, r)
     fn = jax.jit(update)
     rng = jax.random.key(0)
-    real, m = fn(real, b, rng)
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        real, m = fn(real, b, rng)
+
+    def step():
+        box[0], m = fn(box[0], b, rng)
         jax.block_until_ready(m)
-        times.append(time.perf_counter() - t0)
-    return min(times)
+
+    return common.fastest_time(step, repeats, warmup=1)
 
 
-def main(argv=None) -> None:
+def run(
+    *,
+    preset: str = "vit_l14_336",
+    skip_time: bool = False,
+    repeats: int = 3,
+    time_preset: str = "vit_b32",
+    time_batch: int = 4,
+) -> dict:
+    """Peak bytes per device on each mesh and remat policy; the bf16/f32 step times. Needs 8
+    devices: without them it runs itself in a subprocess on 8 fake CPU devices."""
+    if jax.device_count() != 8:
+        argv = ["benchmarks.model_scale", "--preset", preset, "--repeats", str(repeats)]
+        argv += ["--time-preset", time_preset, "--time-batch", str(time_batch), "--out", ""]
+        argv += ["--skip-time"] if skip_time else []
+        env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=8", "JAX_PLATFORMS": "cpu"}
+        return common.over_processes(argv, 1, env=env)[0]
+    out = {"preset": preset, "dp_bytes": peak_bytes(preset, (8, 1), "none")}
+    out["fsdp_bytes"] = {r: peak_bytes(preset, (1, 8), r) for r in ("none", "full", "dots")}
+    if not skip_time:
+        with jax.default_device(jax.devices()[0]):
+            out["time_preset"], out["time_batch"] = time_preset, time_batch
+            out["float32_s"] = step_time(time_preset, "float32", time_batch, repeats)
+            out["bfloat16_s"] = step_time(time_preset, "bfloat16", time_batch, repeats)
+    return out
+
+
+def markdown(r: dict) -> str:
+    gib = 2**30
+    dp = r["dp_bytes"]
+    lines = [
+        f"{r['preset']} step, peak memory per device of 8: (8, 1) mesh {dp / gib:.2f} GiB",
+        "",
+        "| mesh (data, fsdp) | remat | GiB per device | x less than (8, 1) |",
+        "|---|---|---|---|",
+        f"| (8, 1) | none | {dp / gib:.2f} | 1.00 |",
+    ]
+    for remat, b in r["fsdp_bytes"].items():
+        lines.append(f"| (1, 8) | {remat} | {b / gib:.2f} | {dp / b:.2f} |")
+    if "float32_s" in r:
+        lines += [
+            "",
+            f"{r['time_preset']} step on this CPU, batch {r['time_batch']}: float32 "
+            f"{r['float32_s']:.2f} s, bfloat16 {r['bfloat16_s']:.2f} s "
+            f"(bf16/f32 = {r['bfloat16_s'] / r['float32_s']:.2f})",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def figures(r: dict) -> dict:
+    out = {f"(1, 8) remat={k}: x less than (8, 1)": r["dp_bytes"] / v
+           for k, v in r["fsdp_bytes"].items()}  # fmt: skip
+    if "float32_s" in r:
+        out["bf16 / f32 step"] = r["bfloat16_s"] / r["float32_s"]
+    return out
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--preset", default="vit_l14_336")
     parser.add_argument("--skip-time", action="store_true")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--time-preset", default="vit_b32", help="the bf16/f32 step's preset")
+    parser.add_argument("--time-batch", type=int, default=4)
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
-    n = jax.device_count()
-    if n != 8:
-        raise SystemExit(f"needs 8 devices (XLA_FLAGS=...device_count=8), found {n}")
-    gib = 2**30
-    dp = peak_bytes(args.preset, (8, 1), "none")
-    print(f"{args.preset} step, per device: (8,1) {dp / gib:.2f} GiB", flush=True)
-    fs = {remat: peak_bytes(args.preset, (1, 8), remat) for remat in ("none", "full", "dots")}
-    for remat, b in fs.items():
-        print(f"  (1,8) remat={remat}: {b / gib:.2f} GiB ({dp / b:.2f}x less than (8,1))")
-    if not args.skip_time:
-        with jax.default_device(jax.devices()[0]):
-            f32 = step_time("vit_b32", "float32", 4, args.repeats)
-            bf16 = step_time("vit_b32", "bfloat16", 4, args.repeats)
-        print(
-            f"vit_b32 step on this CPU: float32 {f32:.2f} s, bfloat16 {bf16:.2f} s "
-            f"(bf16/f32 = {bf16 / f32:.2f})"
-        )
+    r = run(
+        preset=args.preset, skip_time=args.skip_time, repeats=args.repeats,
+        time_preset=args.time_preset, time_batch=args.time_batch,
+    )  # fmt: skip
+    text = markdown(r)
+    print(text)
+    return common.finish(args, "model_scale", r, text)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from benchmarks import common
 from benchmarks import train_step as ts
 from slapjax import train_step
 
@@ -126,14 +127,37 @@ def report(r: dict) -> list[str]:
     return lines
 
 
+def markdown(r: dict) -> str:
+    lines = ["| update | time | GB/s at one pass | x the fused |", "|---|---|---|---|"]
+    fused = r["times"]["fused (slapjax.optim)"]
+    for name, t in r["times"].items():
+        lines.append(
+            f"| {name} | {t * 1e3:.1f} ms | {7 * 4 * r['params'] / t / 1e9:.1f} | {t / fused:.2f} |"
+        )
+    lines += [
+        "",
+        f"`python -m benchmarks.optimizer --recipe {r['recipe']}`: clipping plus AdamW over "
+        f"{r['params'] / 1e6:.1f}M parameters with the same gradients, fastest of "
+        f"{r['repeats']}; one pass = reading param, grad and both moments and writing param "
+        "and moments once.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def figures(r: dict) -> dict:
+    fused = r["times"]["fused (slapjax.optim)"]
+    return {f"{name} / fused": t / fused for name, t in r["times"].items()}
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--recipe", default="vit_b32", choices=ts.RECIPES)
     parser.add_argument("--repeats", type=int, default=9)
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
     r = run(args.recipe, repeats=args.repeats)
     print("\n".join(report(r)), flush=True)
-    return r
+    return common.finish(args, "optimizer", r, markdown(r))
 
 
 if __name__ == "__main__":

@@ -20,19 +20,17 @@ from __future__ import annotations
 import argparse
 import fractions
 import hashlib
-import json
 import os
 import pathlib
-import platform
 import shutil
 import subprocess
 import sys
 import tempfile
-import time
 
 import av
 import numpy as np
 
+from benchmarks import common
 from data_pipeline import egoexo_layout as layout
 from data_pipeline import egoexo_writer as writer
 
@@ -41,10 +39,6 @@ STATIONS = 5
 STAND_S, WALK_S = 4.0, 1.5
 TRAJ_RATE_HZ = 100.0
 HEAD_HEIGHT = 1.55
-
-
-def cores() -> int:
-    return len(os.sched_getaffinity(0))
 
 
 # ----------------------------------------------------------------------------
@@ -174,12 +168,12 @@ def run_prepare(root, out, *extra) -> tuple[float, float, str]:
     """
     command = [sys.executable, "-m", "data_pipeline", "prepare", "--root", str(root)]
     with tempfile.TemporaryFile("w+") as stdout, tempfile.TemporaryFile("w+") as stderr:
-        start = time.perf_counter()
-        proc = subprocess.Popen(
-            [*command, "--out", str(out), *extra], cwd=REPO, stdout=stdout, stderr=stderr
-        )
-        _, status, usage = os.wait4(proc.pid, 0)
-        seconds = time.perf_counter() - start
+        with common.timer() as t:
+            proc = subprocess.Popen(
+                [*command, "--out", str(out), *extra], cwd=REPO, stdout=stdout, stderr=stderr
+            )
+            _, status, usage = os.wait4(proc.pid, 0)
+        seconds = t.s
         proc.returncode = os.waitstatus_to_exitcode(status)
         stdout.seek(0)
         stderr.seek(0)
@@ -263,6 +257,51 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run(
+    *,
+    small: bool = False,
+    takes: int | None = None,
+    seconds: float | None = None,
+    fps: float = 30.0,
+    size: int | None = None,
+    jobs=None,
+    repeats: int = 1,
+) -> dict:
+    """Generates the takes and times `prepare` at each `jobs` (default 1, 2 and the cores)."""
+    takes = takes or (4 if small else 12)
+    seconds = seconds or (8.0 if small else 30.0)
+    size = size or (224 if small else 448)
+    jobs = sorted(set(jobs or [1, 2, common.cores()]))
+    with tempfile.TemporaryDirectory(prefix="prepare-scale-") as tmp:
+        tmp = pathlib.Path(tmp)
+        with common.timer() as t:
+            frames, mbps = generate(tmp / "root", takes=takes, seconds=seconds, fps=fps, size=size)
+        print(f"generated {takes} takes of {frames} frames in {t.s:.1f}s")
+        before = common.loadavg()[0]
+        result = measure(tmp / "root", tmp, takes=takes, jobs=jobs, repeats=repeats)
+        after = common.loadavg()[0]
+    return {
+        "setup": {
+            "takes": takes,
+            "seconds": seconds,
+            "fps": fps,
+            "size": size,
+            "frames_per_take": frames,
+            "video_mbps": round(mbps, 2),
+            "jobs": jobs,
+            "repeats": repeats,
+        },
+        "machine": common.machine(),
+        "loadavg": [before, after],
+        **result,
+    }
+
+
+def figures(result: dict) -> dict:
+    return {f"jobs={r['jobs']} / jobs={result['rows'][0]['jobs']}": r["ratio_to_jobs1"]
+            for r in result["rows"]}  # fmt: skip
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", action="store_true", help="4 takes of 8 s at 224 px")
@@ -272,48 +311,15 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, default=None, help="default 448 (--small: 224)")
     parser.add_argument("--jobs", type=int, nargs="+", default=None, help="default 1 2 CORES")
     parser.add_argument("--repeats", type=int, default=1)
-    parser.add_argument("--out", default="runs/benchmarks", help="folder for the .json and .md")
+    common.add_output_args(parser)
     args = parser.parse_args(argv)
-    small = args.small
-    takes = args.takes or (4 if small else 12)
-    seconds = args.seconds or (8.0 if small else 30.0)
-    size = args.size or (224 if small else 448)
-    jobs = sorted(set(args.jobs or [1, 2, cores()]))
-
-    with tempfile.TemporaryDirectory(prefix="prepare-scale-") as tmp:
-        tmp = pathlib.Path(tmp)
-        start = time.perf_counter()
-        frames, mbps = generate(tmp / "root", takes=takes, seconds=seconds, fps=args.fps, size=size)
-        print(f"generated {takes} takes of {frames} frames in {time.perf_counter() - start:.1f}s")
-        before = os.getloadavg()[0]
-        result = measure(tmp / "root", tmp, takes=takes, jobs=jobs, repeats=args.repeats)
-        after = os.getloadavg()[0]
-    result = {
-        "setup": {
-            "takes": takes,
-            "seconds": seconds,
-            "fps": args.fps,
-            "size": size,
-            "frames_per_take": frames,
-            "video_mbps": round(mbps, 2),
-            "jobs": jobs,
-            "repeats": args.repeats,
-        },
-        "machine": {
-            "cores": cores(),
-            "cpu": platform.processor() or platform.machine(),
-            "python": platform.python_version(),
-        },
-        "loadavg": [round(before, 2), round(after, 2)],
-        **result,
-    }
+    result = run(
+        small=args.small, takes=args.takes, seconds=args.seconds, fps=args.fps, size=args.size,
+        jobs=args.jobs, repeats=args.repeats,
+    )  # fmt: skip
     table = markdown(result)
     print(table, end="")
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "prepare_scale.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "prepare_scale.md").write_text(table)
-    print(f"wrote {out / 'prepare_scale.md'} and {out / 'prepare_scale.json'}")
+    common.finish(args, "prepare_scale", result, table)
     return 0 if result["identical"] else 1
 
 

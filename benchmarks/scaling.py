@@ -25,7 +25,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BATCH = 16
 
 
-def worker(steps: int) -> None:
+def worker(steps: int, recipe: str = "synthetic") -> None:
     from slapjax import train
 
     train.maybe_initialize_distributed()
@@ -33,7 +33,7 @@ def worker(steps: int) -> None:
 
     from benchmarks import train_step as ts
 
-    setup = ts.make_setup("synthetic")
+    setup = ts.make_setup(recipe)
     grouped, _ = ts.make_batches(setup, BATCH)
     step = ts.StepFn(setup)
     # Each process contributes its own rows of the global batch, as the trainer's loaders do.
@@ -83,9 +83,11 @@ def run(
     distributed: bool = True,
     jobs: int = 2,
     timeout: int = 600,
+    recipe: str = "synthetic",
 ):
     """Rows {label, devices, processes, losses, max_abs_diff}; `jobs` subprocesses at a time."""
     cmd = [sys.executable, "-m", "benchmarks.scaling", "--worker", "--steps", str(steps)]
+    cmd += ["--recipe", recipe]
 
     def spawn(n, **extra):
         return subprocess.Popen(
@@ -127,6 +129,21 @@ def report(rows, atol: float) -> list[str]:
     return lines
 
 
+def run_report(atol: float = 1e-5, **kwargs) -> dict:
+    """`run`'s rows with the tolerance they are judged by: the form `benchmarks.run_all`
+    reports."""
+    rows = run(**kwargs)
+    return {"rows": rows, "atol": atol, "ok": all(r["max_abs_diff"] <= atol for r in rows)}
+
+
+def markdown(result: dict) -> str:
+    return "\n".join(["```", *report(result["rows"], result["atol"]), "```"]) + "\n"
+
+
+def figures(result: dict) -> dict:
+    return {f"{r['label']}: max abs loss diff": r["max_abs_diff"] for r in result["rows"]}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4, 8])
@@ -134,12 +151,13 @@ def main(argv=None):
     parser.add_argument("--atol", type=float, default=1e-5)
     parser.add_argument("--no-distributed", action="store_true")
     parser.add_argument("--jobs", type=int, default=2, help="subprocesses at a time")
+    parser.add_argument("--recipe", default="synthetic", help="benchmarks.train_step's recipe")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
-        worker(args.steps)
+        worker(args.steps, args.recipe)
         return None
-    rows = run(args.devices, args.steps, not args.no_distributed, args.jobs)
+    rows = run(args.devices, args.steps, not args.no_distributed, args.jobs, recipe=args.recipe)
     print("\n".join(report(rows, args.atol)))
     if any(r["max_abs_diff"] > args.atol for r in rows):
         sys.exit(1)

@@ -28,12 +28,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
-import contextlib
 import io
 import json
 import os
 import pathlib
-import platform
 import re
 import signal
 import subprocess
@@ -44,6 +42,8 @@ import time
 import httpx
 import numpy as np
 from PIL import Image
+
+from benchmarks import common
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 TASKS = [
@@ -92,12 +92,7 @@ def direct_predictor(export: str, image: bytes, tasks: list[str], threads: int):
         predictor.predict(array, tasks)
 
     def timed(repeats: int) -> list[float]:
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            predictor.predict(array, tasks)
-            times.append(time.perf_counter() - start)
-        return times
+        return common.wall_times(lambda: predictor.predict(array, tasks), repeats)
 
     return timed
 
@@ -261,10 +256,12 @@ def batches(url: str) -> tuple[float, float]:
 
 
 def markdown(result: dict) -> str:
-    load = ", ".join(f"{v:.1f}" for v in result["loadavg_before"][:1] + result["loadavg_after"][:1])
+    load = f"{result['loadavg_before'][0]}, {result['loadavg_after'][0]}"
+    m = result["machine"]
     lines = [
         f"Export `{result['export']}` ({result['image_size']} px, {result['tasks_per_request']} "
-        f"tasks a request), {result['machine']}, torch threads {result['threads']}, "
+        f"tasks a request), {m['cores']} CPU cores ({m['cpu']}), "
+        f"torch threads {result['threads']}, "
         f"--max-wait-ms {result['max_wait_ms']:g}; best of {result['rounds']} rounds; "
         f"load average before, after: {load}.",
         "",
@@ -294,31 +291,30 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def machine() -> str:
-    model = platform.processor()
-    with contextlib.suppress(OSError):
-        names = re.findall(r"model name\s*:\s*(.+)", pathlib.Path("/proc/cpuinfo").read_text())
-        model = names[0].strip() if names else model
-    return f"{os.cpu_count()} CPU cores ({model or platform.machine()})"
+# What `main` takes by default: the settings of the figures in BENCHMARKS.md.
+DEFAULTS = dict(
+    concurrency=[1, 8, 32], requests=1000, seconds=10.0, rounds=3, tasks=4, images=16,
+    threads=1, max_wait_ms=5.0, direct_calls=200,
+)  # fmt: skip
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
+    d = DEFAULTS
     parser.add_argument("--export", required=True, help="export folder (see above)")
-    parser.add_argument("--concurrency", type=int, nargs="+", default=[1, 8, 32])
-    parser.add_argument("--requests", type=int, default=1000, help="per run, at most")
-    parser.add_argument("--seconds", type=float, default=10.0, help="per run, at most")
-    parser.add_argument("--rounds", type=int, default=3, help="runs of each setting; best kept")
-    parser.add_argument("--tasks", type=int, default=4, help="task strings per request")
-    parser.add_argument("--images", type=int, default=16, help="distinct images sent")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads, server and direct")
-    parser.add_argument("--max-wait-ms", type=float, default=5.0)
-    parser.add_argument("--direct-calls", type=int, default=200, help="per round")
-    parser.add_argument("--out", default="runs/serve_load", help="folder for the .md and .json")
+    parser.add_argument("--concurrency", type=int, nargs="+", default=d["concurrency"])
+    parser.add_argument("--requests", type=int, default=d["requests"], help="per run, at most")
+    parser.add_argument("--seconds", type=float, default=d["seconds"], help="per run, at most")
+    parser.add_argument("--rounds", type=int, default=d["rounds"], help="runs of each; best kept")
+    parser.add_argument("--tasks", type=int, default=d["tasks"], help="task strings per request")
+    parser.add_argument("--images", type=int, default=d["images"], help="distinct images sent")
+    parser.add_argument("--threads", type=int, default=d["threads"], help="torch threads")
+    parser.add_argument("--max-wait-ms", type=float, default=d["max_wait_ms"])
+    parser.add_argument("--direct-calls", type=int, default=d["direct_calls"], help="per round")
+    common.add_output_args(parser, out="runs/serve_load")
     args = parser.parse_args(argv)
-
     export = pathlib.Path(args.export)
     if not (export / "manifest.json").is_file():
         print(
@@ -327,6 +323,22 @@ def main(argv=None) -> int:
             file=sys.stderr,
         )
         return 2
+    options = {k: getattr(args, k) for k in DEFAULTS}
+    result = run(str(export), **options)
+    table = markdown(result)
+    print()
+    print(table)
+    common.finish(args, "serve_load", result, table)
+    return 0
+
+
+def run(export: str, **options) -> dict:
+    """The load test of `export` (options: `DEFAULTS`' names); the result `markdown` shows."""
+    unknown = sorted(set(options) - set(DEFAULTS))
+    if unknown:
+        raise TypeError(f"unknown serve_load options {unknown}; known: {sorted(DEFAULTS)}")
+    args = argparse.Namespace(**{**DEFAULTS, **options})
+    export = pathlib.Path(export)
     size = json.loads((export / "preprocess.json").read_text())["image_size"]
     images = make_images(size, args.images)
     rng = np.random.default_rng(1)
@@ -335,7 +347,7 @@ def main(argv=None) -> int:
         json.dumps({"image": base64.b64encode(img).decode(), "tasks": tasks}).encode()
         for img, tasks in zip(images, task_lists, strict=True)
     ]
-    load_before = os.getloadavg()
+    load_before = common.loadavg()
     direct_timed = direct_predictor(str(export), images[0], task_lists[0], args.threads)
 
     # Both servers run for the whole test (an idle one costs nothing); every round times the
@@ -364,7 +376,7 @@ def main(argv=None) -> int:
                     best["direct"] = direct
                 for concurrency in args.concurrency:
                     for batching, server in servers.items():
-                        row = run(server, bodies, batching, concurrency, args)
+                        row = run_setting(server, bodies, batching, concurrency, args)
                         key = (batching, concurrency)
                         if key not in best or row["throughput_rps"] > best[key]["throughput_rps"]:
                             best[key] = row
@@ -390,25 +402,21 @@ def main(argv=None) -> int:
         "threads": args.threads,
         "max_wait_ms": args.max_wait_ms,
         "rounds": args.rounds,
-        "machine": machine(),
+        "machine": common.machine(),
         "loadavg_before": load_before,
-        "loadavg_after": os.getloadavg(),
+        "loadavg_after": common.loadavg(),
         "direct": direct,
         "rows": rows,
         "ratios": ratios,
     }
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "serve_load.json").write_text(json.dumps(result, indent=2) + "\n")
-    table = markdown(result)
-    (out / "serve_load.md").write_text(table)
-    print()
-    print(table)
-    print(f"wrote {out / 'serve_load.md'} and {out / 'serve_load.json'}")
-    return 0
+    return result
 
 
-def run(server: ServerProcess, bodies, batching: str, concurrency: int, args) -> dict:
+def figures(result: dict) -> dict:
+    return {k: v for k, v in result["ratios"].items() if k != "concurrency"}
+
+
+def run_setting(server: ServerProcess, bodies, batching: str, concurrency: int, args) -> dict:
     """One bounded run against one server; its row of the table."""
     count, images_in = batches(server.url)
     latencies, errors, wall = asyncio.run(

@@ -25,6 +25,7 @@ import os
 import jax
 import numpy as np
 
+from benchmarks import common
 from benchmarks import train_step as ts
 
 
@@ -276,21 +277,43 @@ def report(r: dict) -> list[str]:
     return lines
 
 
-def main(argv=None) -> list[dict]:
+def run_recipes(recipes=("vit_b32", "synthetic"), *, batch=None, repeats=3, phases=True):
+    """{"recipes": [run(...) for each recipe]}: the form `benchmarks.run_all` reports."""
+    results = []
+    for recipe in recipes:
+        setup = ts.make_setup(recipe)
+        grouped, _ = ts.make_batches(setup, batch or ts.DEFAULT_BATCH[recipe])
+        results.append(run(setup, grouped, repeats=repeats, phases=phases))
+        print("\n".join(report(results[-1])), flush=True)
+    return {"recipes": results}
+
+
+def markdown(result: dict) -> str:
+    return "```\n" + "\n".join(line for r in result["recipes"] for line in report(r)) + "\n```\n"
+
+
+def figures(result: dict) -> dict:
+    out = {}
+    for r in result["recipes"]:
+        out[f"{r['recipe']}: JAX step s"] = r["jax_s"]
+        out[f"{r['recipe']}: PyTorch step s (foreach)"] = r["torch_s"]
+        out[f"{r['recipe']}: PyTorch step s (fused)"] = r["torch_fused_s"]
+        out[f"{r['recipe']}: JAX / PyTorch"] = r["jax_s"] / r["torch_best_s"]
+    return out
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--recipe", nargs="+", default=list(ts.RECIPES), choices=ts.RECIPES)
+    parser.add_argument("--recipe", nargs="+", default=list(ts.RECIPES[:2]), choices=ts.RECIPES)
     parser.add_argument("--batch", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-phases", action="store_true", help="time only the whole steps")
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
-    results = []
-    for recipe in args.recipe:
-        setup = ts.make_setup(recipe)
-        grouped, _ = ts.make_batches(setup, args.batch or ts.DEFAULT_BATCH[recipe])
-        r = run(setup, grouped, repeats=args.repeats, phases=not args.no_phases)
-        print("\n".join(report(r)), flush=True)
-        results.append(r)
-    return results
+    result = run_recipes(
+        args.recipe, batch=args.batch, repeats=args.repeats, phases=not args.no_phases
+    )
+    return common.finish(args, "torch_step", result, markdown(result))
 
 
 if __name__ == "__main__":

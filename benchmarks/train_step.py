@@ -40,16 +40,17 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from benchmarks import timing
+from benchmarks import common
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax import model, train_step
 
-RECIPES = ("vit_b32", "synthetic")
+RECIPES = ("vit_b32", "synthetic", "tiny")
 # Task slots per image (T) and default images per step, per recipe. Ego-Exo4D cooking takes
-# have roughly 8 to 16 keysteps; the synthetic kitchens 6 to 12 (data_pipeline.synth).
-TASK_SLOTS = {"vit_b32": 12, "synthetic": 10}
-DEFAULT_BATCH = {"vit_b32": 8, "synthetic": 32}
+# have roughly 8 to 16 keysteps; the synthetic kitchens 6 to 12 (data_pipeline.synth). `tiny`
+# is `experiments/smoke.py` (the `tiny` CLIP at 32 px): what the suite runs every benchmark at.
+TASK_SLOTS = {"vit_b32": 12, "synthetic": 10, "tiny": 4}
+DEFAULT_BATCH = {"vit_b32": 8, "synthetic": 32, "tiny": 4}
 NUM_TASKS = 64  # rows of the cached task table
 NUM_REPHRASINGS = 4  # strings per task (the description and three rephrasings)
 SYNTHETIC_CLIP = "runs/clip_synthetic/clip/config.json"
@@ -70,15 +71,16 @@ def recipe_config(recipe: str, overrides=()):
         return config_lib.load_experiment(
             "synthetic", None, ["clip.init=", "clip.require_init=false", *overrides]
         )
+    if recipe == "tiny":
+        return config_lib.load_experiment("smoke", None, list(overrides))
     raise ValueError(f"unknown recipe {recipe!r}; known: {', '.join(RECIPES)}")
 
 
 def recipe_clip_config(recipe: str, config) -> tuple[clip_lib.ClipConfig, str]:
     """(CLIP architecture, where it came from) for `recipe`."""
-    if recipe == "vit_b32":
-        return clip_lib.preset("vit_b32").replace(
-            dtype=model.compute_dtype(config)
-        ), "preset vit_b32"
+    if recipe in ("vit_b32", "tiny"):
+        name = "vit_b32" if recipe == "vit_b32" else "tiny"
+        return clip_lib.preset(name).replace(dtype=model.compute_dtype(config)), f"preset {name}"
     if os.path.exists(SYNTHETIC_CLIP):
         import json
 
@@ -260,8 +262,7 @@ def interleaved_times(fns: dict, repeats: int) -> dict:
     machine interference only ever adds time, in bursts that make medians of a few repeats
     jump by half (seen here: medians 1.3-1.9 s for one step whose fastest runs agree within 2%).
     """
-    wall, _ = timing.interleaved(fns, repeats)
-    return {k: min(v) for k, v in wall.items()}
+    return common.fastest(fns, repeats)
 
 
 def step_runner(step: StepFn, batch: dict):
@@ -316,7 +317,7 @@ def run(
     flops = step.flops(step.shard(grouped))
 
     # The trainer's path (plain jit calls with the state donated) traces once per shape.
-    jit_step = StepFn(setup) if recipe == "synthetic" else None
+    jit_step = StepFn(setup) if recipe != "vit_b32" else None
     if jit_step is not None:
         device_batch = jit_step.shard(grouped)
         for _ in range(3):
@@ -389,19 +390,39 @@ def report(r: dict) -> list[str]:
     ]
 
 
-def main(argv=None) -> list[dict]:
+def run_recipes(recipes=("vit_b32", "synthetic"), *, batch=None, repeats=3, dtype=None):
+    """{"recipes": [run(recipe) for each]}: the form `benchmarks.run_all` reports."""
+    results = []
+    for recipe in recipes:
+        results.append(run(recipe, batch=batch, repeats=repeats, dtype=dtype))
+        print("\n".join(report(results[-1])), flush=True)
+    return {"recipes": results}
+
+
+def markdown(result: dict) -> str:
+    return "```\n" + "\n".join(line for r in result["recipes"] for line in report(r)) + "\n```\n"
+
+
+def figures(result: dict) -> dict:
+    out = {}
+    for r in result["recipes"]:
+        ratio = r["grouped_pairs_s"] / r["naive_pairs_s"] / r["mean_tasks"]
+        out[f"{r['recipe']}: grouped / naive, of ideal"] = ratio
+        out[f"{r['recipe']}: grouped step s"] = r["grouped_s"]
+        out[f"{r['recipe']}: frozen tower / cached"] = r["frozen_tower_s"] / r["cached_s"]
+    return out
+
+
+def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--recipe", nargs="+", default=list(RECIPES), choices=RECIPES)
+    parser.add_argument("--recipe", nargs="+", default=list(RECIPES[:2]), choices=RECIPES)
     parser.add_argument("--batch", type=int, default=None, help="images per step")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--dtype", default=None, help="override model.dtype (bfloat16)")
+    common.add_output_args(parser, out=None)
     args = parser.parse_args(argv)
-    results = []
-    for recipe in args.recipe:
-        r = run(recipe, batch=args.batch, repeats=args.repeats, dtype=args.dtype)
-        print("\n".join(report(r)), flush=True)
-        results.append(r)
-    return results
+    result = run_recipes(args.recipe, batch=args.batch, repeats=args.repeats, dtype=args.dtype)
+    return common.finish(args, "train_step", result, markdown(result))
 
 
 if __name__ == "__main__":
