@@ -57,9 +57,10 @@ serve: install
 	@test -n "$(EXPORT)" || { echo "usage: make serve EXPORT=<folder of make export>"; exit 2; }
 	$(BIN)/python -m slapjax.export.serve --export $(EXPORT)
 
+# Each benchmark in BENCH_PROCESSES fresh processes: its figures as median (min-max) over them.
+BENCH_PROCESSES ?= 3
 bench: install
-	$(BIN)/python -m benchmarks.run_all
-	$(BIN)/python -m benchmarks.accelerator --small --out runs/benchmarks
+	$(BIN)/python -m benchmarks.run_all --processes $(BENCH_PROCESSES) --json-dir runs/benchmarks
 
 LINTED := slapjax data_pipeline experiments tests benchmarks
 
