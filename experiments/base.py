@@ -19,6 +19,7 @@ Switches in `arg`: `runlocal` shrinks everything to run on a laptop CPU;
 
 import ml_collections
 
+from slapjax import augment
 from slapjax.config import ConfigError, parse_arg
 
 
@@ -90,6 +91,12 @@ def get_config(arg=None):
         ("clip/visual_projection/.*", "train"),
         ("head/.*", "train"),
     )
+
+    # Image augmentations in the training step (slapjax.augment), each off by default: flip
+    # (the lateral target coordinate mirrored), crop (random resized, within the input),
+    # color (brightness, contrast, saturation), roll (about the optical axis; targets stay).
+    # Not applied with E_V frozen (cached embeddings: the trainer says so).
+    c.augment = augment.config_group()
 
     c.init_from = ""  # a previous SLAP workdir (fine-tuning)
 

@@ -42,8 +42,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import traverse_util
 
+from slapjax import augment, files, model
 from slapjax import clip as clip_lib
-from slapjax import files, model
 
 CONFIG = "config.json"
 CONFIG_HISTORY = "config_history.jsonl"
@@ -488,6 +488,7 @@ IMPLIED = {
     "data.cache": "none",
     "data.cache_budget_gb": 8.0,
     "model.modes": 1,
+    **{f"augment.{k}": v for k, v in augment.DEFAULTS.items()},
 }
 # Fields that older configs hold but nothing reads any more (the dataset fixes them).
 REMOVED = {"data.velocity_threshold", "data.seen_fraction", "data.heldout_fraction",

@@ -173,6 +173,9 @@ NUMBERS = {
     "model.dtype": (lambda v: v in ("auto", "float32", "bfloat16"), "auto, float32 or bfloat16"),
     "model.remat": (lambda v: v in ("none", "full", "dots"), "none, full or dots"),
     "model.scan_layers": (lambda v: isinstance(v, bool), "True or False"),
+    "augment.crop_min_scale": _real(lambda v: 0 < v <= 1, "a number in (0, 1] (crop area)"),
+    "augment.color_strength": _real(lambda v: 0 <= v < 1, "a number in [0, 1)"),
+    "augment.roll_degrees": _real(lambda v: 0 <= v <= 45, "a number of degrees in [0, 45]"),
 }
 
 

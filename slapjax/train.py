@@ -50,6 +50,7 @@ import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from slapjax import augment as augment_lib
 from slapjax import checkpoints, data_cache, files, input_pipeline, model, sharding, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
@@ -313,6 +314,12 @@ def train_and_evaluate(
     text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
+    augment = augment_lib.from_config(config)  # None: every switch off
+    if augment is not None and cached_images:
+        say(augment_lib.cached_notice(augment))
+        augment = None
+    elif augment is not None:
+        say(f"augment: {', '.join(augment.names)} on every training batch (slapjax.augment)")
     train_params, frozen_params = split_params(params, mask)
 
     # --- data ----------------------------------------------------------------
@@ -403,6 +410,7 @@ def train_and_evaluate(
             rephrase=config.data.rephrase,
             cached_images=cached_images,
             accum_steps=accum,
+            augment=augment,
         ),
         in_shardings=(state_sharding, data_sharding, replicated),
         out_shardings=(state_sharding, replicated),

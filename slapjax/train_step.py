@@ -34,6 +34,7 @@ from jax.experimental import multihost_utils
 
 from slapjax import clip as clip_lib
 from slapjax import model, optim, regions
+from slapjax.augment import AUGMENT_STREAM
 from slapjax.checkpoints import merge_params
 
 
@@ -349,15 +350,28 @@ def accumulated_grads(sum_loss, state: TrainState, batch, rng, rephrase: bool):
 
 
 def make_update(
-    clip_config, head, optimizer, *, rephrase: bool, cached_images: bool, accum_steps: int = 1
+    clip_config,
+    head,
+    optimizer,
+    *,
+    rephrase: bool,
+    cached_images: bool,
+    accum_steps: int = 1,
+    augment=None,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
-    micro-batches whose gradients are summed (`accumulated_grads`) before one update."""
+    micro-batches whose gradients are summed (`accumulated_grads`) before one update.
+
+    `augment` (`slapjax.augment.Augment`, or None for none) transforms the batch first, with
+    its own stream of the step's rng, so the rest of the step draws what it drew without it.
+    """
     loss_fn = make_loss(clip_config, head, rephrase=rephrase, cached_images=cached_images)
     sum_loss = make_sum_loss(clip_config, head, cached_images=cached_images)
 
     def update(state: TrainState, batch, rng):
         rng = jax.random.fold_in(rng, state.step)
+        if augment is not None:
+            batch = augment(batch, jax.random.fold_in(rng, AUGMENT_STREAM))
         if accum_steps == 1:  # today's step, exactly
             (loss, pairs), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 state.params, state, batch, rng
