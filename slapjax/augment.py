@@ -54,7 +54,7 @@ AUGMENT_STREAM = 0x6175  # "au"
 DEFAULTS = dict(
     flip=False,  # mirror left-right (p = 1/2), lateral target coordinate negated
     crop=False,  # random resized square crop, resized back to the input
-    crop_min_scale=0.6,  # smallest crop area, as a fraction of the image
+    crop_min_scale=0.8,  # smallest crop area, as a fraction of the image (side >= 0.89)
     color=False,  # brightness, contrast and saturation jitter
     color_strength=0.3,  # each factor uniform in [1 - c, 1 + c]
     roll=False,  # rotation about the optical axis; the targets do not change
