@@ -82,17 +82,24 @@ class Augment:
     @property
     def names(self) -> tuple[str, ...]:
         """The switches that are on, in the order they are applied."""
-        return tuple(n for n in ("crop", "roll", "color", "flip") if getattr(self, n))
+        return tuple(n for n in ("flip", "color", "crop", "roll") if getattr(self, n))
 
     def __call__(self, batch: dict, rng) -> dict:
         """`batch` with its images (uint8 [..., H, W, 3]) augmented and, for flips, its targets
         mirrored; leading dims are any (a [B] batch or [accum, B] micro-batches)."""
         if not self.names:
             return batch
-        images = batch["image"]
-        lead = images.shape[:-3]
+        lead = batch["image"].shape[:-3]
         k_warp, k_color, k_flip = jax.random.split(rng, 3)
         out = dict(batch)
+        if self.flip:
+            out = flip(out, jax.random.bernoulli(k_flip, 0.5, lead))
+        # The resampling last: XLA CPU fuses its gathers into whatever reads them and then
+        # recomputes them (colour after the crop ran 10x slower than both alone). Flip and
+        # colour commute with it in distribution (its draws are mirror-symmetric; brightness
+        # and saturation are per pixel; contrast's mean is the whole image's, not the crop's).
+        if self.color:
+            out["image"] = color_jitter(out["image"], k_color, self.color_strength)
         if self.crop or self.roll:
             scale, offset, angle = warp_params(
                 k_warp,
@@ -100,12 +107,7 @@ class Augment:
                 crop_min_scale=self.crop_min_scale if self.crop else 1.0,
                 roll_degrees=self.roll_degrees if self.roll else 0.0,
             )
-            images = warp(images, scale, offset, angle)
-        if self.color:
-            images = color_jitter(images, k_color, self.color_strength)
-        out["image"] = images
-        if self.flip:
-            out = flip(out, jax.random.bernoulli(k_flip, 0.5, lead))
+            out["image"] = warp(out["image"], scale, offset, angle)
         return out
 
 

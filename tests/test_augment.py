@@ -218,7 +218,7 @@ def test_config_fields_are_checked_and_old_runs_resume_without_them(tmp_path):
     del old["augment"]
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert checkpoints.config_changes(cfg.load_experiment("base"), tmp_path) == {}
-    with pytest.raises(checkpoints.RunError, match=r"augment\.flip false -> true"):
+    with pytest.raises(checkpoints.RunError, match=r"augment\.flip \(absent\) -> true"):
         checkpoints.config_changes(config, tmp_path)
 
 
@@ -267,7 +267,7 @@ def test_every_cache_mode_feeds_its_images_through_the_augmentation(
     final = train.train_and_evaluate(config, str(tmp_path), stop_after=2, progress=False)
     assert np.isfinite(final["loss"])
     # Traced once, in the update, on the step's whole batch of images.
-    assert seen == [(("crop", "roll", "color", "flip"), (8, 32, 32, 3), jnp.uint8)]
+    assert seen == [(("flip", "color", "crop", "roll"), (8, 32, 32, 3), jnp.uint8)]
 
 
 def test_augmented_training_resumes_exactly(tfds_dir, tmp_path):
