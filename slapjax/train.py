@@ -53,6 +53,7 @@ import optax
 from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from slapjax import augment as augment_lib
 from slapjax import checkpoints, data_cache, input_pipeline, model, sharding, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
@@ -340,8 +341,23 @@ def init_state(config, params, mask, text, total_steps: int, mesh):
     return jax.device_put(state, state_sharding), state_sharding, optimizer, frozen
 
 
-def compile_update(config, clip_config, head, optimizer, mesh, state_sharding, cached_images):
-    """The jitted update(state, batch, rng): the state donated, the batch on the data axes."""
+def make_augment(config, cached_images: bool, say):
+    """The training batches' augmentation (slapjax.augment), or None: every switch off, or
+    E_V frozen with its embeddings cached (no image left to augment: said once)."""
+    augment = augment_lib.from_config(config)
+    if augment is not None and cached_images:
+        say(augment_lib.cached_notice(augment))
+        return None
+    if augment is not None:
+        say(f"augment: {', '.join(augment.names)} on every training batch (slapjax.augment)")
+    return augment
+
+
+def compile_update(
+    config, clip_config, head, optimizer, mesh, state_sharding, cached_images, augment=None
+):
+    """The jitted update(state, batch, rng): the state donated, the batch on the data axes;
+    `augment` (slapjax.augment, None: off) transforms each training batch inside the step."""
     accum = int(config.train.get("accum_steps", 1))
     replicated = sharding.replicated(mesh)
     return jax.jit(
@@ -352,6 +368,7 @@ def compile_update(config, clip_config, head, optimizer, mesh, state_sharding, c
             rephrase=config.data.rephrase,
             cached_images=cached_images,
             accum_steps=accum,
+            augment=augment,
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),
@@ -502,6 +519,7 @@ def train_and_evaluate(
     text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
     mask = trainable_mask(params, effective_rules(config))
     cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
+    augment = make_augment(config, cached_images, say)
 
     # --- data ----------------------------------------------------------------
     mesh = make_mesh(config)
@@ -515,7 +533,7 @@ def train_and_evaluate(
         config, params, mask, text, total_steps, mesh
     )
     update = compile_update(
-        config, clip_config, head, optimizer, mesh, state_sharding, cached_images
+        config, clip_config, head, optimizer, mesh, state_sharding, cached_images, augment
     )
     evaluate = make_evaluator(config, data_dir, clip_config, head, mesh)
 
