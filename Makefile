@@ -50,8 +50,10 @@ sweep: install
 export: install
 	$(BIN)/python -m slapjax export --exp $(EXP) $(if $(STEP),--step $(STEP))
 
+# `make navigate EXP=...`: the table (seen/unseen tasks x station/free starts, 1 and 4 views);
+# with MIX=RUN, a mixture run compared with EXP's on one setting (unseen tasks, station starts).
 navigate: install
-	$(BIN)/python -m slapjax navigate --exp $(EXP) $(if $(MIX),--mixture-workdir $(MIX))
+	$(BIN)/python -m slapjax navigate --exp $(EXP) $(if $(MIX),--mixture-workdir $(MIX),--table)
 
 serve: install
 	@test -n "$(EXPORT)" || { echo "usage: make serve EXPORT=<folder of make export>"; exit 2; }

@@ -9,13 +9,14 @@ world up, +x the camera's viewing direction projected onto the ground plane and
 +y = z x x (the viewer's left). Pitch and roll are dropped, yaw is kept, so
 `p_ego = Rz(yaw)^T (p_world - c)`.
 
-All functions are NumPy and vectorised over leading batch dimensions.
+All functions are NumPy and vectorised over leading batch dimensions; scipy is imported
+only by the two quaternion functions, so `slapjax.fusion` (which the PyTorch predictor
+uses) needs NumPy alone.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 # Below this horizontal length the optical axis counts as vertical and the yaw
 # is taken from the image's "up" direction instead (see `camera_yaw`).
@@ -28,6 +29,8 @@ def pose_from_mps(translation, quat_xyzw) -> np.ndarray:
     The quaternion is in MPS file order (x, y, z, w), which is also scipy's
     scalar-last convention. Quaternions are normalised by scipy.
     """
+    from scipy.spatial.transform import Rotation  # here: the rest of the module is NumPy only
+
     translation = np.asarray(translation, np.float64)
     quat = np.asarray(quat_xyzw, np.float64)
     batch = np.broadcast_shapes(translation.shape[:-1], quat.shape[:-1])
@@ -41,6 +44,8 @@ def pose_from_mps(translation, quat_xyzw) -> np.ndarray:
 
 def quat_xyzw(T) -> np.ndarray:
     """Hamilton quaternion (x, y, z, w) of the rotation part of [..., 4, 4]."""
+    from scipy.spatial.transform import Rotation
+
     T = np.asarray(T, np.float64)
     return (
         Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3))

@@ -10,6 +10,13 @@ mixture's moment-matched region) and its modes from `predict_modes`:
     weights, mu, sigma = run.predict_modes(images_uint8, texts)
     # weights [B, T, K] (sum to 1), mu [B, T, K, 3], sigma [B, T, K]; K = 1: weight 1
 
+Several views of one place, with each camera's pose in one frame of the caller's (a robot
+turning on the spot, T_ref_cam [N, 4, 4]), fused into one answer in that frame
+(`slapjax.fusion`: the product of the views' Gaussians, or for K > 1 their modes merged):
+
+    weights, mu, sigma = run.predict_fused(images_uint8, poses, texts)
+    # weights [T, M], mu [T, M, 3] in the poses' frame, sigma [T, M]; M = 1 for K = 1
+
 Every image is paired with every string (the head's pair grid), so one call
 answers "where are these T tasks, seen from these B images". Text embeddings
 are cached per distinct string (`text_cache.Strings`): E_L is frozen, so a
@@ -29,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from slapjax import checkpoints, regions, text_cache
+from slapjax import checkpoints, fusion, regions, text_cache
 from slapjax import model as model_lib
 from slapjax.clip import tokenizer as clip_tokenizer
 
@@ -130,6 +137,18 @@ class Run:
         """
         out = self._predict_modes(self.params, *self._inputs(images_uint8, texts))
         return tuple(np.asarray(x, np.float32) for x in out)
+
+    def predict_fused(
+        self, images_uint8, poses, texts
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """N views of one place fused: weights [T, M], mu [T, M, 3], sigma [T, M].
+
+        images_uint8 [N, H, W, 3] as `predict`'s; poses [N, 4, 4]: T_ref_cam of each image's
+        upright camera in one gravity-aligned frame of the caller's (docs/conventions.md,
+        "Fusing views"); the answer is in that frame. K = 1: the product of the views'
+        Gaussians (M = 1); K > 1: every view's modes, weights renormalised (M = N K).
+        """
+        return fusion.fuse(*self.predict_modes(images_uint8, texts), poses)
 
     def _inputs(self, images_uint8, texts):
         """(images [B, H, W, 3], e_l [T, D]) on the device, checked."""

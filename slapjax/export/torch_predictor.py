@@ -622,6 +622,26 @@ class SlapPredictor:
             for rows in zip(weight, mean, sigma, strict=True)
         ]
 
+    def predict_fused(
+        self, images, poses, tasks
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """N views of one place fused in the poses' frame: weight [T, M], mean [T, M, 3],
+        sigma [T, M] (float32, on the CPU).
+
+        images: N images as `predict`'s; poses [N, 4, 4]: T_ref_cam, image i's upright camera
+        (x right, y down, z forward) in one gravity-aligned frame of the caller's, +z up
+        (docs/conventions.md, "Fusing views"). K = 1: the product of the views' Gaussians
+        (M = 1); K > 1: every view's modes with their weights renormalised (M = N K). The
+        same fusion as `slapjax.run.Run.predict_fused` (`slapjax/fusion.py`, NumPy only: it is
+        imported here, so a service that vendors this file and calls this method vendors
+        fusion.py and geometry.py too). `tasks` and the errors as for `predict`; ValueError
+        for poses of the wrong shape or count.
+        """
+        from slapjax import fusion
+
+        out = (t.cpu().numpy() for t in self.predict_modes(images, tasks))
+        return tuple(torch.from_numpy(x) for x in fusion.fuse(*out, poses))
+
     @torch.inference_mode()
     def predict_each(
         self, images, task_lists: Sequence[Sequence[str]]

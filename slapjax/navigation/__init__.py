@@ -67,6 +67,7 @@ from slapjax.navigation.episodes import (
     START_MODES,
     SUCCESS_RADIUS,
     Episode,
+    look_around_cameras,
     robot_camera,
     run_episode,
     run_episodes,
@@ -86,7 +87,7 @@ from slapjax.navigation.grid import (
 )
 from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
 from slapjax.navigation.plots import plot_episode, plot_obstacle
-from slapjax.navigation.report import write_report
+from slapjax.navigation.report import write_report, write_table
 from slapjax.navigation.task_obstacles import (
     TASK_SET,
     demo_summary,
@@ -106,6 +107,8 @@ __all__ = [
     "ROBOT_RADIUS",
     "START_MODES",
     "SUCCESS_RADIUS",
+    "TABLE_LOOK_AROUND",
+    "TABLE_TASKS",
     "TASK_SET",
     "TASK_SETS",
     "Episode",
@@ -113,14 +116,17 @@ __all__ = [
     "NavigationError",
     "PlanResult",
     "Planner",
+    "cell_name",
     "collides",
     "demo_summary",
     "demo_tasks",
     "grid_from_boxes",
     "grid_from_kitchen",
     "grid_from_occupancy",
+    "look_around_cameras",
     "modes",
     "navigate",
+    "navigate_table",
     "nearest_keystep_tasks",
     "obstacle_demo",
     "path_clearance",
@@ -135,6 +141,7 @@ __all__ = [
     "success_radius",
     "summarize",
     "write_report",
+    "write_table",
 ]
 
 
@@ -149,7 +156,17 @@ def _synthetic_root(config) -> str:
 
 
 def _command(
-    workdir, episodes, seed, out, root, plots, radius, start, mixture=None, tasks="unseen"
+    workdir,
+    episodes,
+    seed,
+    out,
+    root,
+    plots,
+    radius,
+    start,
+    mixture=None,
+    tasks="unseen",
+    look_around=1,
 ) -> str:
     """The command line that runs what a `navigate(...)` call ran (for the report)."""
     flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
@@ -157,10 +174,16 @@ def _command(
     flags += [f"--plots {plots}", f"--radius {radius:g}", f"--start {start}"]
     flags += [f"--mixture-workdir {mixture}"] if mixture else []
     flags += [f"--tasks {tasks}"] if tasks != "unseen" else []
+    flags += [f"--look-around {look_around}"] if look_around != 1 else []
     return "python -m slapjax navigate " + " ".join(flags)
 
 
-TASK_SETS = ("unseen", "multi_station")
+# Which tasks episodes draw from, all in the held-in kitchens: the unseen ones (the default),
+# the seen ones done at one station, those done at two or more stations (seen or not), all.
+TASK_SETS = ("unseen", "seen", "multi_station", "all")
+# The table (`navigate_table`, `make navigate`): these task sets x START_MODES, per N views.
+TABLE_TASKS = ("seen", "unseen")
+TABLE_LOOK_AROUND = (1, 4)
 
 
 def _unseen_tasks(config) -> tuple[dict, list[str], list[dict]]:
@@ -169,6 +192,29 @@ def _unseen_tasks(config) -> tuple[dict, list[str], list[dict]]:
     held_in = sorted(set(Selection.from_config(config).kitchens_of(table)))
     tasks = [t for t in table["tasks"] if not t["seen"] and t["kitchen"] in held_in]
     return table, held_in, tasks
+
+
+def _task_set(task_set: str, table: dict, held_in: list[str], truth) -> list[dict]:
+    """The task-table rows of `task_set` (TASK_SETS) in the held-in kitchens.
+
+    "seen" leaves out the tasks whose take did them at two or more stations (those are
+    "multi_station"), as the issue's table of seen single-station tasks does; "unseen" keeps
+    them (today's default episodes, a few of which are multi-station).
+    """
+    rows = [t for t in table["tasks"] if t["kitchen"] in held_in]
+
+    def multi(t):
+        if t["kitchen"] not in truth.kitchens:
+            return False
+        return len(modes.true_stations(truth.raw, truth.kitchens, t)) > 1
+
+    if task_set == "unseen":
+        return [t for t in rows if not t["seen"]]
+    if task_set == "seen":
+        return [t for t in rows if t["seen"] and not multi(t)]
+    if task_set == "multi_station":
+        return [t for t in rows if multi(t)]
+    return rows
 
 
 def _same_tasks(a: list[dict], b: list[dict]) -> bool:
@@ -192,6 +238,26 @@ class _Views:
         return self.images[key]
 
 
+def _load(workdir: str, root: str | None):
+    """(run, ground truth, task table, held-in kitchens) of a run folder."""
+    run = Run.from_workdir(workdir)
+    try:
+        truth = ground_truth.load(root or _synthetic_root(run.config))
+    except ground_truth.GroundTruthError as e:
+        raise NavigationError(f"{e}; navigation needs the synthetic kitchens") from e
+    table, held_in, _ = _unseen_tasks(run.config)
+    return run, truth, table, held_in
+
+
+def _check(episodes: int, tasks: str, look_around: int) -> None:
+    if episodes < 1:
+        raise NavigationError(f"--episodes must be >= 1, got {episodes}")
+    if tasks not in TASK_SETS:
+        raise NavigationError(f"--tasks must be one of {', '.join(TASK_SETS)}, got {tasks!r}")
+    if look_around < 1:
+        raise NavigationError(f"--look-around must be >= 1, got {look_around}")
+
+
 def navigate(
     workdir: str,
     *,
@@ -206,11 +272,12 @@ def navigate(
     progress: bool = True,
     mixture: str | None = None,
     tasks: str = "unseen",
+    look_around: int = 1,
 ) -> tuple[list[Episode], dict]:
     """Navigation episodes of the trained run in `workdir`: (episodes, summary).
 
     The run's experiment names the synthetic kitchens (`root` overrides) and
-    the dataset whose task table gives the unseen tasks; episodes happen in its
+    the dataset whose task table gives the tasks; episodes happen in its
     held-in kitchens (`slapjax.selection`). With `out`, also writes
     navigation.json and navigation.md there, with `plots` episode figures and
     the task-obstacle figure; `command` is the command line the report names
@@ -221,46 +288,87 @@ def navigate(
     and when some episode's task is a multi-station one, the summary gains "modes"
     (`modes.compare`; navigation.json's top-level `modes`).
 
-    `tasks`: "unseen" (the default: the held-in kitchens' unseen tasks) or
-    "multi_station" (every task of the held-in kitchens, seen or not, whose take
-    did it at two or more stations: the episodes that tell a mixture from one
-    region, few of which are unseen).
+    `tasks` (TASK_SETS): "unseen" (the default: the held-in kitchens' unseen tasks),
+    "seen" (their seen tasks done at one station), "multi_station" (every task of theirs,
+    seen or not, whose take did it at two or more stations: the episodes that tell a
+    mixture from one region, few of which are unseen) or "all" (every task of theirs).
+
+    `look_around`: views per episode, at equal headings from the start, fused before
+    planning (`run_episode`); 1 (the default) is one view, as before.
     """
-    if episodes < 1:
-        raise NavigationError(f"--episodes must be >= 1, got {episodes}")
-    if tasks not in TASK_SETS:
-        raise NavigationError(f"--tasks must be one of {', '.join(TASK_SETS)}, got {tasks!r}")
-    run = Run.from_workdir(workdir)
-    config = run.config
-    try:
-        truth = ground_truth.load(root or _synthetic_root(config))
-    except ground_truth.GroundTruthError as e:
-        raise NavigationError(f"{e}; navigation needs the synthetic kitchens") from e
-    table, held_in, unseen = _unseen_tasks(config)
-    task_set, tasks = tasks, unseen
-    if task_set == "multi_station":
-        tasks = [
-            t
-            for t in table["tasks"]
-            if t["kitchen"] in held_in
-            and t["kitchen"] in truth.kitchens
-            and len(modes.true_stations(truth.raw, truth.kitchens, t)) > 1
-        ]
-    if not tasks:
-        what = "unseen task" if task_set == "unseen" else "multi-station task"
-        raise NavigationError(f"{config.data.dir}: no {what} in a held-in kitchen ({held_in})")
+    _check(episodes, tasks, look_around)
+    run, truth, table, held_in = _load(workdir, root)
     mix_run = None
     if mixture is not None:
         mix_run = Run.from_workdir(mixture)
         _, mix_held_in, mix_tasks = _unseen_tasks(mix_run.config)
+        _, _, unseen = _unseen_tasks(run.config)
         if mix_held_in != held_in or not _same_tasks(unseen, mix_tasks):
             raise NavigationError(
                 f"--mixture-workdir {mixture}: its held-in kitchens and unseen tasks "
                 f"({len(mix_held_in)} kitchens, {len(mix_tasks)} tasks, from "
                 f"{mix_run.config.data.dir}) are not those of --workdir {workdir} "
-                f"({len(held_in)}, {len(tasks)}, from {config.data.dir}); compare runs trained "
-                "on the same dataset and selection"
+                f"({len(held_in)}, {len(unseen)}, from {run.config.data.dir}); compare runs "
+                "trained on the same dataset and selection"
             )
+    if command is None:
+        command = _command(
+            workdir, episodes, seed, out, root, plots, radius, start, mixture, tasks, look_around
+        )
+    return _navigate(
+        run,
+        truth,
+        table,
+        held_in,
+        workdir=workdir,
+        episodes=episodes,
+        seed=seed,
+        out=out,
+        plots=plots,
+        radius=radius,
+        start=start,
+        command=command,
+        progress=progress,
+        mix_run=mix_run,
+        mixture=mixture,
+        task_set=tasks,
+        look_around=look_around,
+        views=_Views() if mix_run is not None else None,
+    )
+
+
+def _navigate(
+    run,
+    truth,
+    table,
+    held_in,
+    *,
+    workdir,
+    episodes,
+    seed,
+    out,
+    plots,
+    radius,
+    start,
+    command,
+    progress,
+    mix_run,
+    mixture,
+    task_set,
+    look_around,
+    views,
+    obstacle: bool = True,
+) -> tuple[list[Episode], dict]:
+    """`navigate` on a loaded run: one setting (task set, start, views); see `navigate`.
+
+    views: the renderer (a `_Views` shares images between runs and settings; None renders
+    afresh); obstacle: whether the report draws the task-obstacle figure.
+    """
+    config = run.config
+    tasks = _task_set(task_set, table, held_in, truth)
+    if not tasks:
+        what = {"multi_station": "multi-station task"}.get(task_set, f"{task_set} task")
+        raise NavigationError(f"{config.data.dir}: no {what} in a held-in kitchen ({held_in})")
     # Multi-station tasks: their take did them at two or more stations (ground truth).
     true_modes = {}
     for t in tasks:
@@ -271,7 +379,6 @@ def navigate(
     image_size = int(config.data.image_size)
     if out is not None:
         os.makedirs(out, exist_ok=True)
-    views = _Views() if mix_run is not None else None
 
     def episodes_of(model):
         return run_episodes(
@@ -288,6 +395,7 @@ def navigate(
             progress=progress,
             start_mode=start,
             true_modes=true_modes,
+            look_around=look_around,
         )
 
     result = episodes_of(run)
@@ -314,7 +422,10 @@ def navigate(
             figures.append(p)
     # The task obstacle in the first held-in kitchen with a stove task and a sink task.
     demos = {}
-    found = demo_tasks([k for k in held_in if k in truth.kitchens], table["tasks"], truth.keysteps)
+    found = None
+    if obstacle:
+        kitchens = [k for k in held_in if k in truth.kitchens]
+        found = demo_tasks(kitchens, table["tasks"], truth.keysteps)
     if found is not None:
         key, nearest = found
         stations = [true_modes.get(t["index"]) for t in nearest]
@@ -338,12 +449,13 @@ def navigate(
             demos[suffix] = demo
     demo = demos.get("")
     setup = {
-        "command": command
-        or _command(workdir, episodes, seed, out, root, plots, radius, start, mixture, task_set),
+        "command": command,
         "workdir": workdir,
         "step": run.step,
         "seed": seed,
+        "tasks": task_set,
         "start": start,
+        "look_around": look_around,
         "kitchens": held_in,
         "robot_radius": radius,
         "camera_pitch": CAMERA_PITCH,
@@ -367,3 +479,95 @@ def navigate(
     rows = [e.summary() for e in result]
     write_report(out, plain, rows, setup, figures, modes=modes_entry, mixture=mixture_entry)
     return result, summary
+
+
+def cell_name(tasks: str, start: str) -> str:
+    """The key of a table cell: "seen_station", "unseen_free", ..."""
+    return f"{tasks}_{start}"
+
+
+def navigate_table(
+    workdir: str,
+    *,
+    episodes: int = 100,
+    seed: int = 0,
+    out: str | None = None,
+    root: str | None = None,
+    plots: int = 2,
+    radius: float = ROBOT_RADIUS,
+    look_around=TABLE_LOOK_AROUND,
+    command: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """The table of what a robot meets: seen and unseen tasks (TABLE_TASKS) x station and
+    free starts (START_MODES), for each number of views in `look_around`, `episodes`
+    episodes per cell. Returns navigation.json's dict (report.write_table).
+
+    Every cell is one `navigate` setting with the same seed (so N views and one view drive
+    the same episodes, paired) and, with `out`, writes its own report in
+    out/look_around_N/TASKS_START/ (the first cell with the task-obstacle figure); `out`
+    gets navigation.json and navigation.md with the table. Views are rendered once and
+    shared between the cells (the first of N views is the one-view episode's view).
+    """
+    look_around = tuple(int(n) for n in look_around)
+    if not look_around:
+        raise NavigationError("--look-around: give at least one number of views")
+    for n in look_around:
+        _check(episodes, "unseen", n)
+    run, truth, table, held_in = _load(workdir, root)
+    views = _Views()
+    cells = {}
+    first = True
+    for n in look_around:
+        cells[n] = {}
+        for tasks in TABLE_TASKS:
+            for start in START_MODES:
+                name = cell_name(tasks, start)
+                sub = os.path.join(f"look_around_{n}", name)
+                cell_out = None if out is None else os.path.join(out, sub)
+                cmd = _command(
+                    workdir, episodes, seed, cell_out, root, plots, radius, start, None, tasks, n
+                )
+                if progress:
+                    print(f"navigation: {tasks} tasks, {start} starts, {n} view(s)", flush=True)
+                eps, summary = _navigate(
+                    run,
+                    truth,
+                    table,
+                    held_in,
+                    workdir=workdir,
+                    episodes=episodes,
+                    seed=seed,
+                    out=cell_out,
+                    plots=plots,
+                    radius=radius,
+                    start=start,
+                    command=cmd,
+                    progress=progress,
+                    mix_run=None,
+                    mixture=None,
+                    task_set=tasks,
+                    look_around=n,
+                    views=views,
+                    obstacle=first,
+                )
+                first = False
+                cells[n][name] = (eps, summary, None if out is None else sub)
+    setup = {
+        "command": command
+        or "python -m slapjax navigate --table "
+        + f"--workdir {workdir} --episodes {episodes} --seed {seed} "
+        + f"--look-around {','.join(map(str, look_around))}"
+        + (f" --out {out}" if out else ""),
+        "workdir": workdir,
+        "step": run.step,
+        "seed": seed,
+        "episodes": episodes,
+        "look_around": list(look_around),
+        "kitchens": held_in,
+        "robot_radius": radius,
+        "camera_pitch": CAMERA_PITCH,
+        "image_size": int(run.config.data.image_size),
+        "success_radius": SUCCESS_RADIUS,
+    }
+    return write_table(out, setup, cells)

@@ -11,6 +11,25 @@ from slapjax import checkpoints, navigation, train
 from slapjax import config as config_lib
 
 
+def _look_around(text: str | None, table: bool) -> tuple[int, ...]:
+    """--look-around's numbers of views (NavigationError naming the value)."""
+    if text is None:
+        return navigation.TABLE_LOOK_AROUND if table else (1,)
+    try:
+        views = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise navigation.NavigationError(
+            f"--look-around {text!r}: give a number of views (a comma list with --table)"
+        ) from None
+    if any(v < 1 for v in views):
+        raise navigation.NavigationError(f"--look-around {text!r}: views must be >= 1")
+    if len(views) > 1 and not table:
+        raise navigation.NavigationError(
+            f"--look-around {text!r}: one number of views per setting (a list needs --table)"
+        )
+    return views
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m slapjax navigate",
@@ -22,7 +41,9 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="report folder (default: WORKDIR/navigation)")
     parser.add_argument("--root", default=None, help="synthetic root (default: the experiment's)")
-    parser.add_argument("--plots", type=int, default=4, help="episodes to plot")
+    parser.add_argument(
+        "--plots", type=int, default=None, help="episodes to plot (default 4; 2 per --table cell)"
+    )
     parser.add_argument(
         "--radius", type=float, default=navigation.ROBOT_RADIUS, help="robot radius (m)"
     )
@@ -51,15 +72,57 @@ def main(argv=None) -> int:
         choices=navigation.TASK_SETS,
         default="unseen",
         help="which tasks the episodes draw from: the held-in kitchens' unseen tasks "
-        "(default), or every task of theirs done at two or more stations in its take "
-        "(multi_station; mostly seen tasks, from the robot's new views)",
+        "(default), their seen tasks done at one station (seen), every task of theirs done "
+        "at two or more stations in its take (multi_station; mostly seen tasks, from the "
+        "robot's new views), or every task of theirs (all)",
+    )
+    parser.add_argument(
+        "--look-around",
+        default=None,
+        metavar="N",
+        help="views per episode: the robot turns on the spot and takes N views at equal "
+        "headings, fuses their predictions (the product of the Gaussians; a mixture run "
+        "merges every view's modes) and then plans (default 1: one view). With --table a "
+        "comma list, one table per N (default 1,4)",
+    )
+    parser.add_argument(
+        "--table",
+        action="store_true",
+        help="navigate the table of what a robot meets (what `make navigate` writes): seen "
+        "and unseen tasks x station and free starts, --episodes each, per N of "
+        "--look-around; OUT/navigation.json and .md hold the table, "
+        "OUT/look_around_N/TASKS_START/ each cell's own report. --tasks and --start are "
+        "the table's; --mixture-workdir compares runs on one setting only",
     )
     args = parser.parse_args(argv)
+    args.plots_given = args.plots is not None
+    args.plots = 4 if args.plots is None else args.plots
     # The run folder holds its experiment's config: --exp only names the default folder.
     workdir = args.workdir or os.path.join("runs", args.exp)
     out = args.out or os.path.join(workdir, "navigation")
     command = "python -m slapjax navigate " + " ".join(argv if argv is not None else sys.argv[1:])
     try:
+        views = _look_around(args.look_around, args.table)
+        if args.table:
+            if args.mixture_workdir:
+                raise navigation.NavigationError(
+                    "--table navigates one run; compare --mixture-workdir on one setting "
+                    "(without --table)"
+                )
+            table = navigation.navigate_table(
+                workdir,
+                episodes=args.episodes,
+                seed=args.seed,
+                out=out,
+                root=args.root,
+                plots=args.plots if args.plots_given else 2,
+                radius=args.radius,
+                look_around=views,
+                command=command,
+            )
+            print(json.dumps(table["tables"], indent=1))
+            print(f"report: {os.path.join(out, 'navigation.md')}")
+            return 0
         _, summary = navigation.navigate(
             workdir,
             episodes=args.episodes,
@@ -72,6 +135,7 @@ def main(argv=None) -> int:
             command=command,
             mixture=args.mixture_workdir,
             tasks=args.tasks,
+            look_around=views[0],
         )
     except (
         navigation.NavigationError,

@@ -18,7 +18,7 @@ import dataclasses
 import numpy as np
 from tqdm import tqdm
 
-from slapjax import geometry, obstacles
+from slapjax import fusion, geometry, obstacles
 from slapjax.navigation import modes
 from slapjax.navigation.grid import ROBOT_RADIUS, NavigationError, grid_from_kitchen
 from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
@@ -38,6 +38,11 @@ def robot_camera(xy, yaw: float, height: float = CAMERA_HEIGHT, pitch: float = C
     T[:3, :3] = motion.camera_rotation(yaw, pitch, 0.0)
     T[:3, 3] = [xy[0], xy[1], height]
     return T
+
+
+def look_around_cameras(xy, yaw: float, n: int, height: float = CAMERA_HEIGHT) -> np.ndarray:
+    """T_world_rgb [n, 4, 4] of a robot turning on the spot: headings yaw + 2 pi i / n."""
+    return np.stack([robot_camera(xy, yaw + 2 * np.pi * i / n, height) for i in range(n)])
 
 
 @dataclasses.dataclass
@@ -68,6 +73,7 @@ class Episode:
     # the task table's region true_mean / true_sigma).
     true_stations: tuple | None = None
     true_modes: np.ndarray | None = None
+    look_around: int = 1  # views fused before planning (1: the start's view alone)
 
     def pred_error(self) -> float:
         """Distance from the predicted mean navigated to, to the (nearest) true centre."""
@@ -111,6 +117,8 @@ class Episode:
                 for a, b, c in zip(w, m, sg, strict=True)
             ]
             row["goal_mode"] = self.goal_mode
+        if self.look_around > 1:
+            row["look_around"] = self.look_around
         if self.true_modes is not None:
             row["true_stations"] = list(self.true_stations)
             row["true_modes"] = np.round(self.true_modes, 3).tolist()
@@ -145,22 +153,36 @@ def run_episode(
     keep_image: bool = False,
     true_modes=None,
     min_weight: float = modes.MIN_WEIGHT,
+    look_around: int = 1,
 ) -> Episode:
-    """One episode: view -> predicted region(s) -> goal -> path -> checks.
+    """One episode: view(s) -> predicted region(s) -> goal -> path -> checks.
 
     `render(kitchen, T_world_rgb, image_size) -> uint8 [S, S, 3]` defaults to the
     synthetic renderer; `model` is anything with `predict(images, texts)` (and with
     `modes` > 1, `predict_modes`). true_modes: a multi-station task's [(station, centre
-    [2])] (two or more); the episode then succeeds at any of them.
+    [2])] (two or more); the episode then succeeds at any of them. look_around: N views at
+    equal headings from the start (`look_around_cameras`; the first is the start's), their
+    predictions fused in the world frame (`slapjax.fusion`: K = 1 the product of the
+    Gaussians, K > 1 every view's modes merged); 1 is one view, exactly as before.
     """
     render = render_view if render is None else render
-    T = robot_camera(start_xy, start_yaw, camera_height)
-    image = render(kitchen, T, image_size)
-    origin, yaw = geometry.ego_frame(T)
-    weights, mu, sigma = modes.predicted_modes(model, image, [task])
-    means = np.stack(
-        [geometry.ego_to_world(np.asarray(m, np.float64), origin, yaw)[:2] for m in mu[0]]
-    )
+    if look_around < 1:
+        raise NavigationError(f"look_around must be >= 1, got {look_around}")
+    if look_around == 1:
+        T = robot_camera(start_xy, start_yaw, camera_height)
+        image = render(kitchen, T, image_size)
+        origin, yaw = geometry.ego_frame(T)
+        weights, mu, sigma = modes.predicted_modes(model, image, [task])
+        means = np.stack(
+            [geometry.ego_to_world(np.asarray(m, np.float64), origin, yaw)[:2] for m in mu[0]]
+        )
+    else:
+        # N views at equal headings from the start, fused in the world frame.
+        poses = look_around_cameras(start_xy, start_yaw, look_around, camera_height)
+        views = np.stack([render(kitchen, T, image_size) for T in poses])
+        image = views[0]
+        weights, mu, sigma = fusion.fuse(*modes.predicted_views(model, views, [task]), poses)
+        means = np.asarray(mu[0, :, :2], np.float64)
     true_mean = np.asarray(true_mean, np.float64)[:2]
 
     # The goal: the reachable cell nearest the predicted mean (inside the region when one is)
@@ -223,6 +245,7 @@ def run_episode(
         image=np.asarray(image) if keep_image else None,
         pred_modes=None if modes.num_modes(model) == 1 else (weights[0], means, sigma[0]),
         goal_mode=None if modes.num_modes(model) == 1 else k_goal,
+        look_around=int(look_around),
         true_stations=None if true_modes is None else tuple(n for n, _ in true_modes),
         true_modes=None if true_modes is None else np.stack([t[0] for t in targets]),
     )
@@ -309,6 +332,7 @@ def run_episodes(
     start_mode: str = "station",
     true_modes: dict | None = None,
     min_weight: float = modes.MIN_WEIGHT,
+    look_around: int = 1,
 ) -> list[Episode]:
     """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
 
@@ -316,7 +340,9 @@ def run_episodes(
     (`sample_station_start`), "free" anywhere on the free floor with any heading.
     true_modes: {task index: [(station, centre [2])]} (`modes.true_stations`); a task with
     two or more is a multi-station task (its starts keep away from all of its stations).
-    The episodes (tasks, starts) depend on the seed and the tasks only, not on the model.
+    look_around: views per episode (`run_episode`).
+    The episodes (tasks, starts) depend on the seed and the tasks only, not on the model
+    nor on look_around: the same seed gives the same episodes.
     """
     if start_mode not in START_MODES:
         raise NavigationError(f"start mode must be one of {START_MODES}, got {start_mode!r}")
@@ -369,6 +395,7 @@ def run_episodes(
                 keep_image=len(out) < keep_images,
                 true_modes=stations,
                 min_weight=min_weight,
+                look_around=look_around,
             )
         )
         bar.update(1)

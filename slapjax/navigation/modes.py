@@ -50,6 +50,16 @@ def predicted_modes(model, image, texts) -> tuple[np.ndarray, np.ndarray, np.nda
     return np.ones(sigma.shape + (1,), np.float32), mu[:, None], sigma[:, None]
 
 
+def predicted_views(model, images, texts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(weights [N, T, K], mu [N, T, K, 3] ego, sigma [N, T, K]) of `texts` in N images
+    [N, H, W, 3], one batch; `predicted_modes` for each view (K = 1: weight 1)."""
+    images = np.asarray(images)
+    if num_modes(model) > 1:
+        return tuple(np.asarray(x) for x in model.predict_modes(images, list(texts)))
+    mu, sigma = (np.asarray(x) for x in model.predict(images, list(texts)))
+    return np.ones(sigma.shape + (1,), np.float32), mu[:, :, None], sigma[:, :, None]
+
+
 def choose_goal(planner: Planner, start_xy, means_xy, weights, min_weight: float = MIN_WEIGHT):
     """(mode index, goal cell centre [2], its distance to the mode's mean) or None.
 

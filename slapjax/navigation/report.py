@@ -2,6 +2,10 @@
 
 With a mode comparison (`modes.compare`) navigation.json also holds `modes` and, with a
 second run, `mixture` (its summary and episodes), and navigation.md a table of both.
+
+The table of several settings (`write_table`, `navigate --table`): seen and unseen tasks x
+station and free starts, per number of views, each cell with its episodes, success, SPL and
+prediction error and a link to its own one-setting report.
 """
 
 from __future__ import annotations
@@ -11,6 +15,19 @@ import os
 
 from slapjax import files
 from slapjax.navigation.episodes import SUCCESS_RADIUS
+
+TASK_WORDS = {
+    "unseen": "unseen tasks only",
+    "seen": "seen tasks done at one station",
+    "multi_station": "tasks done at two or more stations",
+    "all": "every task",
+}
+
+
+def _views(n: int) -> str:
+    if n == 1:
+        return "one view"
+    return f"{n} views at equal headings fused before planning"
 
 
 def _f(v, fmt="{:.3f}"):
@@ -66,14 +83,15 @@ def write_report(
     f = _f
 
     s = summary
+    tasks = TASK_WORDS[setup.get("tasks", "unseen")]
     lines = [
         "# Task-directed navigation",
         "",
         f"Command: `{setup['command']}`",
         "",
         f"Run: `{setup['workdir']}` (step {setup['step']}); {s['episodes']} episodes in "
-        f"{len(setup['kitchens'])} held-in kitchens, unseen tasks only, starts: {setup['start']}, "
-        f"seed {setup['seed']}; "
+        f"{len(setup['kitchens'])} held-in kitchens, tasks: {tasks}, "
+        f"starts: {setup['start']}, {_views(setup.get('look_around', 1))}, seed {setup['seed']}; "
         f"robot radius {setup['robot_radius']} m, camera {setup['camera_pitch']} rad down at head "
         f"height, {setup['image_size']} px views.",
         "",
@@ -99,3 +117,124 @@ def write_report(
         lines += _modes_lines(modes)
     lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures]
     files.atomic_write_text(os.path.join(out, "navigation.md"), "\n".join(lines) + "\n")
+
+
+TABLE_JSON = "navigation.json"
+TABLE_MD = "navigation.md"
+
+
+def _cell(eps: list, summary: dict, sub: str | None, tasks: str, start: str, n: int) -> dict:
+    out = {
+        "tasks": tasks,
+        "start": start,
+        "look_around": n,
+        "episodes": summary["episodes"],
+        "success": summary["success_rate"],
+        "spl": summary["spl"],
+        "pred_error": summary["pred_error_median"],
+        "pred_error_mean": summary["pred_error_mean"],
+        "success_0.5m": summary["success_rate_0.5m"],
+        "collisions": summary["collisions"],
+        "min_clearance": summary["min_clearance"],
+    }
+    if sub is not None:
+        out["report"] = f"{sub}/{TABLE_MD}"
+    return out
+
+
+def paired(a: list, b: list) -> dict:
+    """Success of the same episodes with one view (a) and with N (b): counts, McNemar's p."""
+    from scipy import stats
+
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} and {len(b)} episodes: not the same episodes")
+    both = sum(x.success and y.success for x, y in zip(a, b, strict=True))
+    only_a = sum(x.success and not y.success for x, y in zip(a, b, strict=True))
+    only_b = sum(y.success and not x.success for x, y in zip(a, b, strict=True))
+    p = stats.binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
+    return {
+        "both": int(both),
+        "one_view_only": int(only_a),
+        "n_views_only": int(only_b),
+        "neither": int(len(a) - both - only_a - only_b),
+        "mcnemar_p": float(p),
+    }
+
+
+def write_table(out: str | None, setup: dict, cells: dict) -> dict:
+    """The table's navigation.json (and .md) in `out`; returns its dict.
+
+    cells: {N views: {cell name: (episodes, summary, report subfolder or None)}}, the cells
+    named `{tasks}_{start}`. navigation.json: {"setup", "tables": {"N": {cell name: {tasks,
+    start, look_around, episodes, success, spl, pred_error (median, m), pred_error_mean,
+    success_0.5m, collisions, min_clearance, report, and for N > 1 with a one-view table,
+    paired_with_one_view (`paired`)}}}}.
+    """
+    tables = {}
+    for n, row in cells.items():
+        tables[str(n)] = {}
+        for name, (eps, summary, sub) in row.items():
+            tasks, start = name.rsplit("_", 1)
+            cell = _cell(eps, summary, sub, tasks, start, n)
+            if n != 1 and 1 in cells and name in cells[1]:
+                cell["paired_with_one_view"] = paired(cells[1][name][0], eps)
+            tables[str(n)][name] = cell
+    report = {"setup": setup, "tables": tables}
+    if out is None:
+        return report
+    os.makedirs(out, exist_ok=True)
+    files.atomic_write_text(os.path.join(out, TABLE_JSON), json.dumps(report, indent=1))
+    files.atomic_write_text(os.path.join(out, TABLE_MD), "\n".join(table_lines(report)) + "\n")
+    return report
+
+
+def table_lines(report: dict, link_prefix: str = "") -> list[str]:
+    """navigation.md of the table (`write_table`); `link_prefix` goes before each cell's
+    report link (another folder's report.md links them from there)."""
+    setup, tables = report["setup"], report["tables"]
+    ns = list(tables)
+    names = list(tables[ns[0]])
+    head = "".join(f" success, SPL, error (N = {n}) |" for n in ns)
+    paired_ns = [n for n in ns if n != "1" and "1" in tables]
+    head += "".join(f" N = {n} vs 1: both / 1 only / {n} only / neither, p |" for n in paired_ns)
+    lines = [
+        "# Navigation: what a robot meets",
+        "",
+        f"Command: `{setup['command']}`",
+        "",
+        f"Run: `{setup['workdir']}` (step {setup['step']}); {setup['episodes']} episodes per "
+        f"cell in {len(setup['kitchens'])} held-in kitchens, seed {setup['seed']} (every "
+        f"cell's episodes are the same for every N); robot radius {setup['robot_radius']} m, "
+        f"camera {setup['camera_pitch']} rad down at head height, {setup['image_size']} px "
+        "views. Tasks: the held-in kitchens' seen tasks done at one station, or their unseen "
+        "tasks. Starts: another station's standing spot facing it (station), or anywhere on "
+        "the free floor with any heading (free). N: views at equal headings from the start, "
+        "fused before planning (the product of the views' Gaussians; a mixture run merges "
+        "their modes).",
+        "",
+        f"Success: the path ends within max(σ_true, {SUCCESS_RADIUS} m) of the true region's "
+        "mean (for a task done at several stations, of any of them); SPL: success weighted "
+        "by shortest / max(path, shortest); error: the median distance of the predicted "
+        "mean from the truth (m).",
+        "",
+        f"| tasks | start | episodes |{head} collisions |",
+        "|---|---|---|" + "---|" * (len(ns) + len(paired_ns)) + "---|",
+    ]
+    for name in names:
+        first = tables[ns[0]][name]
+        row = [first["tasks"], first["start"], str(first["episodes"])]
+        for n in ns:
+            c = tables[n][name]
+            text = f"{_f(c['success'], '{:.0%}')}, {_f(c['spl'], '{:.2f}')}, {_f(c['pred_error'])}"
+            if "report" in c:
+                text = f"[{text}]({link_prefix}{c['report']})"
+            row.append(text)
+        for n in paired_ns:
+            p = tables[n][name]["paired_with_one_view"]
+            row.append(
+                f"{p['both']} / {p['one_view_only']} / {p['n_views_only']} / {p['neither']}, "
+                f"{p['mcnemar_p']:.2g}"
+            )
+        row.append(" / ".join(str(tables[n][name]["collisions"]) for n in ns))
+        lines.append("| " + " | ".join(row) + " |")
+    return lines + [""]

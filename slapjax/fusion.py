@@ -1,0 +1,149 @@
+"""One task region from several views: each view's prediction moved into one frame, then fused.
+
+    from slapjax import fusion
+    weight, mean, sigma = fusion.fuse(weight_v, mean_v, sigma_v, poses)
+    # weight_v [N, T, K], mean_v [N, T, K, 3] (each view's egocentric frame), sigma_v [N, T, K]:
+    # what `predict_modes` answers for N images; poses [N, 4, 4]: T_ref_cam of each image.
+    # weight [T, M], mean [T, M, 3] (the reference frame), sigma [T, M]
+
+A robot that turns on the spot (or walks a little) sees a task's place from several views;
+each view's region is a Gaussian in that view's own egocentric frame (docs/conventions.md,
+"Frames"). The poses say where each camera was in one gravity-aligned reference frame of the
+robot's choosing (its odometry or map frame, +z up): `poses[i]` is T_ref_cam of image i, the
+upright camera (x right, y down, z forward, as the dataset's T_world_rgb), so a point p in
+camera i's frame is at T_ref_cam[i] @ p in the reference frame. Each view's egocentric frame
+is derived from its camera pose as `geometry.ego_frame` does (origin the camera centre, +x
+the viewing direction on the ground plane), and its regions are moved into the reference
+frame (`to_reference`); the fused regions are in the reference frame.
+
+The fusion:
+
+  * K = 1 (one region per view): the product of the views' Gaussians, normalised
+    (`product`). Each region is isotropic on the ground plane, N(m_i, s_i^2 I), so the
+    product is too: precision 1 / s^2 = sum_i 1 / s_i^2, mean m = s^2 sum_i m_i / s_i^2.
+    A confident view outweighs a doubtful one. The height (the mean's z, the viewer's head
+    above the floor) is averaged with the same weights. M = 1.
+  * K > 1 (a mixture per view): the modes of all views, merged into one mixture of N K
+    modes with the weights renormalised (each view's weights, which sum to 1, divided by
+    N): the views may have seen different stations, and a product of mixtures would
+    multiply out K^N combinations, most of them between stations. The modes keep the
+    views' order, view-major (`merge`). M = N K.
+  * One view is the identity: its regions moved into the reference frame, nothing else.
+
+NumPy only (float64 inside, float32 out), so the PyTorch predictor (which must not load JAX)
+uses it as `slapjax.run.Run` does: both have `predict_fused(images, poses, tasks)`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slapjax import geometry
+
+
+def ego_poses(poses) -> tuple[np.ndarray, np.ndarray]:
+    """(origin [N, 3], yaw [N]) of the egocentric frames of camera poses [N, 4, 4] (T_ref_cam).
+
+    ValueError for a pose that is not [N, 4, 4], not finite, or not a rigid transform.
+    """
+    T = np.asarray(poses, np.float64)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"poses must be [N, 4, 4] camera poses T_ref_cam, got shape {T.shape}")
+    for i, t in enumerate(T):
+        if not np.all(np.isfinite(t)):
+            raise ValueError(f"poses[{i}] is not finite")
+        R = t[:3, :3]
+        if not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+            det = np.linalg.det(R)
+            raise ValueError(f"poses[{i}]: its 3x3 part is not a rotation (det {det:.4g})")
+        if not np.allclose(t[3], [0, 0, 0, 1]):
+            raise ValueError(f"poses[{i}]: last row must be [0, 0, 0, 1], got {t[3].tolist()}")
+    return geometry.ego_frame(T)
+
+
+def to_reference(mean, origin, yaw) -> np.ndarray:
+    """Means [N, ..., 3] of view i's egocentric frame moved into the reference frame.
+
+    origin [N, 3] and yaw [N] are each view's egocentric frame in the reference frame.
+    """
+    mean = np.asarray(mean, np.float64)
+    extra = mean.ndim - 2  # the axes between the view and the coordinates
+    origin = np.asarray(origin, np.float64).reshape((len(origin),) + (1,) * extra + (3,))
+    yaw = np.asarray(yaw, np.float64).reshape((len(yaw),) + (1,) * extra)
+    return geometry.ego_to_world(mean, origin, yaw)
+
+
+def product(mean, sigma) -> tuple[np.ndarray, np.ndarray]:
+    """The normalised product of N isotropic ground-plane Gaussians, per region.
+
+    mean [N, ..., 3] and sigma [N, ...] in one frame -> (mean [..., 3], sigma [...]).
+    """
+    mean = np.asarray(mean, np.float64)
+    sigma = np.asarray(sigma, np.float64)
+    precision = 1.0 / np.square(sigma)
+    total = precision.sum(axis=0)
+    fused = np.einsum("n...,n...c->...c", precision, mean) / total[..., None]
+    return fused, 1.0 / np.sqrt(total)
+
+
+def merge(weight, mean, sigma) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mixtures of N views as one: weight [N, ..., K] -> [..., N K] (renormalised),
+    mean [N, ..., K, 3] -> [..., N K, 3], sigma [N, ..., K] -> [..., N K]; view-major."""
+    weight = np.asarray(weight, np.float64)
+    mean = np.asarray(mean, np.float64)
+    sigma = np.asarray(sigma, np.float64)
+    w = np.moveaxis(weight, 0, -2)  # [..., N, K]
+    w = w.reshape(w.shape[:-2] + (-1,))
+    w = w / w.sum(axis=-1, keepdims=True)
+    m = np.moveaxis(mean, 0, -3)  # [..., N, K, 3]
+    m = m.reshape(m.shape[:-3] + (-1, 3))
+    s = np.moveaxis(sigma, 0, -2)
+    return w, m, s.reshape(s.shape[:-2] + (-1,))
+
+
+def fuse(weight, mean, sigma, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The regions of N views fused in the reference frame (module docstring).
+
+    weight [N, T, K], mean [N, T, K, 3] (each view's egocentric frame), sigma [N, T, K]:
+    `predict_modes`' answers for the N images; poses [N, 4, 4] T_ref_cam. Returns weight
+    [T, M], mean [T, M, 3] (reference frame), sigma [T, M], float32; M = 1 for K = 1 (the
+    product), N K for K > 1 (the merged modes), K for N = 1.
+    """
+    weight = np.asarray(weight)
+    mean = np.asarray(mean)
+    sigma = np.asarray(sigma)
+    if mean.ndim != 4 or mean.shape[-1] != 3:
+        raise ValueError(f"mean must be [N views, T tasks, K modes, 3], got shape {mean.shape}")
+    if weight.shape != mean.shape[:-1] or sigma.shape != mean.shape[:-1]:
+        raise ValueError(
+            f"weight {weight.shape} and sigma {sigma.shape} must both be mean's {mean.shape[:-1]}"
+        )
+    origin, yaw = ego_poses(poses)
+    if len(origin) != mean.shape[0]:
+        raise ValueError(f"{len(origin)} poses for {mean.shape[0]} views")
+    if not np.all(sigma > 0) or not np.all(np.isfinite(mean)):
+        raise ValueError("every sigma must be > 0 and every mean finite")
+    ref = to_reference(mean, origin, yaw)  # [N, T, K, 3]
+    n, k = mean.shape[0], mean.shape[2]
+    if n == 1:
+        w, m, s = weight[0], ref[0], sigma[0]
+    elif k == 1:
+        m, s = product(ref[:, :, 0], sigma[:, :, 0])
+        w, m, s = np.ones(s.shape + (1,)), m[:, None], s[:, None]
+    else:
+        w, m, s = merge(weight, ref, sigma)
+    return tuple(np.asarray(x, np.float32) for x in (w, m, s))
+
+
+def turn_poses(T_ref_cam, n: int) -> np.ndarray:
+    """n camera poses [n, 4, 4] turned on the spot: `T_ref_cam` rotated about the reference
+    frame's vertical through the camera centre by 2 pi i / n, i = 0 .. n - 1 (pitch and
+    roll kept); pose 0 is `T_ref_cam` itself. The views of a robot that looks around."""
+    if n < 1:
+        raise ValueError(f"the number of views must be >= 1, got {n}")
+    T = np.asarray(T_ref_cam, np.float64)
+    out = np.repeat(T[None], n, axis=0)
+    turns = geometry.yaw_matrix(2 * np.pi * np.arange(n) / n)  # [n, 3, 3]
+    out[:, :3, :3] = turns @ T[:3, :3]
+    out[0] = T
+    return out
