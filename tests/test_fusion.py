@@ -1,0 +1,192 @@
+"""Fusing views (slapjax.fusion): one view is the identity, views of one region from known poses
+fuse to that region, the product of Gaussians matches a numerical product, mixtures merge, bad
+poses are named, and Run and the torch predictor fuse alike (within 1e-4)."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from slapjax import fusion, geometry
+from slapjax.sim import motion
+
+sys.path.insert(0, os.path.dirname(__file__))
+import test_export as smoke  # noqa: E402
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PARITY = 1e-4  # torch against JAX, as the export tests
+# float32 outputs of float64 arithmetic on metre-scale inputs: a few ulps of 10 m.
+F32 = 1e-5
+
+
+def camera(xyz, yaw, pitch=0.35, roll=0.0):
+    """T_ref_cam [4, 4] of an upright camera (x right, y down, z forward)."""
+    T = np.eye(4)
+    T[:3, :3] = motion.camera_rotation(yaw, pitch, roll)
+    T[:3, 3] = xyz
+    return T
+
+
+def seen_from(poses, points):
+    """Reference-frame points [T, K, 3] in each camera's egocentric frame: [N, T, K, 3]."""
+    origin, yaw = geometry.ego_frame(np.asarray(poses))
+    return np.stack([geometry.world_to_ego(points, o, y) for o, y in zip(origin, yaw, strict=True)])
+
+
+POSES = np.stack(
+    [
+        camera([1.0, 2.0, 1.6], 0.3),
+        camera([1.2, 1.8, 1.55], 2.4, pitch=0.5, roll=0.05),
+        camera([-0.5, 0.4, 1.7], -1.9, pitch=0.1),
+    ]
+)
+
+
+def test_one_view_is_the_identity():
+    rng = np.random.default_rng(0)
+    mean = rng.normal(0, 2, (1, 3, 2, 3)).astype(np.float32)
+    sigma = rng.uniform(0.05, 1.0, (1, 3, 2)).astype(np.float32)
+    weight = rng.dirichlet([1, 1], (1, 3)).astype(np.float32)
+    w, m, s = fusion.fuse(weight, mean, sigma, POSES[1:2])
+    origin, yaw = geometry.ego_frame(POSES[1])
+    want = geometry.ego_to_world(mean[0].astype(np.float64), origin, yaw).astype(np.float32)
+    np.testing.assert_array_equal(m, want)  # the same program: exact
+    np.testing.assert_array_equal(s, sigma[0])
+    np.testing.assert_array_equal(w, weight[0])
+
+
+def test_views_of_one_region_from_known_poses_fuse_to_that_region():
+    region = np.array([[[2.5, 1.0, 0.05]], [[-1.0, 3.0, 0.0]]])  # [T = 2, K = 1, 3] reference
+    sigma = np.array([0.2, 0.4])
+    mean = seen_from(POSES, region)  # what each view answers, in its own frame
+    assert np.abs(mean[0] - mean[1]).max() > 0.5  # the premise: the views differ
+    n = len(POSES)
+    w, m, s = fusion.fuse(
+        np.ones((n, 2, 1)), mean, np.broadcast_to(sigma[None, :, None], (n, 2, 1)), POSES
+    )
+    assert m.shape == (2, 1, 3) and s.shape == (2, 1) and w.shape == (2, 1)
+    np.testing.assert_allclose(m, region, atol=F32)
+    # N equal precisions: sigma / sqrt(N).
+    np.testing.assert_allclose(s[:, 0], sigma / np.sqrt(n), rtol=F32)
+    np.testing.assert_array_equal(w, 1.0)
+
+
+def test_product_of_gaussians_matches_the_numerical_product():
+    """The fused mean and sigma are the moments of the normalised product of the densities,
+    integrated on a grid (a different computation from the closed form)."""
+    means = np.array([[0.3, -0.2], [1.1, 0.4], [0.6, 0.9]])
+    sigmas = np.array([0.3, 0.5, 0.8])
+    h = 0.005
+    x, y = np.meshgrid(np.arange(-2, 3, h), np.arange(-2, 3, h))
+    log_p = sum(
+        -((x - a) ** 2 + (y - b) ** 2) / (2 * s**2) for (a, b), s in zip(means, sigmas, strict=True)
+    )
+    p = np.exp(log_p - log_p.max())
+    p /= p.sum()
+    num_mean = np.array([(p * x).sum(), (p * y).sum()])
+    num_var = ((p * ((x - num_mean[0]) ** 2 + (y - num_mean[1]) ** 2)).sum()) / 2
+    mean3 = np.concatenate([means, np.zeros((3, 1))], axis=1)
+    m, s = fusion.product(mean3, sigmas)
+    # The grid's error is O(h^2) in the moments: well under 1e-4 m here.
+    np.testing.assert_allclose(m[:2], num_mean, atol=1e-4)
+    assert s == pytest.approx(np.sqrt(num_var), abs=1e-4)
+    # And two views in the textbook form.
+    m2, s2 = fusion.product(mean3[:2], sigmas[:2])
+    v1, v2 = sigmas[0] ** 2, sigmas[1] ** 2
+    np.testing.assert_allclose(m2, (mean3[0] * v2 + mean3[1] * v1) / (v1 + v2), atol=1e-12)
+    assert s2 == pytest.approx(np.sqrt(v1 * v2 / (v1 + v2)), rel=1e-12)
+
+
+def test_a_confident_view_outweighs_a_doubtful_one():
+    region = np.array([[[2.0, 2.0, 0.0]]])
+    mean = seen_from(POSES[:2], region)
+    mean[1, 0, 0, 0] += 3.0  # the second view is far off, but unsure of itself
+    sigma = np.array([[[0.1]], [[2.0]]])
+    _, m, _ = fusion.fuse(np.ones((2, 1, 1)), mean, sigma, POSES[:2])
+    error = np.linalg.norm(m[0, 0, :2] - region[0, 0, :2])
+    # The mean moves 3 m times the doubtful view's share of the precision, not 1.5 m.
+    share = 2.0**-2 / (0.1**-2 + 2.0**-2)
+    assert error == pytest.approx(3.0 * share, rel=1e-4) and error < 0.01
+
+
+def test_mixtures_merge_every_views_modes_with_renormalised_weights():
+    stations = np.array([[[1.0, 3.0, 0.0], [3.0, -1.0, 0.0]]])  # [T = 1, K = 2, 3]
+    mean = seen_from(POSES[:2], stations)
+    weight = np.array([[[0.9, 0.1]], [[0.4, 0.6]]])
+    sigma = np.array([[[0.1, 0.2]], [[0.3, 0.4]]])
+    w, m, s = fusion.fuse(weight, mean, sigma, POSES[:2])
+    assert w.shape == (1, 4) and m.shape == (1, 4, 3) and s.shape == (1, 4)
+    np.testing.assert_allclose(w[0], [0.45, 0.05, 0.2, 0.3], rtol=1e-6)
+    assert w.sum() == pytest.approx(1.0, abs=1e-6)
+    np.testing.assert_allclose(m[0], np.concatenate([stations[0], stations[0]]), atol=F32)
+    np.testing.assert_allclose(s[0], [0.1, 0.2, 0.3, 0.4], rtol=1e-6)
+
+
+def test_turning_on_the_spot_keeps_the_centre_and_spreads_the_headings():
+    poses = fusion.turn_poses(POSES[0], 4)
+    np.testing.assert_array_equal(poses[0], POSES[0])
+    origin, yaw = geometry.ego_frame(poses)
+    np.testing.assert_allclose(origin, np.repeat(POSES[0][None, :3, 3], 4, 0), atol=1e-12)
+    steps = geometry.wrap_angle(np.diff(yaw))
+    np.testing.assert_allclose(steps, np.pi / 2, atol=1e-9)
+    # The pitch is kept: the optical axis dips the same in every view.
+    np.testing.assert_allclose(poses[:, 2, 2], POSES[0][2, 2], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "poses, message",
+    [
+        (np.eye(4), r"poses must be \[N, 4, 4\]"),
+        (np.stack([np.eye(4)] * 2), r"2 poses for 3 views"),
+        (np.stack([np.eye(4) * 2] * 3), r"poses\[0\]: its 3x3 part is not a rotation"),
+        (np.stack([np.eye(4), np.eye(4), np.full((4, 4), np.nan)]), r"poses\[2\] is not finite"),
+    ],
+)
+def test_bad_poses_are_named(poses, message):
+    with pytest.raises(ValueError, match=message):
+        fusion.fuse(np.ones((3, 1, 1)), np.zeros((3, 1, 1, 3)), np.ones((3, 1, 1)), poses)
+
+
+def test_fusion_needs_neither_jax_nor_scipy():
+    code = (
+        "import sys\n"
+        "for name in ('jax', 'jaxlib', 'flax', 'scipy'):\n"
+        "    sys.modules[name] = None\n"
+        "import numpy as np\n"
+        "from slapjax import fusion\n"
+        "w, m, s = fusion.fuse(np.ones((2, 1, 1)), np.zeros((2, 1, 1, 3)), np.ones((2, 1, 1)),\n"
+        "                      np.stack([np.eye(4)] * 2))\n"
+        "assert s.shape == (1, 1)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    return smoke.smoke_run(tmp_path_factory)
+
+
+def test_run_and_torch_predictor_fuse_alike(run):
+    from slapjax.export import torch_predictor as tp
+    from slapjax.run import Run
+
+    jax_run = Run.from_workdir(str(run["workdir"]))
+    predictor = tp.SlapPredictor.from_export(run["export"])
+    images = smoke.random_images(run, 3, seed=7)
+    tasks = ["turn on the stove", "wash the dishes"]
+    w, m, s = jax_run.predict_fused(images, POSES, tasks)
+    tw, tm, ts = predictor.predict_fused(images, POSES, tasks)
+    assert m.shape == (2, 1, 3) and tuple(tm.shape) == (2, 1, 3)
+    np.testing.assert_allclose(tm.numpy(), m, atol=PARITY)
+    np.testing.assert_allclose(ts.numpy(), s, atol=PARITY)
+    np.testing.assert_array_equal(tw.numpy(), w)
+    # Fused by hand from predict's regions: Run's method is that product.
+    mu, sigma = jax_run.predict(images, tasks)
+    origin, yaw = geometry.ego_frame(POSES)
+    ref = np.stack([geometry.ego_to_world(mu[i], origin[i], yaw[i]) for i in range(3)])
+    want_m, want_s = fusion.product(ref, sigma)
+    np.testing.assert_allclose(m[:, 0], want_m, atol=F32)
+    np.testing.assert_allclose(s[:, 0], want_s, rtol=F32)
