@@ -211,3 +211,148 @@ def check_oracle_episodes(model, kitchen, tasks, start_mode):
 def test_navigate_names_a_missing_run(tmp_path, capsys):
     assert cli.main(["--workdir", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     assert "not a training run" in capsys.readouterr().err
+
+
+class ViewOracle:
+    """A fake predictor for several views at once: the true region seen from each view's pose
+    (render records the poses in order), with a sigma of its own per view, as a K = 1 run."""
+
+    def __init__(self, region_of, sigmas=(0.05,)):
+        self.region_of = region_of
+        self.sigmas = sigmas
+        self.poses = []
+
+    def render(self, kitchen, T, size):
+        self.poses.append(np.asarray(T))
+        return np.full((size, size, 3), 128, np.uint8)
+
+    def predict(self, images, texts):
+        poses = self.poses[-len(images) :]
+        mu, sigma = [], []
+        for i, T in enumerate(poses):
+            origin, yaw = geometry.ego_frame(T)
+            mu.append(
+                [geometry.world_to_ego(np.asarray(self.region_of[t]), origin, yaw) for t in texts]
+            )
+            sigma.append([self.sigmas[i % len(self.sigmas)]] * len(texts))
+        return np.asarray(mu, np.float32), np.asarray(sigma, np.float32)
+
+
+def station_tasks(kitchen):
+    return [
+        {
+            "index": i,
+            "kitchen": kitchen.key,
+            "description": f"use the {name}",
+            "mean": [*kitchen.stations[name].stand, 1.6],
+            "sigma": 0.05,
+        }
+        for i, name in enumerate(sorted(kitchen.stations))
+    ]
+
+
+def oracle_episodes(model, kitchen, tasks, look_around, seed=0, start_mode="free"):
+    return navigation.run_episodes(
+        model,
+        {kitchen.key: kitchen},
+        {kitchen.key: 1.6},
+        tasks,
+        episodes=5,
+        seed=seed,
+        image_size=8,
+        render=model.render,
+        progress=False,
+        start_mode=start_mode,
+        look_around=look_around,
+    )
+
+
+def test_looking_around_turns_on_the_spot_and_fuses_the_views(kitchen):
+    tasks = station_tasks(kitchen)
+    model = ViewOracle({t["description"]: t["mean"] for t in tasks}, sigmas=(0.05, 0.1, 0.2, 0.4))
+    one = oracle_episodes(model, kitchen, tasks, 1)
+    model.poses.clear()
+    four = oracle_episodes(model, kitchen, tasks, 4)
+    # Four views per episode from the start, a quarter turn apart, the first the start's own.
+    assert len(model.poses) == 4 * len(four)
+    for i, e in enumerate(four):
+        poses = np.stack(model.poses[4 * i : 4 * i + 4])
+        origin, yaw = geometry.ego_frame(poses)
+        np.testing.assert_allclose(origin[:, :2], np.repeat(e.start[None], 4, 0), atol=1e-12)
+        assert yaw[0] == pytest.approx(geometry.wrap_angle(e.start_yaw), abs=1e-9)
+        np.testing.assert_allclose(geometry.wrap_angle(np.diff(yaw)), np.pi / 2, atol=1e-9)
+    # The same seed: the same episodes whatever the number of views.
+    for a, b in zip(one, four, strict=True):
+        assert (a.task_index, a.start_yaw) == (b.task_index, b.start_yaw)
+        np.testing.assert_array_equal(a.start, b.start)
+    # Every view saw the truth, so the fusion is the truth with the product's sigma.
+    want = 1 / np.sqrt(sum(s**-2 for s in (0.05, 0.1, 0.2, 0.4)))
+    for e in four:
+        np.testing.assert_allclose(e.pred_mean, e.true_mean, atol=1e-5)
+        assert e.pred_sigma == pytest.approx(want, rel=1e-5)
+        assert e.success and e.summary()["look_around"] == 4
+    assert "look_around" not in one[0].summary()  # one view: today's rows
+
+
+def test_the_same_seed_gives_the_same_episodes(kitchen):
+    tasks = station_tasks(kitchen)
+    model = ViewOracle({t["description"]: t["mean"] for t in tasks})
+    for start_mode in navigation.START_MODES:
+        a = [e.summary() for e in oracle_episodes(model, kitchen, tasks, 2, 3, start_mode)]
+        b = [e.summary() for e in oracle_episodes(model, kitchen, tasks, 2, 3, start_mode)]
+        c = [e.summary() for e in oracle_episodes(model, kitchen, tasks, 2, 4, start_mode)]
+        assert a == b
+        assert [r["start"] for r in a] != [r["start"] for r in c]
+
+
+def test_a_bad_look_around_is_named(tmp_path, capsys):
+    assert cli.main(["--workdir", str(tmp_path), "--look-around", "1,4"]) == 2
+    assert "a list needs --table" in capsys.readouterr().err
+    assert cli.main(["--workdir", str(tmp_path), "--look-around", "0"]) == 2
+    assert "views must be >= 1" in capsys.readouterr().err
+    assert cli.main(["--workdir", str(tmp_path), "--look-around", "four"]) == 2
+    assert "--look-around 'four'" in capsys.readouterr().err
+    assert cli.main(["--workdir", str(tmp_path), "--table", "--mixture-workdir", "x"]) == 2
+    assert "--table navigates one run" in capsys.readouterr().err
+
+
+CELL_FIELDS = ("episodes", "success", "spl", "pred_error", "collisions")
+
+
+def check_table(report: dict, views: list[int], episodes: int) -> None:
+    """navigation.json of `navigate --table`: the four cells per number of views, each with
+    its episodes, success, SPL and prediction error."""
+    assert list(report["tables"]) == [str(n) for n in views]
+    for n in views:
+        cells = report["tables"][str(n)]
+        assert sorted(cells) == ["seen_free", "seen_station", "unseen_free", "unseen_station"]
+        for name, cell in cells.items():
+            assert (cell["tasks"], cell["start"], cell["look_around"]) == (*name.split("_"), n)
+            for field in CELL_FIELDS:
+                assert cell[field] is not None, (n, name, field)
+            assert cell["episodes"] == episodes and 0 <= cell["success"] <= 1
+            assert 0 <= cell["spl"] <= cell["success"] and cell["pred_error"] >= 0
+            assert ("paired_with_one_view" in cell) == (n != 1 and 1 in views)
+
+
+def test_the_table_has_four_cells_per_number_of_views(kitchen, tmp_path):
+    tasks = station_tasks(kitchen)
+    model = ViewOracle({t["description"]: t["mean"] for t in tasks})
+    cells = {}
+    for n in (1, 4):
+        cells[n] = {}
+        for kind in navigation.TABLE_TASKS:
+            for start in navigation.START_MODES:
+                eps = oracle_episodes(model, kitchen, tasks, n, start_mode=start)
+                name = navigation.cell_name(kind, start)
+                cells[n][name] = (eps, navigation.summarize(eps), f"look_around_{n}/{name}")
+    setup = dict(command="test", workdir="w", step=1, seed=0, episodes=5, kitchens=[kitchen.key])
+    setup.update(robot_radius=0.25, camera_pitch=0.35, image_size=8)
+    report = navigation.write_table(str(tmp_path), setup, cells)
+    assert json.loads((tmp_path / "navigation.json").read_text()) == report
+    check_table(report, [1, 4], 5)
+    paired = report["tables"]["4"]["seen_free"]["paired_with_one_view"]
+    assert paired["both"] == 5 and paired["mcnemar_p"] == 1.0  # the oracle always succeeds
+    md = (tmp_path / "navigation.md").read_text()
+    assert "| seen | free | 5 | [100%, " in md
+    assert "(look_around_4/unseen_station/navigation.md)" in md

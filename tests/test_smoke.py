@@ -37,3 +37,32 @@ def test_smoke_experiment_trains_from_scratch(tmp_path):
     res = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert "[synthetic]" not in res.stdout
+    check_navigation_table(workdir, tmp_path / "navigation")
+
+
+def check_navigation_table(workdir, out):
+    """`navigate --table` on the trained smoke run (its synthetic kitchens): navigation.json
+    holds the four cells for each number of views, and a cell is the one-setting command's
+    episodes, exactly (same seed, same episodes)."""
+    sys.path.insert(0, os.path.dirname(__file__))
+    from test_navigation import check_table
+
+    navigate = [sys.executable, "-m", "slapjax", "navigate", "--workdir", str(workdir)]
+    flags = ["--episodes", "2", "--plots", "0"]
+    table = navigate + flags + ["--table", "--look-around", "1,2", "--out", str(out / "table")]
+    res = subprocess.run(table, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    report = json.loads((out / "table" / "navigation.json").read_text())
+    check_table(report, [1, 2], 2)
+    assert (out / "table" / "look_around_1" / "seen_station" / "task_obstacle.png").exists()
+    one = navigate + flags + ["--tasks", "seen", "--start", "free", "--look-around", "2"]
+    res = subprocess.run(
+        one + ["--out", str(out / "one")], cwd=REPO, capture_output=True, text=True, timeout=900
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    cell = json.loads(
+        (out / "table" / "look_around_2" / "seen_free" / "navigation.json").read_text()
+    )
+    alone = json.loads((out / "one" / "navigation.json").read_text())
+    assert alone["episodes"] == cell["episodes"] and alone["summary"] == cell["summary"]
+    assert all(r["look_around"] == 2 for r in alone["episodes"])
