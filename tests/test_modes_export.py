@@ -196,6 +196,29 @@ def test_every_mode_matches_jax_within_1e4(mixture, predictor):
     np.testing.assert_allclose(got_spread.numpy(), ref_spread, atol=PARITY)
 
 
+def test_fused_views_of_a_mixture_match_jax_within_1e4(mixture, predictor):
+    """predict_fused: every view's modes merged (N K of them) in the poses' frame, alike."""
+    from slapjax import fusion
+
+    run = mixture["run"]
+    batch = images(run, 2, seed=8)
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # upright camera looking along +x
+    T[:3, 3] = [1.0, 2.0, 1.6]
+    poses = fusion.turn_poses(T, 2)
+    ref = run.predict_fused(batch, poses, TASKS)
+    got = [t.numpy() for t in predictor.predict_fused(batch, poses, TASKS)]
+    assert ref[1].shape == (len(TASKS), 2 * K, 3) and got[1].shape == ref[1].shape
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_allclose(a, b, atol=PARITY)
+    np.testing.assert_allclose(ref[0].sum(-1), 1.0, atol=1e-6)
+    # The second view's modes are its own answer turned half a turn about the camera.
+    w, mu, sigma = run.predict_modes(batch, TASKS)
+    np.testing.assert_allclose(ref[0][:, K:], w[1] / 2, atol=1e-6)
+    back = 2 * T[:3, 3] - ref[1][:, K:]  # half a turn about the vertical through the camera
+    np.testing.assert_allclose(back[..., :2], T[:2, 3] + mu[1][..., :2], atol=1e-5)
+
+
 def test_predict_mixture_lists_the_modes_heaviest_first(mixture, predictor):
     batch = images(mixture["run"], 2, seed=8)
     weight, mean, sigma = (t.numpy() for t in predictor.predict_modes(batch, TASKS))
