@@ -261,7 +261,14 @@ def test_evaluate_writes_every_section_and_plot(runs, report):
     assert ft["kitchen"] == "uniB/7" and ft["held_out_of_base"]
     assert set(ft["demo_unseen"]) == {"clip_nn", "base", "head", "all"}
     md = open(os.path.join(base, "report.md")).read()
-    for heading in ("Affordance grounding", "Table I", "Rephrasing", "Table III", "Maps"):
+    for heading in (
+        "Affordance grounding",
+        "Table I",
+        "Rephrasing",
+        "Table III",
+        "Navigation",
+        "Maps",
+    ):
         assert heading in md
     for f in ["grounding.png", "localization.png", "finetune.png"] + [
         m["file"] for m in on_disk["plots"]["maps"]

@@ -38,6 +38,7 @@ CORE_MODULES = {
     "clip",
     "config",
     "files",
+    "fusion",
     "geometry",
     "model",
     "optim",

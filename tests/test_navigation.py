@@ -356,3 +356,19 @@ def test_the_table_has_four_cells_per_number_of_views(kitchen, tmp_path):
     md = (tmp_path / "navigation.md").read_text()
     assert "| seen | free | 5 | [100%, " in md
     assert "(look_around_4/unseen_station/navigation.md)" in md
+
+    # The evaluation report links it, with the table, from the run folder.
+    from types import SimpleNamespace
+
+    from slapjax.evaluators import navigation as section
+
+    run = tmp_path / "run"
+    assert section.compute(SimpleNamespace(workdir=str(run)), {}) == {"navigation": None}
+    assert "`make navigate EXP=<experiment>`" in "\n".join(section.markdown({}))
+    (run / "navigation").mkdir(parents=True)
+    (run / "navigation" / "navigation.json").write_text(json.dumps(report))
+    entry = section.compute(SimpleNamespace(workdir=str(run)), {})
+    lines = "\n".join(section.markdown(entry))
+    assert "[navigation/navigation.md](navigation/navigation.md)" in lines
+    assert "(navigation/look_around_4/unseen_station/navigation.md)" in lines
+    assert "| seen | free | 5 | [100%, " in lines
