@@ -67,10 +67,10 @@ def _robot(ax, xy, yaw, label):
     )
 
 
-def _view(fig, image):
+def _view(fig, image, first=False):
     iax = fig.add_axes([0.70, 0.52, 0.27, 0.38])
     iax.imshow(image)
-    iax.set_title("robot's view", fontsize=8)
+    iax.set_title("robot's view (the first)" if first else "robot's view", fontsize=8)
     iax.axis("off")
 
 
@@ -132,13 +132,23 @@ def plot_episode(e: Episode, kitchen, grid: Grid, path: str) -> None:
     else:
         _draw_modes(ax, e)
     _robot(ax, e.start, e.start_yaw, "start")
+    for i in range(1, e.look_around):  # the other headings of a robot that looked around
+        yaw = e.start_yaw + 2 * np.pi * i / e.look_around
+        ax.annotate(
+            "",
+            xy=tuple(e.start + 0.3 * np.array([np.cos(yaw), np.sin(yaw)])),
+            xytext=tuple(e.start),
+            arrowprops=dict(arrowstyle="->", color="0.4", lw=1),
+        )
     verdict = "success" if e.success else "miss"
+    views = "" if e.look_around == 1 else f" ({e.look_around} views fused)"
     ax.set_title(
-        f"{e.kitchen}: “{e.task}” — {verdict}, end {e.final_distance:.2f} m from truth", fontsize=9
+        f"{e.kitchen}: “{e.task}”{views} — {verdict}, end {e.final_distance:.2f} m from truth",
+        fontsize=9,
     )
     ax.legend(loc="upper left", bbox_to_anchor=(1.02, 0.45), fontsize=7, frameon=False)
     if e.image is not None:
-        _view(fig, e.image)
+        _view(fig, e.image, first=e.look_around > 1)
     files.atomic_save_figure(fig, path, dpi=120)
 
 
