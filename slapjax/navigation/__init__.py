@@ -1,17 +1,30 @@
 """Task-directed navigation in the synthetic kitchens (the paper's section V).
 
-    make navigate EXP=synthetic
+    make navigate EXP=synthetic             # the table below, for 1 and 4 views
     python -m slapjax navigate --exp synthetic [--workdir runs/synthetic] [--episodes 100] \
-        [--seed 0] [--out runs/synthetic/navigation]
+        [--seed 0] [--out runs/synthetic/navigation] [--tasks unseen|seen|multi_station|all] \
+        [--start station|free] [--look-around N]
+    python -m slapjax navigate --exp synthetic --table [--look-around 1,4]
 
 An episode: a robot stands where a person could work (by default another
 station's standing spot, facing it, like the demonstrations' still frames;
 `--start free`: any free pose and heading) in a held-in kitchen and is given
-an unseen task. It renders its own egocentric view (the kitchens'
+a task (`--tasks`: by default an unseen one; `seen`: a seen one done at one
+station; `multi_station`; `all`). It renders its own egocentric view (the kitchens'
 renderer, camera at head height with a slight downward pitch, as the training
 frames are), predicts the task's region with the trained model, picks as goal
 the reachable cell nearest the predicted mean, and plans a collision-free path
-to it on an occupancy grid. The kitchens' ground truth
+to it on an occupancy grid. With `--look-around N` it first turns on the spot
+and takes N views at equal headings (the first its start heading), and fuses
+their predictions in the world frame (`slapjax.fusion`: the product of the
+Gaussians; a mixture run merges every view's modes) before choosing the goal.
+
+`--table` (what `make navigate` runs) navigates the four cells a robot meets,
+seen and unseen tasks x station and free starts, `--episodes` each with the
+same seed, for each N of `--look-around` (default 1 and 4; the cells' episodes are
+the same for every N, so the views are compared on the same episodes);
+OUT/navigation.json and .md hold the table (`report.write_table`), and every
+cell writes its own one-setting report in OUT/look_around_N/TASKS_START/. The kitchens' ground truth
 (`synth_ground_truth.json`, read by `slapjax.sim.ground_truth`) gives the
 boxes; the truth for a task is its region in the dataset's task table
 (`tasks.json`: the Gaussian fitted to where the person stood).
