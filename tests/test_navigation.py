@@ -314,6 +314,8 @@ def test_a_bad_look_around_is_named(tmp_path, capsys):
     assert "--look-around 'four'" in capsys.readouterr().err
     assert cli.main(["--workdir", str(tmp_path), "--table", "--mixture-workdir", "x"]) == 2
     assert "--table navigates one run" in capsys.readouterr().err
+    assert cli.main(["--workdir", str(tmp_path), "--table", "--tasks", "seen"]) == 2
+    assert "--table navigates its own tasks and starts" in capsys.readouterr().err
 
 
 CELL_FIELDS = ("episodes", "success", "spl", "pred_error", "collisions")

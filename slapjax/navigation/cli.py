@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--start",
         choices=navigation.START_MODES,
-        default="station",
+        default=None,
         help="where episodes start: at another station's spot facing it, as "
         "the demonstrations' still frames do (default), or anywhere on the "
         "free floor with any heading",
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--tasks",
         choices=navigation.TASK_SETS,
-        default="unseen",
+        default=None,
         help="which tasks the episodes draw from: the held-in kitchens' unseen tasks "
         "(default), their seen tasks done at one station (seen), every task of theirs done "
         "at two or more stations in its take (multi_station; mostly seen tasks, from the "
@@ -91,8 +91,8 @@ def main(argv=None) -> int:
         help="navigate the table of what a robot meets (what `make navigate` writes): seen "
         "and unseen tasks x station and free starts, --episodes each, per N of "
         "--look-around; OUT/navigation.json and .md hold the table, "
-        "OUT/look_around_N/TASKS_START/ each cell's own report. --tasks and --start are "
-        "the table's; --mixture-workdir compares runs on one setting only",
+        "OUT/look_around_N/TASKS_START/ each cell's own report (not with --tasks, --start "
+        "or --mixture-workdir, which name one setting)",
     )
     args = parser.parse_args(argv)
     args.plots_given = args.plots is not None
@@ -108,6 +108,11 @@ def main(argv=None) -> int:
                 raise navigation.NavigationError(
                     "--table navigates one run; compare --mixture-workdir on one setting "
                     "(without --table)"
+                )
+            if args.tasks or args.start:
+                raise navigation.NavigationError(
+                    "--table navigates its own tasks and starts (seen and unseen, station and "
+                    "free); --tasks and --start name one setting (without --table)"
                 )
             table = navigation.navigate_table(
                 workdir,
@@ -131,10 +136,10 @@ def main(argv=None) -> int:
             root=args.root,
             plots=args.plots,
             radius=args.radius,
-            start=args.start,
+            start=args.start or "station",
             command=command,
             mixture=args.mixture_workdir,
-            tasks=args.tasks,
+            tasks=args.tasks or "unseen",
             look_around=views[0],
         )
     except (
