@@ -359,6 +359,12 @@ def test_the_table_has_four_cells_per_number_of_views(kitchen, tmp_path):
     assert "| seen | free | 5 | [100%, " in md
     assert "(look_around_4/unseen_station/navigation.md)" in md
 
+    # A table stopped half way shows the cells done so far.
+    partial = {1: cells[1], 4: {"seen_station": cells[4]["seen_station"]}}
+    navigation.write_table(str(tmp_path / "partial"), {**setup, "complete": False}, partial)
+    md = (tmp_path / "partial" / "navigation.md").read_text()
+    assert "| seen | free | 5 | [100%, " in md and "not yet" in md and "Partial" in md
+
     # The evaluation report links it, with the table, from the run folder.
     from types import SimpleNamespace
 

@@ -529,43 +529,6 @@ def navigate_table(
         _check(episodes, "unseen", n)
     run, truth, table, held_in = _load(workdir, root)
     views = _Views()
-    cells = {}
-    first = True
-    for n in look_around:
-        cells[n] = {}
-        for tasks in TABLE_TASKS:
-            for start in START_MODES:
-                name = cell_name(tasks, start)
-                sub = os.path.join(f"look_around_{n}", name)
-                cell_out = None if out is None else os.path.join(out, sub)
-                cmd = _command(
-                    workdir, episodes, seed, cell_out, root, plots, radius, start, None, tasks, n
-                )
-                if progress:
-                    print(f"navigation: {tasks} tasks, {start} starts, {n} view(s)", flush=True)
-                eps, summary = _navigate(
-                    run,
-                    truth,
-                    table,
-                    held_in,
-                    workdir=workdir,
-                    episodes=episodes,
-                    seed=seed,
-                    out=cell_out,
-                    plots=plots,
-                    radius=radius,
-                    start=start,
-                    command=cmd,
-                    progress=progress,
-                    mix_run=None,
-                    mixture=None,
-                    task_set=tasks,
-                    look_around=n,
-                    views=views,
-                    obstacle=first,
-                )
-                first = False
-                cells[n][name] = (eps, summary, None if out is None else sub)
     setup = {
         "command": command
         or "python -m slapjax navigate --table "
@@ -583,4 +546,39 @@ def navigate_table(
         "image_size": int(run.config.data.image_size),
         "success_radius": SUCCESS_RADIUS,
     }
+    cells = {n: {} for n in look_around}
+    todo = [(t, s, n) for t in TABLE_TASKS for s in START_MODES for n in look_around]
+    for k, (tasks, start, n) in enumerate(todo):
+        # Cell by cell, each N of a cell after the other: a stopped table has whole pairs.
+        name = cell_name(tasks, start)
+        sub = os.path.join(f"look_around_{n}", name)
+        cell_out = None if out is None else os.path.join(out, sub)
+        flags = (workdir, episodes, seed, cell_out, root, plots, radius, start, None, tasks, n)
+        cmd = _command(*flags)
+        if progress:
+            print(f"navigation: {tasks} tasks, {start} starts, {n} view(s)", flush=True)
+        eps, summary = _navigate(
+            run,
+            truth,
+            table,
+            held_in,
+            workdir=workdir,
+            episodes=episodes,
+            seed=seed,
+            out=cell_out,
+            plots=plots,
+            radius=radius,
+            start=start,
+            command=cmd,
+            progress=progress,
+            mix_run=None,
+            mixture=None,
+            task_set=tasks,
+            look_around=n,
+            views=views,
+            obstacle=k == 0,
+        )
+        cells[n][name] = (eps, summary, None if out is None else sub)
+        if out is not None and k + 1 < len(todo):  # the table so far, rewritten after each cell
+            write_table(out, {**setup, "complete": False}, cells)
     return write_table(out, setup, cells)

@@ -193,7 +193,7 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
     report link (another folder's report.md links them from there)."""
     setup, tables = report["setup"], report["tables"]
     ns = list(tables)
-    names = list(tables[ns[0]])
+    names = list(dict.fromkeys(name for n in ns for name in tables[n]))  # a partial table too
     head = "".join(f" success, SPL, error (N = {n}) |" for n in ns)
     paired_ns = [n for n in ns if n != "1" and "1" in tables]
     head += "".join(f" N = {n} vs 1: both / 1 only / {n} only / neither, p |" for n in paired_ns)
@@ -221,20 +221,27 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
         "|---|---|---|" + "---|" * (len(ns) + len(paired_ns)) + "---|",
     ]
     for name in names:
-        first = tables[ns[0]][name]
+        first = next(tables[n][name] for n in ns if name in tables[n])
         row = [first["tasks"], first["start"], str(first["episodes"])]
         for n in ns:
-            c = tables[n][name]
+            c = tables[n].get(name)
+            if c is None:
+                row.append("not yet")
+                continue
             text = f"{_f(c['success'], '{:.0%}')}, {_f(c['spl'], '{:.2f}')}, {_f(c['pred_error'])}"
             if "report" in c:
                 text = f"[{text}]({link_prefix}{c['report']})"
             row.append(text)
         for n in paired_ns:
-            p = tables[n][name]["paired_with_one_view"]
+            p = tables[n].get(name, {}).get("paired_with_one_view")
             row.append(
-                f"{p['both']} / {p['one_view_only']} / {p['n_views_only']} / {p['neither']}, "
-                f"{p['mcnemar_p']:.2g}"
+                "n/a"
+                if p is None
+                else f"{p['both']} / {p['one_view_only']} / {p['n_views_only']} / "
+                f"{p['neither']}, {p['mcnemar_p']:.2g}"
             )
-        row.append(" / ".join(str(tables[n][name]["collisions"]) for n in ns))
+        row.append(" / ".join(str(tables[n][name]["collisions"]) for n in ns if name in tables[n]))
         lines.append("| " + " | ".join(row) + " |")
+    if setup.get("complete") is False:
+        lines += ["", "Partial: the cells navigated so far (the table is rewritten after each)."]
     return lines + [""]
