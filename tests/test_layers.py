@@ -57,6 +57,7 @@ CORE_MODULES = {
     "config",
     "dataset_schema",
     "files",
+    "fusion",
     "geometry",
     "model",
     "optim",
