@@ -204,8 +204,8 @@ TAKE2_SEGMENTS = [
 REPHRASINGS = {"Boil water": ["bring water to a boil", "Boil some water"]}
 
 
-def build(root) -> list[TruthTake]:
-    """Writes the dataset under `root`; returns the two takes' truth."""
+def truths() -> list[TruthTake]:
+    """The two takes' truth, without writing anything (tests/conftest.py writes them once)."""
     take1 = _make_take(
         "fixt_k1_1",
         "00000000-0000-4000-8000-000000000001",
@@ -240,13 +240,19 @@ def build(root) -> list[TruthTake]:
         split="val",
         calibration_format="stringified",
     )
-    truths = [take1, take2]
-    for truth in truths:  # the generator's own promise: still means slow
+    takes = [take1, take2]
+    for truth in takes:  # the generator's own promise: still means slow
         for i, t in enumerate(truth.frame_time_s):
             speed = np.linalg.norm(truth.device_velocity(t))
             assert (speed < STAND_SPEED_LIMIT) == truth.still(i), (truth.spec.take_name, i, speed)
-    writer.write_dataset(root, [t.spec for t in truths], rephrasings=REPHRASINGS)
-    return truths
+    return takes
+
+
+def build(root) -> list[TruthTake]:
+    """Writes the dataset under `root`; returns the two takes' truth."""
+    takes = truths()
+    writer.write_dataset(root, [t.spec for t in takes], rephrasings=REPHRASINGS)
+    return takes
 
 
 @dataclasses.dataclass

@@ -9,9 +9,7 @@ import sys
 import jax
 import numpy as np
 import pytest
-import scene_fixture
 
-from data_pipeline import builder
 from slapjax import data_cache as dc
 from slapjax import input_pipeline as ip
 from slapjax import train_step
@@ -19,14 +17,6 @@ from slapjax import train_step
 ONE = dict(process_index=0, process_count=1)
 BIG = 1.0  # GB: the fixture's 48 examples of 32 px take about 0.15 MB
 SHARD = 5e-5  # GB: too small for one copy, enough for a quarter or an eighth
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cache")
-    scene_fixture.write_scenes(root / "data")
-    builder.build(root / "data", root / "tfds", seed=0)
-    return root / "tfds"
 
 
 def loader(tfds_dir, mode, batch_size=8, seed=3, heldout=False, **kw):

@@ -40,9 +40,8 @@ def _scene(out, take_name) -> dict:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("egoexo")
-    truths = fx.build(root)
+def dataset(tmp_path_factory, egoexo_root):
+    root, truths = egoexo_root, fx.truths()
     out = tmp_path_factory.mktemp("prepared")
     assert _prepare(root, out, "--rephrasings", str(root / layout.REPHRASINGS_JSON)) == 0
     return root, truths, out

@@ -2,22 +2,17 @@
 
 import json
 import os
-import sys
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
+from run_fixture import write_run
 from scipy import stats
 
-from data_pipeline import builder
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax import evaluate as ev
-from slapjax import geometry, model, regions, train
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
+from slapjax import geometry, model, regions
 
 # ----------------------------------------------------------------------------
 # Pure metrics
@@ -176,34 +171,16 @@ def test_summary_ignores_nan_and_handles_empty():
 # ----------------------------------------------------------------------------
 
 
-def write_run(workdir, config, clip_config, params):
-    """A run folder as `train` leaves it (config, CLIP config, one checkpoint), without training.
-
-    Evaluation needs trained parameters, not training: tests/test_train.py
-    covers the trainer, and random parameters keep this file fast.
-    """
-    os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump(config.to_dict(), f)
-    with open(os.path.join(workdir, "clip_config.json"), "w") as f:
-        json.dump(clip_config.to_hf(), f)
-    mngr = train.checkpoint_manager(workdir, config)
-    mngr.save(0, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
-    mngr.wait_until_finished()
-    mngr.close()
-    return str(workdir)
-
-
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """A tiny dataset, a 'pretrained' tiny CLIP, SLAP + E_V-frozen runs and two fine-tunings."""
+def runs(tmp_path_factory, tfds_dir):
+    """The session's tiny dataset, a 'pretrained' tiny CLIP, SLAP + E_V-frozen runs and two
+    fine-tunings, written without training (run_fixture.write_run: evaluation needs
+    parameters, not training; tests/test_train.py covers the trainer)."""
     root = tmp_path_factory.mktemp("eval")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
     clip_config = clip_lib.preset("tiny")
     pretrained = clip_lib.init_params(clip_config, jax.random.key(3))
     clip_lib.save_hf(clip_config, pretrained, root / "clip")
-    common = [f"data.dir={root / 'tfds'}", f"clip.init={root / 'clip'}"]
+    common = [f"data.dir={tfds_dir}", f"clip.init={root / 'clip'}"]
     config = cfg.load_experiment("smoke", None, [*common, "data.exclude_kitchens=uniB/7"])
     head = model.head_from_config(config)
     x = np.zeros((1, clip_config.projection_dim), np.float32)
@@ -222,20 +199,23 @@ def runs(tmp_path_factory):
         return {"clip": clip, "head": jax.tree.map(np.asarray, h)}
 
     runs_dir = root / "runs"
-    base = write_run(runs_dir / "slap", config, clip_config, params(0, 0.01))
+    base = write_run(runs_dir / "slap", config, clip_config, {0: params(0, 0.01)})
     frozen_config = cfg.load_experiment(
         "smoke", None, [*common, "data.exclude_kitchens=uniB/7", "model.train_vision=false"]
     )
-    frozen = write_run(runs_dir / "slap_ev_frozen", frozen_config, clip_config, params(1))
+    frozen = write_run(runs_dir / "slap_ev_frozen", frozen_config, clip_config, {0: params(1)})
     ft = runs_dir / "slap_ft"
     for seed, (name, exp) in enumerate((("head", "finetune_head"), ("all", "finetune_all"))):
         ft_config = cfg.load_experiment(
             exp, f"parent=smoke,from={base},take=uniB_cook_4_1,epochs=1", common
         )
         write_run(
-            ft / "uniB_cook_4_1" / name, ft_config, clip_config, params(2 + seed, 0.01 * (1 + seed))
+            ft / "uniB_cook_4_1" / name,
+            ft_config,
+            clip_config,
+            {0: params(2 + seed, 0.01 * (1 + seed))},
         )
-    return {"root": root, "base": base, "frozen": frozen, "ft": str(ft)}
+    return {"root": root, "tfds": tfds_dir, "base": base, "frozen": frozen, "ft": str(ft)}
 
 
 @pytest.fixture(scope="module")
@@ -308,7 +288,7 @@ def test_demo_helpers_on_the_report(runs, report):
 
     text = demo.headline(report)
     assert "CLIP-NN" in text and "grounding (chance 33%)" in text and "uniB/7" in text
-    tfds_dir = str(runs["root"] / "tfds")
+    tfds_dir = str(runs["tfds"])
     assert demo.demo_takes(tfds_dir, ["uniB/7", "uniA/11"], 1) == ["uniB_cook_4_1", "uniA_cook_1_2"]
     assert demo.demo_takes(tfds_dir, ["uniA/11"]) == ["uniA_cook_1_2", "uniA_cook_1_3"]
     with pytest.raises(ValueError, match="'uniC/1' has no takes"):

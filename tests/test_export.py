@@ -16,16 +16,11 @@ import transformers
 from PIL import Image
 from safetensors.numpy import load_file, save_file
 
-from data_pipeline import builder
-from slapjax import checkpoints, model, train
 from slapjax import clip as clip_lib
-from slapjax import config as cfg
+from slapjax import model
 from slapjax.export import cli as export_cli
 from slapjax.export import torch_predictor as tp
 from slapjax.export import writer
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TASKS = [
@@ -41,49 +36,10 @@ RANDOM_TASKS = [
 STRINGS = [*TASKS, "cut bread", "wash a pan", *RANDOM_TASKS]
 
 
-_SMOKE: dict = {}
-
-
-def smoke_run(tmp_path_factory) -> dict:
-    """A one-step smoke run, exported with `python -m slapjax export --exp smoke` (verified).
-
-    Built once per pytest session: test_tokenizer_parity.py and test_reliability_predict.py
-    import this module and use the same run (a test that breaks an export breaks a copy).
-    """
-    if not _SMOKE:
-        _SMOKE.update(_build_smoke_run(tmp_path_factory))
-    return _SMOKE
-
-
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return smoke_run(tmp_path_factory)
-
-
-def _build_smoke_run(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("export")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    config = cfg.load_experiment(
-        "smoke", None, [f"data.dir={root / 'tfds'}", "train.epochs=1", "train.batch_size=8"]
-    )
-    workdir = root / "runs" / "smoke"
-    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
-    cwd = os.getcwd()
-    os.chdir(root)  # --exp NAME means runs/NAME, exported to runs/NAME/export
-    try:
-        assert export_cli.main(["--exp", "smoke"]) == 0
-    finally:
-        os.chdir(cwd)
-    _, clip_config, params = checkpoints.load_params(str(workdir))
-    return dict(
-        root=root,
-        workdir=workdir,
-        export=workdir / "export",
-        config=config,
-        clip_config=clip_config,
-        params=params,
-    )
+def run(smoke_run):
+    """The session's one-step smoke run and its export (tests/conftest.py)."""
+    return smoke_run
 
 
 @pytest.fixture(scope="module")

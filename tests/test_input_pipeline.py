@@ -8,18 +8,9 @@ import orbax.checkpoint as ocp
 import pytest
 import scene_fixture
 
-from data_pipeline import builder
 from slapjax import input_pipeline as ip
 
 ONE = dict(process_index=0, process_count=1)
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipeline")
-    scene_fixture.write_scenes(root / "data")
-    builder.build(root / "data", root / "tfds", seed=0)
-    return root / "tfds"
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,12 @@ import copy
 import json
 import os
 import pathlib
-import sys
 
 import jax
 import numpy as np
 import pytest
+import scene_fixture
+from run_fixture import write_run
 
 from data_pipeline import builder
 from slapjax import clip as clip_lib
@@ -23,10 +24,6 @@ from slapjax.evaluators import common, maps, report
 from slapjax.evaluators import modes as mm
 from slapjax.evaluators.methods import Prediction
 from slapjax.evaluators.records import Records
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
-from test_evaluate import write_run  # noqa: E402
 
 # ----------------------------------------------------------------------------
 # Metrics with known answers
@@ -199,7 +196,7 @@ def setup(tmp_path_factory):
         config = cfg.load_experiment("smoke", None, [*common_args, *extra])
         head = model.head_from_config(config).init(jax.random.key(len(runs)), x, x[:, None])
         params = {"clip": pretrained, "head": jax.tree.map(np.asarray, head["params"])}
-        runs[name] = write_run(root / "runs" / name, config, clip_config, params)
+        runs[name] = write_run(root / "runs" / name, config, clip_config, {0: params})
     return {"root": root, "two": two, **runs}
 
 

@@ -15,18 +15,12 @@ import torch
 from safetensors.numpy import load_file
 from starlette.testclient import TestClient
 
-from data_pipeline import builder
-from slapjax import config as cfg
-from slapjax import obstacles, train
-from slapjax.export import cli as export_cli
+from slapjax import obstacles
 from slapjax.export import predict_cli, writer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.serving import answers
 from slapjax.export.serving.app import Options, create_app
 from slapjax.run import Run
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 K = 3
@@ -40,23 +34,12 @@ PARITY = 1e-4  # the issue's tolerance, torch against JAX
 
 
 @pytest.fixture(scope="module")
-def mixture(tmp_path_factory):
-    root = tmp_path_factory.mktemp("modes_export")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    overrides = [
-        f"data.dir={root / 'tfds'}",
-        "train.epochs=1",
-        "train.batch_size=8",
-        f"model.modes={K}",
-    ]
-    config = cfg.load_experiment("smoke", None, overrides)
-    workdir = root / "runs" / "smoke"
-    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
-    # As the existing export tests: the command, which verifies the folder against JAX.
-    assert export_cli.main(["--workdir", str(workdir), "--out", str(root / "export")]) == 0
-    run = Run.from_workdir(str(workdir))
-    return dict(root=root, workdir=workdir, export=root / "export", run=run)
+def mixture(k3_run):
+    """The session's one-step K = 3 smoke run and its export (tests/conftest.py), as the
+    existing export tests: exported by the command, which verifies the folder against JAX."""
+    run = Run.from_workdir(str(k3_run["workdir"]))
+    assert run.config.model.modes == K
+    return dict(k3_run, run=run)
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +53,7 @@ def images(run, n, seed):
 
 
 @pytest.fixture(scope="module")
-def unimodal(mixture):
+def unimodal(mixture, tmp_path_factory):
     """A K = 1 Run of the same config with the K = 3 run's CLIP, exported from memory."""
     run = mixture["run"]
     config = run.config.copy_and_resolve_references()
@@ -85,7 +68,7 @@ def unimodal(mixture):
         "bias": head["out"]["bias"][:4].copy(),
     }
     single = Run(config, run.clip_config, {"clip": run.params["clip"], "head": head})
-    out = mixture["root"] / "export_k1"
+    out = tmp_path_factory.mktemp("unimodal") / "export_k1"
     summary = writer.write_export(single, out)
     return dict(run=single, export=out, summary=summary)
 

@@ -5,7 +5,6 @@ import functools
 import json
 import os
 import shutil
-import sys
 
 import flax.linen as nn
 import jax
@@ -14,14 +13,10 @@ import ml_collections
 import numpy as np
 import pytest
 
-from data_pipeline import builder
 from slapjax import checkpoints, input_pipeline, model, regions, train, train_step
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax.run import Run
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
 
 
 class ReferenceHead(nn.Module):
@@ -237,14 +232,6 @@ def test_mixture_loss_is_mw2_to_the_target_mixture_by_hand():
 
 
 # --- training, loading, resuming -----------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("modes_data")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    return str(root / "tfds")
 
 
 def two_mode_targets(batch: dict) -> dict:

@@ -8,7 +8,6 @@ tiny model (the `smoke` recipe) reading them. Each take is then streamed back
 
 import json
 import os
-import sys
 import threading
 import time
 import types
@@ -16,6 +15,7 @@ import types
 import jax
 import numpy as np
 import pytest
+from run_fixture import tiny, write_run
 
 from data_pipeline import builder, prepare
 from data_pipeline.stream import take_stream
@@ -25,10 +25,6 @@ from slapjax.evaluators import online as online_section
 from slapjax.online import Adapter, AdapterConfig, TaskEvent, checkpoint, events
 from slapjax.online.stills import StillRule, TaskRegions
 from slapjax.run import Run
-
-sys.path.insert(0, os.path.dirname(__file__))
-import egoexo_fixture as fx  # noqa: E402
-import test_run  # noqa: E402
 
 STRIDE, MIN_STILL, SIZE = 2, 5, 32
 OPTIONS = PrepareOptions(image_size=SIZE, frame_stride=STRIDE, min_still_frames=MIN_STILL)
@@ -50,17 +46,16 @@ def small(**changes) -> AdapterConfig:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
+def world(tmp_path_factory, egoexo_root):
     root = tmp_path_factory.mktemp("online")
-    raw, prepared, tfds_dir = root / "egoexo", root / "prepared", root / "tfds"
-    fx.build(raw)
+    raw, prepared, tfds_dir = egoexo_root, root / "prepared", root / "tfds"
     args = ["--root", str(raw), "--out", str(prepared), "--image-size", str(SIZE)]
     args += ["--frame-stride", str(STRIDE), "--min-still-frames", str(MIN_STILL)]
     assert prepare.main(args) == 0
     assert builder.main(["--data", str(prepared), "--out", str(tfds_dir)]) == 0
-    config, clip_config, params = test_run.tiny(0)  # a random tiny model: the machinery
+    config, clip_config, params = tiny(0)  # a random tiny model: the machinery
     config.data.dir = str(tfds_dir)
-    workdir = test_run.write_run(root / "run", config, clip_config, {1: params})
+    workdir = write_run(root / "run", config, clip_config, {1: params})
     run = Run.from_workdir(workdir)
     streams = {t: list(take_stream(raw, t, SIZE, OPTIONS)) for t in TAKES}
     return {"root": root, "raw": raw, "prepared": prepared, "run": run, "streams": streams}

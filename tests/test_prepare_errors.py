@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import shutil
 
-import egoexo_fixture as fx
 import pytest
 
 from data_pipeline import egoexo_layout as layout
@@ -15,17 +14,10 @@ from data_pipeline import prepare, take_to_scene
 TAKE1, TAKE2 = "fixt_k1_1", "fixt_k1_2"
 
 
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    root = tmp_path_factory.mktemp("egoexo")
-    fx.build(root)
-    return root
-
-
 @pytest.fixture
-def root(pristine, tmp_path):
+def root(egoexo_root, tmp_path):
     copy = tmp_path / "root"
-    shutil.copytree(pristine, copy)
+    shutil.copytree(egoexo_root, copy)
     return copy
 
 

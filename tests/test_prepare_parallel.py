@@ -31,7 +31,7 @@ WARNS, CORRUPT, NO_TRAJECTORY = "fixt_k1_1", "fixt_k1_2", "fixt_k3_1"
 @pytest.fixture(scope="module")
 def root(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("parallel")
-    truths = fx.build(tmp / "template")
+    truths = fx.truths()
     specs = [
         dataclasses.replace(
             truth.spec,

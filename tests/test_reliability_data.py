@@ -32,17 +32,10 @@ TIMESYNC = f"captures/fixt_k1/{layout.TIMESYNC_CSV}"
 COLUMN = f"aria02_{layout.RGB_STREAM_ID}_capture_timestamp_ns"  # the RGB device time
 
 
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    root = tmp_path_factory.mktemp("egoexo")
-    fx.build(root)
-    return root
-
-
 @pytest.fixture
-def root(pristine, tmp_path):
+def root(egoexo_root, tmp_path):
     copy = tmp_path / "root"
-    shutil.copytree(pristine, copy)
+    shutil.copytree(egoexo_root, copy)
     return copy
 
 

@@ -2,7 +2,7 @@
 or printed, empty tasks are refused wherever a task string enters, and every bad input to
 `python -m slapjax predict` is one line on stderr, a non-zero exit and no file written.
 
-The export is test_export.py's one-step smoke run (built once per session); the broken
+The export is the session's one-step smoke run (tests/conftest.py); the broken
 exports are copies with their manifest rewritten, so only the deeper check can catch them.
 """
 
@@ -25,17 +25,14 @@ from slapjax.export import predict_cli, writer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.serving.inputs import Limits
 
-sys.path.insert(0, os.path.dirname(__file__))
-import test_export as smoke  # noqa: E402
-
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CLIP_WEIGHTS = "clip/model.safetensors"
 TASKS = ["turn on the stove", "wash the dishes"]
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return smoke.smoke_run(tmp_path_factory)
+def run(smoke_run):
+    return smoke_run
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,7 @@
 Resuming compares the config with the run folder's; numbers are checked when a config is
 loaded; the workdir is checked before any work and made only once the inputs are good; data
 workers die with a killed trainer. The last test runs every bad input through the command
-line as a subprocess. The tiny run and its helpers come from test_checkpoint_integrity.py.
+line as a subprocess. The tiny run is tests/conftest.py's, its helpers tests/run_fixture.py's.
 """
 
 from __future__ import annotations
@@ -20,35 +20,21 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-
-from slapjax import checkpoints, train
-from slapjax import clip as clip_lib
-from slapjax import config as cfg
-
-sys.path.insert(0, os.path.dirname(__file__))
-from test_checkpoint_integrity import (  # noqa: E402
+from run_fixture import (
     TINY,
     copy_run,
     damage,
     largest_file,
     params_file,
-    pristine_run,
     snapshot,
     tiny_config,
-    tiny_data,
 )
 
+from slapjax import checkpoints, train
+from slapjax import clip as clip_lib
+from slapjax import config as cfg
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    return tiny_data(tmp_path_factory)
-
-
-@pytest.fixture(scope="module")
-def pristine(tmp_path_factory):
-    return pristine_run(tmp_path_factory)
 
 
 def read_only_place(tmp_path) -> Path:
@@ -67,9 +53,9 @@ def read_only_place(tmp_path) -> Path:
 
 
 def test_a_changed_config_is_refused_before_any_restore_naming_every_field(
-    pristine, tfds_dir, tmp_path
+    tiny_run, tfds_dir, tmp_path
 ):
-    workdir = copy_run(pristine, tmp_path / "run")
+    workdir = copy_run(tiny_run, tmp_path / "run")
     before = snapshot(workdir)
     changed = tiny_config(tfds_dir, "model.head_width=32", "optim.lr=1e-3")
     with pytest.raises(train.TrainingError) as info:
@@ -81,9 +67,9 @@ def test_a_changed_config_is_refused_before_any_restore_naming_every_field(
 
 
 def test_safe_changes_are_recorded_in_the_history_and_config_json_stays(
-    pristine, tfds_dir, tmp_path
+    tiny_run, tfds_dir, tmp_path
 ):
-    workdir = copy_run(pristine, tmp_path / "run")
+    workdir = copy_run(tiny_run, tmp_path / "run")
     original = (workdir / "config.json").read_bytes()
     safe = tiny_config(tfds_dir, "train.log_every=2", "train.keep_checkpoints=4")
     train.train_and_evaluate(safe, str(workdir), progress=False)
@@ -114,10 +100,10 @@ def test_more_epochs_need_a_learning_rate_that_ignores_the_total(tfds_dir, tmp_p
                 checkpoints.config_changes(longer, workdir)
 
 
-def test_another_worker_count_is_refused_saying_why(pristine, tfds_dir):
+def test_another_worker_count_is_refused_saying_why(tiny_run, tfds_dir):
     # grain's saved state is per worker, and the batches themselves depend on the count.
     with pytest.raises(checkpoints.RunError, match=r"data\.worker_count 0 -> 2 \(the saved"):
-        checkpoints.config_changes(tiny_config(tfds_dir, "data.worker_count=2"), pristine)
+        checkpoints.config_changes(tiny_config(tfds_dir, "data.worker_count=2"), tiny_run)
 
 
 # =============================================================================
@@ -249,7 +235,7 @@ def test_data_workers_exit_when_the_trainer_is_killed(tfds_dir, tmp_path):
 # =============================================================================
 
 
-def test_every_bad_input_is_one_line_and_touches_no_file(pristine, tfds_dir, tmp_path):
+def test_every_bad_input_is_one_line_and_touches_no_file(tiny_run, tfds_dir, tmp_path):
     tiny = [x for s in TINY for x in ("--set", s)]
     data = ["--exp", "base", "--arg", f"data={tfds_dir}"]
 
@@ -262,7 +248,7 @@ def test_every_bad_input_is_one_line_and_touches_no_file(pristine, tfds_dir, tmp
     damage(clip_dir / "model.safetensors", "truncate")
 
     def run_copy(name):
-        return copy_run(pristine, tmp_path / name)
+        return copy_run(tiny_run, tmp_path / name)
 
     changed = run_copy("changed")
     workers = run_copy("workers")

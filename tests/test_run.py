@@ -1,46 +1,12 @@
 """`slapjax.run.Run`: loading a run folder (latest or a given step), predicting, pairing, and
 one text tower that traces once per batch shape however many calls meet new strings."""
 
-import json
-import os
-
-import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
+from run_fixture import tiny, write_run
 
-from slapjax import checkpoints, model, predictor, train
-from slapjax import clip as clip_lib
-from slapjax import config as cfg
+from slapjax import model, predictor
 from slapjax.run import Run, RunError
-
-
-def tiny(seed=0, **clip_changes):
-    """(config, clip_config, params) of a random tiny SLAP model."""
-    config = cfg.load_experiment("smoke", None, [])
-    clip_config = clip_lib.preset("tiny").replace(**clip_changes)
-    head = model.head_from_config(config)
-    x = np.zeros((1, clip_config.projection_dim), np.float32)
-    params = {
-        "clip": jax.tree.map(np.asarray, clip_lib.init_params(clip_config, jax.random.key(seed))),
-        "head": jax.tree.map(np.asarray, head.init(jax.random.key(seed), x, x[:, None])["params"]),
-    }
-    return config, clip_config, params
-
-
-def write_run(workdir, config, clip_config, steps: dict):
-    """A run folder as `train` leaves it, with one checkpoint per {step: params}."""
-    os.makedirs(workdir, exist_ok=True)
-    with open(os.path.join(workdir, checkpoints.CONFIG), "w") as f:
-        json.dump(config.to_dict(), f)
-    with open(os.path.join(workdir, checkpoints.CLIP_CONFIG), "w") as f:
-        json.dump(clip_config.to_hf(), f)
-    mngr = train.checkpoint_manager(workdir, config)
-    for step, params in steps.items():
-        mngr.save(step, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
-    mngr.wait_until_finished()
-    mngr.close()
-    return str(workdir)
 
 
 @pytest.fixture(scope="module")

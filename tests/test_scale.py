@@ -16,31 +16,14 @@ import jax
 import numpy as np
 import pytest
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-REPO = os.path.dirname(HERE)
-sys.path.insert(0, HERE)
-sys.path.insert(0, REPO)
+from slapjax import checkpoints, sharding, train, train_step
+from slapjax import config as cfg
 
-from data_pipeline import builder  # noqa: E402
-from slapjax import checkpoints, sharding, train, train_step  # noqa: E402
-from slapjax import config as cfg  # noqa: E402
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 MESHES = ((8, 1), (4, 2), (2, 4), (1, 8))
 KINDS = {"trained": [], "frozen": ["model.train_vision=False"]}
-
-
-def make_data(root) -> str:
-    import scene_fixture
-
-    scene_fixture.write_scenes(os.path.join(root, "prepared"))
-    out = os.path.join(root, "tfds")
-    assert builder.main(["--data", os.path.join(root, "prepared"), "--out", out]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    return make_data(str(tmp_path_factory.mktemp("scale_data")))
 
 
 def config(tfds_dir, *overrides):
@@ -160,11 +143,10 @@ def _shard_bytes(state, shardings):
     return on_device, split, replicated
 
 
-def worker_meshes(out_path):
-    """In 8 fake devices: 3 steps on each mesh, trained and frozen; memory on (1, 8);
-    a step saved on (8, 1) restored on (2, 4)."""
+def worker_meshes(out_path, data):
+    """In 8 fake devices, on the dataset `data`: 3 steps on each mesh, trained and frozen;
+    memory on (1, 8); a step saved on (8, 1) restored on (2, 4)."""
     root = os.path.dirname(out_path)
-    data = make_data(os.path.join(root, "data"))
     out = {"losses": {}}
     captured = {}
     real = sharding.state_shardings
@@ -217,14 +199,17 @@ def worker_meshes(out_path):
 
 
 @pytest.fixture(scope="module")
-def eight_devices(tmp_path_factory):
+def eight_devices(tmp_path_factory, tfds_dir):
     root = tmp_path_factory.mktemp("eight")
     env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu"
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=8",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=REPO,  # this checkout's packages, whatever the environment installed
     )
     out = root / "out.json"
     res = subprocess.run(
-        [sys.executable, __file__, "meshes", str(out)],
+        [sys.executable, __file__, "meshes", str(out), str(tfds_dir)],
         env=env,
         cwd=REPO,
         capture_output=True,
@@ -260,9 +245,10 @@ def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_d
     uninterrupted = out["losses"]["trained 8x1"]
     np.testing.assert_allclose(out["resumed 2x4"][-1], uninterrupted[2], atol=1e-6)
     # ... and on one device (a subprocess: the run folder names the 8-device run's data).
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", PYTHONPATH=REPO)
     out_path = tmp_path / "one.json"
     args = [sys.executable, __file__, "resume", str(root / "saved_1dev"), str(out_path)]
+    args.append(str(tfds_dir))
     res = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:]
     resumed = json.loads(out_path.read_text())
@@ -336,9 +322,9 @@ def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, 
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["meshes"]:
-    worker_meshes(sys.argv[2])
+    worker_meshes(sys.argv[2], sys.argv[3])
 if __name__ == "__main__" and sys.argv[1:2] == ["resume"]:
-    data = os.path.join(os.path.dirname(sys.argv[2]), "data", "tfds")
+    data = sys.argv[4]
     # The default mesh (data=-1): the one device; mesh.data 8 -> -1 is recorded, not refused.
     with open(sys.argv[3], "w") as f:
         json.dump(run(data, sys.argv[2], stop_after=1), f)

@@ -28,10 +28,7 @@ from PIL import Image
 from safetensors.torch import load_file, save_file
 from starlette.testclient import TestClient
 
-from data_pipeline import builder
-from slapjax import config as cfg
-from slapjax import obstacles, train
-from slapjax.export import cli as export_cli
+from slapjax import obstacles
 from slapjax.export import serve, writer
 from slapjax.export import torch_predictor as tp
 from slapjax.export.serving import answers
@@ -39,9 +36,6 @@ from slapjax.export.serving.app import Options, Service, create_app
 from slapjax.export.serving.batcher import Batcher, Overloaded, TextCache
 from slapjax.export.serving.inputs import RequestError
 from slapjax.export.serving.metrics import Metrics
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # An answer computed alone is the predictor's, bit for bit (held to 1e-6 m). In a batch the
@@ -76,17 +70,9 @@ sys.exit(main(sys.argv[1:]))
 
 
 @pytest.fixture(scope="module")
-def export(tmp_path_factory):
-    root = tmp_path_factory.mktemp("serve")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    config = cfg.load_experiment(
-        "smoke", None, [f"data.dir={root / 'tfds'}", "train.epochs=1", "train.batch_size=8"]
-    )
-    workdir = root / "runs" / "smoke"
-    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
-    assert export_cli.main(["--workdir", str(workdir), "--out", str(root / "export")]) == 0
-    return root / "export"
+def export(smoke_run):
+    """The session's one-step smoke run's export (tests/conftest.py): copy it to change it."""
+    return smoke_run["export"]
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,9 @@
 varied strings (ligatures, special-token look-alikes, accents, CJK, emoji, odd spacing,
 strings past the 77-token context, digits, punctuation).
 
-The export is test_export.py's one-step smoke run (built once per session).
+The export is the session's one-step smoke run (tests/conftest.py).
 """
 
-import os
-import sys
 from pathlib import Path
 
 import jax
@@ -18,9 +16,6 @@ from slapjax import clip as clip_lib
 from slapjax import model
 from slapjax.clip import tokenizer as clip_tokenizer
 from slapjax.export import torch_predictor as tp
-
-sys.path.insert(0, os.path.dirname(__file__))
-import test_export as smoke  # noqa: E402
 
 SENTENCES = [
     "turn on the stove",
@@ -148,8 +143,8 @@ def test_the_predictor_runs_the_trainers_tokenizer_file():
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return smoke.smoke_run(tmp_path_factory)
+def run(smoke_run):
+    return smoke_run
 
 
 @pytest.fixture(scope="module")

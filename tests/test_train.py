@@ -10,23 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from data_pipeline import builder
 from slapjax import checkpoints, model, train, train_step
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
-
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_data")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    return str(root / "tfds")
 
 
 def smoke_config(tfds_dir, *overrides):

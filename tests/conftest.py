@@ -1,0 +1,160 @@
+"""Session fixtures: what many test files need, built once per test session.
+
+- `tfds_dir`: the scene fixture's three takes (tests/scene_fixture.py), built into a TFDS
+  dataset with split seed 0.
+- `smoke_run`: a one-step `smoke` run on that dataset, exported with
+  `python -m slapjax export --exp smoke` (verified against JAX on the way).
+- `k3_run`: the same with `model.modes=3`, exported with `--workdir/--out`.
+- `tiny_run`: the tiny recipe of tests/run_fixture.py trained for its 5 steps (checkpoints at
+  2, 4 and 5), for the checkpoint tests.
+- `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine.
+
+They are shared: a test reads them and never changes them. A test that damages, extends or
+re-exports one works on its own copy (`shutil.copytree(x, tmp_path / ...)`).
+
+`make test` runs pytest-xdist workers (`-n 2`), and a session fixture is per worker process.
+So that each artefact is still built once per session, it is built under the folder the
+workers share (the session's base temporary folder) behind a file lock: the first worker
+that asks builds it, the others wait for it and read it (the pattern of pytest-xdist's docs,
+"Making session-scoped fixtures execute only once"). What every worker needs in memory (a
+config, parameters) it loads from the folder.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import os
+import pathlib
+import shutil
+
+import egoexo_fixture
+import pytest
+import run_fixture
+import scene_fixture
+
+from data_pipeline import builder
+from slapjax import checkpoints, train
+from slapjax import config as cfg
+from slapjax.export import cli as export_cli
+
+
+@contextlib.contextmanager
+def _locked(path: pathlib.Path):
+    """An exclusive lock on `path` (created), held across processes until the block ends."""
+    with open(path, "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def shared_folder(tmp_path_factory, name: str, build) -> pathlib.Path:
+    """The folder `name`, which `build(folder)` fills once per test session.
+
+    Under xdist every worker's base temporary folder is a child of the session's; the folder
+    lives there so that all workers see one copy. A build that raised leaves no marker, so the
+    next worker to ask starts again from an empty folder.
+    """
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    shared = base / "shared"
+    shared.mkdir(exist_ok=True)
+    folder, done = shared / name, shared / f"{name}.done"
+    with _locked(shared / f"{name}.lock"):
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
+# ------------------------------------------------------------------------------ data
+
+
+def _build_tfds(root: pathlib.Path) -> None:
+    scene_fixture.write_scenes(root / "prepared")
+    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
+
+
+@pytest.fixture(scope="session")
+def tfds_dir(tmp_path_factory) -> pathlib.Path:
+    """The scene fixture's dataset (44 training images of 32 px): read it, never write it."""
+    return shared_folder(tmp_path_factory, "tiny_tfds", _build_tfds) / "tfds"
+
+
+@pytest.fixture(scope="session")
+def egoexo_root(tmp_path_factory) -> pathlib.Path:
+    """tests/egoexo_fixture.py's two takes, pristine (`egoexo_fixture.truths()`: their truth)."""
+    return shared_folder(tmp_path_factory, "egoexo", egoexo_fixture.build)
+
+
+# ------------------------------------------------------------------------------ runs
+
+
+def smoke_config(tfds_dir, *overrides):
+    """The one-step runs' config: `smoke` on the fixture dataset, one epoch of batches of 8."""
+    base = [f"data.dir={tfds_dir}", "train.epochs=1", "train.batch_size=8"]
+    return cfg.load_experiment("smoke", None, [*base, *overrides])
+
+
+def _one_step_run(folder, config, export_argv):
+    workdir = folder / "runs" / "smoke"
+    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
+    cwd = os.getcwd()
+    os.chdir(folder)  # --exp NAME means runs/NAME, exported to runs/NAME/export
+    try:
+        assert export_cli.main(export_argv) == 0
+    finally:
+        os.chdir(cwd)
+
+
+@pytest.fixture(scope="session")
+def smoke_run(tmp_path_factory, tfds_dir) -> dict:
+    """A one-step smoke run, exported with `python -m slapjax export --exp smoke` (verified).
+
+    {root, workdir, export, config, clip_config, params}; the export is `workdir/export`.
+    """
+    config = smoke_config(tfds_dir)
+    root = shared_folder(
+        tmp_path_factory, "smoke_run", lambda f: _one_step_run(f, config, ["--exp", "smoke"])
+    )
+    workdir = root / "runs" / "smoke"
+    _, clip_config, params = checkpoints.load_params(str(workdir))
+    return dict(
+        root=root,
+        workdir=workdir,
+        export=workdir / "export",
+        config=config,
+        clip_config=clip_config,
+        params=params,
+    )
+
+
+K = 3  # the mixture runs' number of modes
+
+
+@pytest.fixture(scope="session")
+def k3_run(tmp_path_factory, tfds_dir) -> dict:
+    """The one-step smoke run with `model.modes=3`, exported to `root/export`.
+
+    {root, workdir, export}: load it with `slapjax.run.Run.from_workdir(workdir)`.
+    """
+    config = smoke_config(tfds_dir, f"model.modes={K}")
+    argv = ["--workdir", "runs/smoke", "--out", "export"]
+    root = shared_folder(tmp_path_factory, "k3_run", lambda f: _one_step_run(f, config, argv))
+    return dict(root=root, workdir=root / "runs" / "smoke", export=root / "export")
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, tfds_dir) -> pathlib.Path:
+    """The tiny recipe's run folder (tests/run_fixture.py), trained; copy it to change it."""
+
+    def build(folder):
+        config = run_fixture.tiny_config(tfds_dir)
+        train.train_and_evaluate(config, str(folder / "run"), progress=False)
+
+    return shared_folder(tmp_path_factory, "tiny_run", build) / "run"
