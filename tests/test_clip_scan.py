@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from clip_reference import CAPTIONS, random_pixels
+from tolerances import FORWARD, GRADIENT, assert_close, assert_trees_close
 
 import slapjax.clip as clip
 
@@ -109,8 +110,8 @@ def test_scanned_towers_give_the_unrolled_outputs(params, batch, remat):
     image, text = _encode(params, CONFIG, batch)
     scanned = CONFIG.replace(scan_layers=True, remat=remat)
     s_image, s_text = _encode(clip.stack_layers(params, CONFIG), scanned, batch)
-    np.testing.assert_allclose(s_image, image, rtol=0, atol=1e-5)
-    np.testing.assert_allclose(s_text, text, rtol=0, atol=1e-5)
+    assert_close(s_image, image, ulps=FORWARD)
+    assert_close(s_text, text, ulps=FORWARD)
 
 
 def test_scan_and_remat_are_in_the_program(params, batch):
@@ -141,12 +142,14 @@ def test_remat_policies_give_the_same_loss_and_gradients(params, batch, scan_lay
         results[remat] = grad_fn(p)
     loss, grads = results["none"]
     assert float(loss) > 0
+    # Attention key biases have zero gradient in exact arithmetic (softmax is invariant to
+    # adding one number to a query's logits): theirs is rounding noise, compared at the scale
+    # of the whole gradient (tests/tolerances.py).
+    key_bias = lambda key: "['k_proj']['bias']" in key  # noqa: E731
     for remat in ("full", "dots"):
-        np.testing.assert_allclose(results[remat][0], loss, rtol=0, atol=1e-6)
-        jax.tree.map(
-            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6),
-            results[remat][1],
-            grads,
+        assert_close(results[remat][0], loss, ulps=GRADIENT, err_msg=f"loss, remat={remat}")
+        assert_trees_close(
+            results[remat][1], grads, ulps=GRADIENT, zero=key_bias, err_msg=f"remat={remat}"
         )
 
 

@@ -15,6 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tolerances import FORWARD, TRAINED, assert_close
 
 from slapjax import checkpoints, sharding, train, train_step
 from slapjax import config as cfg
@@ -50,6 +51,22 @@ def run(tfds_dir, workdir, *overrides, stop_after=None):
     return losses(workdir)
 
 
+def assert_trained_close(actual: dict, desired: dict):
+    """Two programs' parameters after the same few Adam steps (`train_step.flatten` dicts).
+
+    Within tolerances.TRAINED, except the attention key biases: their gradient is 0 in exact
+    arithmetic (softmax is invariant to adding one number to a query's logits), and Adam
+    normalises its rounding noise into steps of any sign, up to the learning rate (9e-4 at
+    these steps) each: they are compared against that bound.
+    """
+    assert actual.keys() == desired.keys()
+    for k in desired:
+        if k.endswith("k_proj/bias"):
+            np.testing.assert_allclose(actual[k], desired[k], atol=1e-4, err_msg=k)
+        else:
+            assert_close(actual[k], desired[k], ulps=TRAINED, err_msg=k)
+
+
 # ----------------------------------------------------------------------- accumulation
 
 
@@ -61,20 +78,15 @@ def test_accumulating_four_micro_batches_is_one_batch_four_times_larger(tfds_dir
     _, _, acc = checkpoints.load_params(str(tmp_path / "accum"))
     flat_big, flat_acc = train_step.flatten(big), train_step.flatten(acc)
     assert flat_big.keys() == flat_acc.keys()
-    for k in flat_big:
-        # The gradient of an attention key bias is 0 in exact arithmetic (softmax is invariant
-        # to adding one number to a query's logits): Adam normalises its rounding noise into
-        # steps of any sign, so it is compared loosely (the lr is 9e-4 at this step).
-        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
-        np.testing.assert_allclose(flat_acc[k], flat_big[k], atol=atol, err_msg=k)
-    assert losses(tmp_path / "big") == pytest.approx(losses(tmp_path / "accum"), abs=1e-5)
+    assert_trained_close(flat_acc, flat_big)
+    assert_close(losses(tmp_path / "accum"), losses(tmp_path / "big"), ulps=FORWARD)
 
 
 def test_accumulation_logs_the_losses_of_the_larger_batch(tfds_dir, tmp_path):
     big = run(tfds_dir, tmp_path / "big", "train.batch_size=8")
     acc = run(tfds_dir, tmp_path / "accum", "train.batch_size=4", "train.accum_steps=2")
     assert len(big) == len(acc) == 5  # updates counted, not micro-batches
-    np.testing.assert_allclose(acc, big, atol=1e-5)
+    assert_close(acc, big, ulps=FORWARD)
 
 
 # ----------------------------------------------------------- scanned towers, bf16, remat
@@ -90,17 +102,14 @@ def test_scanned_rematerialised_towers_train_as_the_unrolled_ones(tfds_dir, tmp_
         "model.remat=full",
         stop_after=3,
     )
-    np.testing.assert_allclose(scanned, unrolled, atol=1e-5)
+    assert_close(scanned, unrolled, ulps=FORWARD)
     # A scanned run's folder reads back per layer (unstacked), like any other.
     _, clip_config, a = checkpoints.load_params(str(tmp_path / "scanned"))
     _, _, b = checkpoints.load_params(str(tmp_path / "unrolled"))
     assert not clip_config.scan_layers
     flat_a, flat_b = train_step.flatten(a), train_step.flatten(b)
     assert flat_a.keys() == flat_b.keys()
-    for k in flat_a:
-        # Key biases: zero gradients in exact arithmetic, Adam steps on their rounding noise.
-        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
-        np.testing.assert_allclose(flat_a[k], flat_b[k], atol=atol, err_msg=k)
+    assert_trained_close(flat_a, flat_b)
 
 
 def test_bfloat16_computes_low_and_keeps_float32_parameters(tfds_dir, tmp_path):
@@ -224,8 +233,8 @@ def eight_devices(tmp_path_factory, tfds_dir):
 def test_every_mesh_gives_the_one_device_losses(tfds_dir, tmp_path, eight_devices, kind):
     one = run(tfds_dir, tmp_path, *KINDS[kind], stop_after=3)
     for d, f in MESHES:
-        np.testing.assert_allclose(
-            eight_devices[1]["losses"][f"{kind} {d}x{f}"], one, atol=1e-5, err_msg=f"{d}x{f}"
+        assert_close(
+            eight_devices[1]["losses"][f"{kind} {d}x{f}"], one, ulps=FORWARD, err_msg=f"{d}x{f}"
         )
 
 
@@ -243,7 +252,7 @@ def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_d
     root, out = eight_devices
     assert out["restored bit-identical"] and out["restored sharded"]
     uninterrupted = out["losses"]["trained 8x1"]
-    np.testing.assert_allclose(out["resumed 2x4"][-1], uninterrupted[2], atol=1e-6)
+    assert_close(out["resumed 2x4"][-1], uninterrupted[2], ulps=FORWARD)
     # ... and on one device (a subprocess: the run folder names the 8-device run's data).
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", PYTHONPATH=REPO)
     out_path = tmp_path / "one.json"
@@ -252,7 +261,7 @@ def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_d
     res = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:]
     resumed = json.loads(out_path.read_text())
-    np.testing.assert_allclose(resumed[-1], uninterrupted[2], atol=1e-6)
+    assert_close(resumed[-1], uninterrupted[2], ulps=FORWARD)
 
 
 # ------------------------------------------------------------------- fsdp across hosts

@@ -9,6 +9,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tolerances import FORWARD, assert_close
 
 from slapjax import checkpoints, model, train, train_step
 from slapjax import clip as clip_lib
@@ -229,7 +230,7 @@ def test_eight_fake_devices_give_the_same_losses(tfds_dir, tmp_path):
         assert res.stdout.strip().splitlines()[-1] == str(n)
         out[n] = losses(tmp_path / str(n))
     assert len(out[1]) == 5
-    np.testing.assert_allclose(out[8], out[1], atol=1e-5)
+    assert_close(out[8], out[1], ulps=FORWARD)  # 8 devices, 1 device: two programs
 
 
 def test_base_without_data_or_clip_stops_at_once_saying_what_is_missing(capsys, tmp_path):
