@@ -20,7 +20,7 @@ STEP ?=
 # vocabulary file it ships (importing open_clip would pull torchvision).
 OPEN_CLIP := open-clip-torch==3.3.0
 
-.PHONY: install test demo train eval sweep export navigate bench lint clean serve
+.PHONY: install test test-fast demo train eval sweep export navigate bench lint clean serve
 
 install: $(STAMP)
 
@@ -33,6 +33,10 @@ $(STAMP): pyproject.toml Makefile
 
 test: install
 	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n 2 --dist loadfile
+
+# The developer loop: every test but the long end-to-end ones (marked slow).
+test-fast: install
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow"
 
 demo: install
 	$(BIN)/python -m slapjax demo

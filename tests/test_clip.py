@@ -20,10 +20,9 @@ from clip_reference import (
     with_activation,
 )
 from PIL import Image
+from tolerances import FORWARD, assert_close
 
 import slapjax.clip as clip
-
-TOL = 1e-4
 
 
 def in_mode(config, params, scan_layers):
@@ -53,7 +52,7 @@ def test_tiny_image_parity(tiny, scan_layers):
     config, params = in_mode(config, params, scan_layers)
     pixels = random_pixels(config, 4)
     ours = np.asarray(clip.encode_image(params, config, pixels))
-    np.testing.assert_allclose(ours, hf_image_features(model, pixels), rtol=0, atol=TOL)
+    assert_close(ours, hf_image_features(model, pixels), ulps=FORWARD)
 
 
 @pytest.mark.parametrize("scan_layers", [False, True])
@@ -62,7 +61,7 @@ def test_tiny_text_parity(tiny, scan_layers):
     config, params = in_mode(config, params, scan_layers)
     ids = clip.tokenize(CAPTIONS)
     ours = np.asarray(clip.encode_text(params, config, ids))
-    np.testing.assert_allclose(ours, hf_text_features(model, ids), rtol=0, atol=TOL)
+    assert_close(ours, hf_text_features(model, ids), ulps=FORWARD)
 
 
 def test_legacy_eos_token_id_pools_at_argmax():
@@ -73,7 +72,7 @@ def test_legacy_eos_token_id_pools_at_argmax():
     params = clip.params_from_hf_state_dict(config, state_dict_numpy(model))
     ids = clip.tokenize(CAPTIONS)
     ours = np.asarray(clip.encode_text(params, config, ids))
-    np.testing.assert_allclose(ours, hf_text_features(model, ids), rtol=0, atol=TOL)
+    assert_close(ours, hf_text_features(model, ids), ulps=FORWARD)
 
 
 @pytest.mark.slow
@@ -86,9 +85,9 @@ def test_vit_b32_parity(scan_layers):
     pixels = random_pixels(config, 2)
     ids = clip.tokenize(CAPTIONS[:2])
     image = np.asarray(clip.encode_image(params, config, pixels))
-    np.testing.assert_allclose(image, hf_image_features(model, pixels), rtol=0, atol=TOL)
+    assert_close(image, hf_image_features(model, pixels), ulps=FORWARD)
     text = np.asarray(clip.encode_text(params, config, ids))
-    np.testing.assert_allclose(text, hf_text_features(model, ids), rtol=0, atol=TOL)
+    assert_close(text, hf_text_features(model, ids), ulps=FORWARD)
 
 
 def test_vit_b32_preset_is_transformers_default_and_sizes_match():

@@ -20,22 +20,19 @@ from clip_reference import (
 )
 from flax import traverse_util
 from safetensors.numpy import load_file, save_file
+from tolerances import FORWARD, assert_close
 
 import slapjax.clip as clip
 from slapjax.clip import CheckpointError
-
-TOL = 1e-4
 
 
 def assert_same_outputs(config, params, model):
     pixels = random_pixels(config, 4, seed=3)
     ids = clip.tokenize(CAPTIONS)
-    np.testing.assert_allclose(
-        clip.encode_image(params, config, pixels), hf_image_features(model, pixels), atol=TOL
+    assert_close(
+        clip.encode_image(params, config, pixels), hf_image_features(model, pixels), ulps=FORWARD
     )
-    np.testing.assert_allclose(
-        clip.encode_text(params, config, ids), hf_text_features(model, ids), atol=TOL
-    )
+    assert_close(clip.encode_text(params, config, ids), hf_text_features(model, ids), ulps=FORWARD)
 
 
 def assert_identical(a, b):

@@ -229,6 +229,7 @@ def eight_devices(tmp_path_factory, tfds_dir):
     return root, json.loads(out.read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_every_mesh_gives_the_one_device_losses(tfds_dir, tmp_path, eight_devices, kind):
     one = run(tfds_dir, tmp_path, *KINDS[kind], stop_after=3)
@@ -238,6 +239,7 @@ def test_every_mesh_gives_the_one_device_losses(tfds_dir, tmp_path, eight_device
         )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_fsdp_8_holds_an_eighth_of_the_state_per_device(eight_devices, kind):
     on_device, sharded, replicated = eight_devices[1][f"bytes {kind}"]
@@ -248,6 +250,7 @@ def test_fsdp_8_holds_an_eighth_of_the_state_per_device(eight_devices, kind):
     print(f"{kind}: {on_device} B on one device of {sharded} B sharded + {replicated} B replicated")
 
 
+@pytest.mark.slow
 def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_devices):
     root, out = eight_devices
     assert out["restored bit-identical"] and out["restored sharded"]
@@ -293,6 +296,7 @@ def _finish(proc):
     assert proc.returncode == 0, err[-4000:]
 
 
+@pytest.mark.slow
 def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, tmp_path):
     import socket
 

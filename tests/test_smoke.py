@@ -5,9 +5,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@pytest.mark.slow
 def test_smoke_experiment_trains_from_scratch(tmp_path):
     workdir, root = tmp_path / "run", tmp_path / "data"
     cmd = [

@@ -32,6 +32,7 @@ def losses(workdir):
     return [r["loss"] for r in rows if "loss" in r]
 
 
+@pytest.mark.slow
 def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     config = smoke_config(tfds_dir, "train.epochs=20", "train.checkpoint_every=30")
     final = train.train_and_evaluate(config, str(tmp_path), progress=False)
@@ -281,6 +282,7 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
     )
 
 
+@pytest.mark.slow
 def test_bfloat16_trains_like_float32_with_float32_parameters(tfds_dir, tmp_path):
     # 200 steps of the tiny recipe from the same seed; the final loss is the mean of the
     # last 20 logged steps (single steps are noisy: each batch holds a few images).
