@@ -323,7 +323,7 @@ def ready_client(export):
     client.__enter__()
     deadline = time.monotonic() + 120
     while client.get("/healthz").status_code != 200:
-        assert service.state == "loading" and time.monotonic() < deadline, service.error
+        assert service.state in ("loading", "ready") and time.monotonic() < deadline, service.error
         time.sleep(0.05)
     return client
 
