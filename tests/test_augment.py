@@ -3,22 +3,16 @@ off changes nothing, the image ops keep shapes, dtypes and ranges and follow the
 train under every `data.cache` mode."""
 
 import json
-import os
 import shutil
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_pipeline import builder
 from slapjax import augment, checkpoints, geometry, train
 from slapjax import config as cfg
 from slapjax.sim import motion, render
-
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
 
 ALL_ON = augment.Augment(flip=True, crop=True, color=True, roll=True)
 
@@ -225,14 +219,6 @@ def test_config_fields_are_checked_and_old_runs_resume_without_them(tmp_path):
 # =============================================================================
 # In training
 # =============================================================================
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("augment_data")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    return str(root / "tfds")
 
 
 def smoke_config(tfds_dir, *overrides):

@@ -8,12 +8,10 @@ import sys
 
 import numpy as np
 import pytest
+from run_fixture import random_images
 
 from slapjax import fusion, geometry
 from slapjax.sim import motion
-
-sys.path.insert(0, os.path.dirname(__file__))
-import test_export as smoke  # noqa: E402
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PARITY = 1e-4  # torch against JAX, as the export tests
@@ -165,8 +163,9 @@ def test_fusion_needs_neither_jax_nor_scipy():
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    return smoke.smoke_run(tmp_path_factory)
+def run(smoke_run):
+    """The session's one-step smoke run and its export (tests/conftest.py)."""
+    return smoke_run
 
 
 def test_run_and_torch_predictor_fuse_alike(run):
@@ -175,7 +174,7 @@ def test_run_and_torch_predictor_fuse_alike(run):
 
     jax_run = Run.from_workdir(str(run["workdir"]))
     predictor = tp.SlapPredictor.from_export(run["export"])
-    images = smoke.random_images(run, 3, seed=7)
+    images = random_images(run, 3, seed=7)
     tasks = ["turn on the stove", "wash the dishes"]
     w, m, s = jax_run.predict_fused(images, POSES, tasks)
     tw, tm, ts = predictor.predict_fused(images, POSES, tasks)

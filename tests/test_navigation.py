@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 import shapely
+from navigation_checks import check_table
 
 from slapjax import geometry, navigation, obstacles
 from slapjax.navigation import cli
@@ -316,25 +317,6 @@ def test_a_bad_look_around_is_named(tmp_path, capsys):
     assert "--table navigates one run" in capsys.readouterr().err
     assert cli.main(["--workdir", str(tmp_path), "--table", "--tasks", "seen"]) == 2
     assert "--table navigates its own tasks and starts" in capsys.readouterr().err
-
-
-CELL_FIELDS = ("episodes", "success", "spl", "pred_error", "collisions")
-
-
-def check_table(report: dict, views: list[int], episodes: int) -> None:
-    """navigation.json of `navigate --table`: the four cells per number of views, each with
-    its episodes, success, SPL and prediction error."""
-    assert list(report["tables"]) == [str(n) for n in views]
-    for n in views:
-        cells = report["tables"][str(n)]
-        assert sorted(cells) == ["seen_free", "seen_station", "unseen_free", "unseen_station"]
-        for name, cell in cells.items():
-            assert (cell["tasks"], cell["start"], cell["look_around"]) == (*name.split("_"), n)
-            for field in CELL_FIELDS:
-                assert cell[field] is not None, (n, name, field)
-            assert cell["episodes"] == episodes and 0 <= cell["success"] <= 1
-            assert 0 <= cell["spl"] <= cell["success"] and cell["pred_error"] >= 0
-            assert ("paired_with_one_view" in cell) == (n != 1 and 1 in views)
 
 
 def test_the_table_has_four_cells_per_number_of_views(kitchen, tmp_path):

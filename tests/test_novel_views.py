@@ -16,14 +16,14 @@ import pathlib
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 import pytest
+from run_fixture import write_run
 
 from data_pipeline import builder, prepare
 from data_pipeline.synth import dataset
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
-from slapjax import model, train
+from slapjax import model
 from slapjax.evaluators import novel_views, report
 from slapjax.evaluators.methods import Slap
 from slapjax.evaluators.records import Embeddings, Records
@@ -182,18 +182,6 @@ def test_moving_frames_are_the_source_without_a_renderer(data):
     assert novel_views.view_set(still_only, rows, None).source == "none"
 
 
-def _write_run(workdir, config, clip_config, params) -> str:
-    """A run folder as `train` leaves it (config, CLIP config, one checkpoint)."""
-    os.makedirs(workdir, exist_ok=True)
-    pathlib.Path(workdir, "config.json").write_text(json.dumps(config.to_dict()))
-    pathlib.Path(workdir, "clip_config.json").write_text(json.dumps(clip_config.to_hf()))
-    mngr = train.checkpoint_manager(workdir, config)
-    mngr.save(0, args=ocp.args.Composite(params=ocp.args.StandardSave(params)))
-    mngr.wait_until_finished()
-    mngr.close()
-    return str(workdir)
-
-
 def test_evaluate_only_localization_scores_the_robot_views(data, views, tmp_path):
     root, records, _ = data
     clip_config = clip_lib.preset("tiny")
@@ -206,7 +194,7 @@ def test_evaluate_only_localization_scores_the_robot_views(data, views, tmp_path
     x = np.zeros((1, clip_config.projection_dim), np.float32)
     h = head.init(jax.random.key(1), x, x[:, None])["params"]
     params = {"clip": jax.tree.map(np.asarray, clip), "head": jax.tree.map(np.asarray, h)}
-    workdir = _write_run(tmp_path / "run", config, clip_config, params)
+    workdir = write_run(tmp_path / "run", config, clip_config, {0: params})
     got = report.evaluate(workdir, only=["localization"], progress=False)
     assert not os.path.exists(os.path.join(workdir, "report.json"))
     on_disk = json.loads(pathlib.Path(workdir, "report_localization.json").read_text())

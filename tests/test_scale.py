@@ -15,32 +15,16 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tolerances import FORWARD, TRAINED, assert_close
 
-HERE = os.path.dirname(os.path.abspath(__file__))
-REPO = os.path.dirname(HERE)
-sys.path.insert(0, HERE)
-sys.path.insert(0, REPO)
+from slapjax import checkpoints, sharding, train, train_step
+from slapjax import config as cfg
 
-from data_pipeline import builder  # noqa: E402
-from slapjax import checkpoints, sharding, train, train_step  # noqa: E402
-from slapjax import config as cfg  # noqa: E402
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 MESHES = ((8, 1), (4, 2), (2, 4), (1, 8))
 KINDS = {"trained": [], "frozen": ["model.train_vision=False"]}
-
-
-def make_data(root) -> str:
-    import scene_fixture
-
-    scene_fixture.write_scenes(os.path.join(root, "prepared"))
-    out = os.path.join(root, "tfds")
-    assert builder.main(["--data", os.path.join(root, "prepared"), "--out", out]) == 0
-    return out
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    return make_data(str(tmp_path_factory.mktemp("scale_data")))
 
 
 def config(tfds_dir, *overrides):
@@ -67,6 +51,22 @@ def run(tfds_dir, workdir, *overrides, stop_after=None):
     return losses(workdir)
 
 
+def assert_trained_close(actual: dict, desired: dict):
+    """Two programs' parameters after the same few Adam steps (`train_step.flatten` dicts).
+
+    Within tolerances.TRAINED, except the attention key biases: their gradient is 0 in exact
+    arithmetic (softmax is invariant to adding one number to a query's logits), and Adam
+    normalises its rounding noise into steps of any sign, up to the learning rate (9e-4 at
+    these steps) each: they are compared against that bound.
+    """
+    assert actual.keys() == desired.keys()
+    for k in desired:
+        if k.endswith("k_proj/bias"):
+            np.testing.assert_allclose(actual[k], desired[k], atol=1e-4, err_msg=k)
+        else:
+            assert_close(actual[k], desired[k], ulps=TRAINED, err_msg=k)
+
+
 # ----------------------------------------------------------------------- accumulation
 
 
@@ -78,20 +78,15 @@ def test_accumulating_four_micro_batches_is_one_batch_four_times_larger(tfds_dir
     _, _, acc = checkpoints.load_params(str(tmp_path / "accum"))
     flat_big, flat_acc = train_step.flatten(big), train_step.flatten(acc)
     assert flat_big.keys() == flat_acc.keys()
-    for k in flat_big:
-        # The gradient of an attention key bias is 0 in exact arithmetic (softmax is invariant
-        # to adding one number to a query's logits): Adam normalises its rounding noise into
-        # steps of any sign, so it is compared loosely (the lr is 9e-4 at this step).
-        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
-        np.testing.assert_allclose(flat_acc[k], flat_big[k], atol=atol, err_msg=k)
-    assert losses(tmp_path / "big") == pytest.approx(losses(tmp_path / "accum"), abs=1e-5)
+    assert_trained_close(flat_acc, flat_big)
+    assert_close(losses(tmp_path / "accum"), losses(tmp_path / "big"), ulps=FORWARD)
 
 
 def test_accumulation_logs_the_losses_of_the_larger_batch(tfds_dir, tmp_path):
     big = run(tfds_dir, tmp_path / "big", "train.batch_size=8")
     acc = run(tfds_dir, tmp_path / "accum", "train.batch_size=4", "train.accum_steps=2")
     assert len(big) == len(acc) == 5  # updates counted, not micro-batches
-    np.testing.assert_allclose(acc, big, atol=1e-5)
+    assert_close(acc, big, ulps=FORWARD)
 
 
 # ----------------------------------------------------------- scanned towers, bf16, remat
@@ -107,17 +102,14 @@ def test_scanned_rematerialised_towers_train_as_the_unrolled_ones(tfds_dir, tmp_
         "model.remat=full",
         stop_after=3,
     )
-    np.testing.assert_allclose(scanned, unrolled, atol=1e-5)
+    assert_close(scanned, unrolled, ulps=FORWARD)
     # A scanned run's folder reads back per layer (unstacked), like any other.
     _, clip_config, a = checkpoints.load_params(str(tmp_path / "scanned"))
     _, _, b = checkpoints.load_params(str(tmp_path / "unrolled"))
     assert not clip_config.scan_layers
     flat_a, flat_b = train_step.flatten(a), train_step.flatten(b)
     assert flat_a.keys() == flat_b.keys()
-    for k in flat_a:
-        # Key biases: zero gradients in exact arithmetic, Adam steps on their rounding noise.
-        atol = 1e-4 if k.endswith("k_proj/bias") else 1e-5
-        np.testing.assert_allclose(flat_a[k], flat_b[k], atol=atol, err_msg=k)
+    assert_trained_close(flat_a, flat_b)
 
 
 def test_bfloat16_computes_low_and_keeps_float32_parameters(tfds_dir, tmp_path):
@@ -160,11 +152,10 @@ def _shard_bytes(state, shardings):
     return on_device, split, replicated
 
 
-def worker_meshes(out_path):
-    """In 8 fake devices: 3 steps on each mesh, trained and frozen; memory on (1, 8);
-    a step saved on (8, 1) restored on (2, 4)."""
+def worker_meshes(out_path, data):
+    """In 8 fake devices, on the dataset `data`: 3 steps on each mesh, trained and frozen;
+    memory on (1, 8); a step saved on (8, 1) restored on (2, 4)."""
     root = os.path.dirname(out_path)
-    data = make_data(os.path.join(root, "data"))
     out = {"losses": {}}
     captured = {}
     real = sharding.state_shardings
@@ -217,14 +208,17 @@ def worker_meshes(out_path):
 
 
 @pytest.fixture(scope="module")
-def eight_devices(tmp_path_factory):
+def eight_devices(tmp_path_factory, tfds_dir):
     root = tmp_path_factory.mktemp("eight")
     env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu"
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=8",
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=REPO,  # this checkout's packages, whatever the environment installed
     )
     out = root / "out.json"
     res = subprocess.run(
-        [sys.executable, __file__, "meshes", str(out)],
+        [sys.executable, __file__, "meshes", str(out), str(tfds_dir)],
         env=env,
         cwd=REPO,
         capture_output=True,
@@ -235,15 +229,17 @@ def eight_devices(tmp_path_factory):
     return root, json.loads(out.read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_every_mesh_gives_the_one_device_losses(tfds_dir, tmp_path, eight_devices, kind):
     one = run(tfds_dir, tmp_path, *KINDS[kind], stop_after=3)
     for d, f in MESHES:
-        np.testing.assert_allclose(
-            eight_devices[1]["losses"][f"{kind} {d}x{f}"], one, atol=1e-5, err_msg=f"{d}x{f}"
+        assert_close(
+            eight_devices[1]["losses"][f"{kind} {d}x{f}"], one, ulps=FORWARD, err_msg=f"{d}x{f}"
         )
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_fsdp_8_holds_an_eighth_of_the_state_per_device(eight_devices, kind):
     on_device, sharded, replicated = eight_devices[1][f"bytes {kind}"]
@@ -254,19 +250,21 @@ def test_fsdp_8_holds_an_eighth_of_the_state_per_device(eight_devices, kind):
     print(f"{kind}: {on_device} B on one device of {sharded} B sharded + {replicated} B replicated")
 
 
+@pytest.mark.slow
 def test_a_step_saved_on_one_mesh_restores_on_others(tfds_dir, tmp_path, eight_devices):
     root, out = eight_devices
     assert out["restored bit-identical"] and out["restored sharded"]
     uninterrupted = out["losses"]["trained 8x1"]
-    np.testing.assert_allclose(out["resumed 2x4"][-1], uninterrupted[2], atol=1e-6)
+    assert_close(out["resumed 2x4"][-1], uninterrupted[2], ulps=FORWARD)
     # ... and on one device (a subprocess: the run folder names the 8-device run's data).
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=1", PYTHONPATH=REPO)
     out_path = tmp_path / "one.json"
     args = [sys.executable, __file__, "resume", str(root / "saved_1dev"), str(out_path)]
+    args.append(str(tfds_dir))
     res = subprocess.run(args, env=env, cwd=REPO, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-4000:]
     resumed = json.loads(out_path.read_text())
-    np.testing.assert_allclose(resumed[-1], uninterrupted[2], atol=1e-6)
+    assert_close(resumed[-1], uninterrupted[2], ulps=FORWARD)
 
 
 # ------------------------------------------------------------------- fsdp across hosts
@@ -298,6 +296,7 @@ def _finish(proc):
     assert proc.returncode == 0, err[-4000:]
 
 
+@pytest.mark.slow
 def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, tmp_path):
     import socket
 
@@ -336,9 +335,9 @@ def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, 
 
 
 if __name__ == "__main__" and sys.argv[1:2] == ["meshes"]:
-    worker_meshes(sys.argv[2])
+    worker_meshes(sys.argv[2], sys.argv[3])
 if __name__ == "__main__" and sys.argv[1:2] == ["resume"]:
-    data = os.path.join(os.path.dirname(sys.argv[2]), "data", "tfds")
+    data = sys.argv[4]
     # The default mesh (data=-1): the one device; mesh.data 8 -> -1 is recorded, not refused.
     with open(sys.argv[3], "w") as f:
         json.dump(run(data, sys.argv[2], stop_after=1), f)

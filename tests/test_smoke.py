@@ -5,9 +5,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
+@pytest.mark.slow
 def test_smoke_experiment_trains_from_scratch(tmp_path):
     workdir, root = tmp_path / "run", tmp_path / "data"
     cmd = [
@@ -44,8 +47,7 @@ def check_navigation_table(workdir, out):
     """`navigate --table` on the trained smoke run (its synthetic kitchens): navigation.json
     holds the four cells for each number of views, and a cell is the one-setting command's
     episodes, exactly (same seed, same episodes)."""
-    sys.path.insert(0, os.path.dirname(__file__))
-    from test_navigation import check_table
+    from navigation_checks import check_table
 
     navigate = [sys.executable, "-m", "slapjax", "navigate", "--workdir", str(workdir)]
     flags = ["--episodes", "2", "--plots", "0"]

@@ -9,24 +9,13 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tolerances import FORWARD, assert_close
 
-from data_pipeline import builder
 from slapjax import checkpoints, model, train, train_step
 from slapjax import clip as clip_lib
 from slapjax import config as cfg
 
-sys.path.insert(0, os.path.dirname(__file__))
-import scene_fixture  # noqa: E402
-
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-@pytest.fixture(scope="module")
-def tfds_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_data")
-    scene_fixture.write_scenes(root / "prepared")
-    assert builder.main(["--data", str(root / "prepared"), "--out", str(root / "tfds")]) == 0
-    return str(root / "tfds")
 
 
 def smoke_config(tfds_dir, *overrides):
@@ -43,6 +32,7 @@ def losses(workdir):
     return [r["loss"] for r in rows if "loss" in r]
 
 
+@pytest.mark.slow
 def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     config = smoke_config(tfds_dir, "train.epochs=20", "train.checkpoint_every=30")
     final = train.train_and_evaluate(config, str(tmp_path), progress=False)
@@ -241,7 +231,7 @@ def test_eight_fake_devices_give_the_same_losses(tfds_dir, tmp_path):
         assert res.stdout.strip().splitlines()[-1] == str(n)
         out[n] = losses(tmp_path / str(n))
     assert len(out[1]) == 5
-    np.testing.assert_allclose(out[8], out[1], atol=1e-5)
+    assert_close(out[8], out[1], ulps=FORWARD)  # 8 devices, 1 device: two programs
 
 
 def test_base_without_data_or_clip_stops_at_once_saying_what_is_missing(capsys, tmp_path):
@@ -292,6 +282,7 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
     )
 
 
+@pytest.mark.slow
 def test_bfloat16_trains_like_float32_with_float32_parameters(tfds_dir, tmp_path):
     # 200 steps of the tiny recipe from the same seed; the final loss is the mean of the
     # last 20 logged steps (single steps are noisy: each batch holds a few images).
