@@ -221,9 +221,14 @@ def test_experiments_name_the_images_and_check_the_dataset(prepared, tmp_path):
     from experiments import base, synthetic
     from slapjax import config as cfg
 
-    c = cfg.load_experiment("synthetic", "images=all")
+    c = cfg.load_experiment("synthetic")  # the recipe trains on every posed frame
     assert c.data.images == "all" and c.data.dir == "data/synthetic_all/tfds"
-    assert cfg.load_experiment("synthetic").data.dir == "data/synthetic/tfds"
+    assert c.train.epochs == synthetic.EPOCHS["all"]
+    still = cfg.load_experiment("synthetic", "images=still")  # the paper's images
+    assert (
+        still.data.dir == "data/synthetic/tfds" and still.train.epochs == synthetic.EPOCHS["still"]
+    )
+    assert cfg.load_experiment("synthetic", "images=still,epochs=7").train.epochs == 7
     assert synthetic.data_root("data/synthetic", "all") == "data/synthetic_all"
     assert cfg.load_experiment("ev_frozen", "parent=synthetic,images=all").data.images == "all"
     with pytest.raises(cfg.ConfigError, match="images='moving'"):
