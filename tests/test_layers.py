@@ -59,6 +59,7 @@ CORE_MODULES = {
     "files",
     "fusion",
     "geometry",
+    "lazy",
     "model",
     "optim",
     "regions",

@@ -18,7 +18,7 @@ module, the torch predictor's `from slapjax.clip import tokenizer`, load that mo
 
 from __future__ import annotations
 
-import importlib
+from slapjax import lazy
 
 _LAZY = {
     "CheckpointError": "slapjax.clip.checkpoint",
@@ -52,21 +52,7 @@ _LAZY = {
     "Tokenizer": "slapjax.clip.tokenizer",
     "tokenize": "slapjax.clip.tokenizer",
 }
-_SUBMODULES = sorted({module.rpartition(".")[2] for module in _LAZY.values()})
 
 __all__ = sorted(_LAZY)
 
-
-def __getattr__(name: str):
-    # Names and submodules load on first use, so that `import slapjax.clip` is free.
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value  # found directly from now on
-        return value
-    if name in _SUBMODULES:
-        return importlib.import_module(f"{__name__}.{name}")
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *_LAZY, *_SUBMODULES})
+__getattr__, __dir__ = lazy.attach(__name__, _LAZY, submodules=True)

@@ -40,7 +40,7 @@ package imports neither JAX nor torch; the names below load their module on firs
 
 from __future__ import annotations
 
-import importlib
+from slapjax import lazy
 
 _LAZY = {
     "SlapPredictor": "slapjax.export.torch_predictor",
@@ -51,9 +51,4 @@ _LAZY = {
 
 __all__ = sorted(_LAZY)
 
-
-def __getattr__(name: str):
-    # Lazy, so that the torch side never pulls in JAX and the JAX side never pulls in torch.
-    if name in _LAZY:
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy.attach(__name__, _LAZY)

@@ -10,7 +10,7 @@ numpy only) never loads the adapter and its JAX, model and checkpoint modules.
 
 from __future__ import annotations
 
-import importlib
+from slapjax import lazy
 
 _LAZY = {
     "Adapter": "slapjax.online.adapter",
@@ -24,10 +24,4 @@ _LAZY = {
 
 __all__ = sorted(_LAZY)
 
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value  # found directly from now on
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__, __dir__ = lazy.attach(__name__, _LAZY)
