@@ -137,15 +137,19 @@ def _cell(episodes) -> dict:
     }
 
 
-def _paired(a, b) -> dict:
+def paired(a, b, names=("unimodal", "mixture")) -> dict:
+    """Success of the same episodes under two settings a and b: how many both, only one
+    (keys "NAME_only", `names` naming a and b) or neither got right, and McNemar's exact p."""
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} and {len(b)} episodes: not the same episodes")
     both = sum(x.success and y.success for x, y in zip(a, b, strict=True))
     only_a = sum(x.success and not y.success for x, y in zip(a, b, strict=True))
     only_b = sum(y.success and not x.success for x, y in zip(a, b, strict=True))
     p = stats.binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
     return {
         "both": int(both),
-        "unimodal_only": int(only_a),
-        "mixture_only": int(only_b),
+        f"{names[0]}_only": int(only_a),
+        f"{names[1]}_only": int(only_b),
         "neither": int(len(a) - both - only_a - only_b),
         "mcnemar_p": float(p),
     }
@@ -166,6 +170,6 @@ def compare(unimodal: list, mixture: list | None, info: dict) -> dict:
         if mixture is not None:
             b = [mixture[i] for i in idx]
             cell["mixture"] = _cell(b)
-            cell["paired"] = _paired(a, b)
+            cell["paired"] = paired(a, b)
         out[kind] = cell
     return out

@@ -14,6 +14,7 @@ import json
 import os
 
 from slapjax import files
+from slapjax.navigation import modes
 from slapjax.navigation.episodes import SUCCESS_RADIUS
 
 TASK_WORDS = {
@@ -144,21 +145,7 @@ def _cell(eps: list, summary: dict, sub: str | None, tasks: str, start: str, n: 
 
 def paired(a: list, b: list) -> dict:
     """Success of the same episodes with one view (a) and with N (b): counts, McNemar's p."""
-    from scipy import stats
-
-    if len(a) != len(b):
-        raise ValueError(f"{len(a)} and {len(b)} episodes: not the same episodes")
-    both = sum(x.success and y.success for x, y in zip(a, b, strict=True))
-    only_a = sum(x.success and not y.success for x, y in zip(a, b, strict=True))
-    only_b = sum(y.success and not x.success for x, y in zip(a, b, strict=True))
-    p = stats.binomtest(only_a, only_a + only_b).pvalue if only_a + only_b else 1.0
-    return {
-        "both": int(both),
-        "one_view_only": int(only_a),
-        "n_views_only": int(only_b),
-        "neither": int(len(a) - both - only_a - only_b),
-        "mcnemar_p": float(p),
-    }
+    return modes.paired(a, b, ("one_view", "n_views"))
 
 
 def write_table(out: str | None, setup: dict, cells: dict) -> dict:
