@@ -530,7 +530,8 @@ class RgbVideo:
     `fps` is the container's average rate. `frames()` decodes every frame in
     order, yielding (index, av.VideoFrame); decoding all of them is also what
     counts them (container frame counts are not always filled in). FFmpeg
-    errors, on opening or mid-stream, become `EgoExoError`s.
+    errors, on opening or mid-stream, become `EgoExoError`s, and so does a file
+    whose boxes run past its end (cut short, it may end without an FFmpeg error).
     """
 
     def __init__(self, path):
@@ -580,11 +581,41 @@ class RgbVideo:
             ) from e
         if count == 0:
             raise EgoExoError(self.path, "corrupt video: no decodable frames")
+        missing = _bytes_cut_off(self.path)
+        if missing:  # a file cut after its index (faststart) may end without an FFmpeg error
+            raise EgoExoError(
+                self.path,
+                f"corrupt video: decoding failed after {count} frames (the file ends "
+                f"{missing} bytes before its last box does: cut short)",
+            )
 
 
 # ---------------------------------------------------------------------------
 # helpers
 # ---------------------------------------------------------------------------
+
+
+def _bytes_cut_off(path: Path) -> int:
+    """How many bytes an ISO-BMFF (MP4) file's top-level boxes claim past its end (0: none).
+
+    Each box starts with a 32-bit big-endian size (1: a 64-bit size follows the
+    type; 0: the box runs to the end of the file) and a 4-byte type.
+    """
+    end = path.stat().st_size
+    offset = 0
+    with open(path, "rb") as f:
+        while offset + 8 <= end:
+            f.seek(offset)
+            size, header = int.from_bytes(f.read(4), "big"), 8
+            f.read(4)  # the type
+            if size == 1:
+                size, header = int.from_bytes(f.read(8), "big"), 16
+            if size == 0:
+                return 0
+            if size < header:  # not a box: not an MP4 we can judge; FFmpeg has had its say
+                return 0
+            offset += size
+    return max(0, offset - end)
 
 
 def _json_type(value) -> str:

@@ -291,7 +291,7 @@ def prepare_take(
                 f"{traj_path}: {int(no_sample.sum())} of {n} frames have no pose (no sample "
                 f"within {traj.max_gap_s() * 1e3:.0f} ms of their time)"
             )
-        still, imaged = still[:n], imaged[:n]
+        still, imaged, position = still[:n], imaged[:n], position[:n]
         kept = np.flatnonzero(imaged & (np.arange(n) % stride == 0))
 
         tasks, dropped = _tasks(segments, still, kept, fps, position, options, rephrasings)

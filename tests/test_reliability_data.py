@@ -165,20 +165,55 @@ def _segment(k):
     return get
 
 
-def _faststart_truncated(root):
-    """Take 1's video rewritten with its index first, then cut: it decodes part-way."""
+def _rewrite_video(root, frames=slice(None)):
+    """Take 1's video re-encoded with its index first (faststart), keeping `frames` of it."""
     path = root / "takes" / TAKE1 / "frame_aligned_videos" / "aria02_214-1.mp4"
     with egoexo.RgbVideo(path) as video:
-        fps, frames = video.fps, [f.to_ndarray(format="rgb24") for _, f in video.frames()]
+        fps, images = video.fps, [f.to_ndarray(format="rgb24") for _, f in video.frames()]
     with av.open(str(path), "w", options={"movflags": "faststart"}) as container:
         stream = container.add_stream("libx264", rate=int(fps))
-        stream.height, stream.width = frames[0].shape[:2]
+        stream.height, stream.width = images[0].shape[:2]
         stream.pix_fmt = "yuv420p"
-        for frame in frames:
-            container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        for image in images[frames]:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
         container.mux(stream.encode())
+    return path
+
+
+def _faststart_truncated(root, fraction=0.6):
+    """Take 1's video rewritten with its index first, then cut: it decodes part-way.
+
+    Where the cut falls decides whether FFmpeg reports an error or just ends
+    (it differs between machines); either way the file is named as cut short.
+    """
+    path = _rewrite_video(root)
     data = path.read_bytes()
-    path.write_bytes(data[: len(data) * 3 // 5])
+    path.write_bytes(data[: int(len(data) * fraction)])
+
+
+@pytest.mark.parametrize("fraction", [0.45, 0.6, 0.75, 0.9, 0.99])
+def test_a_video_cut_short_is_named_wherever_the_cut_falls(egoexo_root, tmp_path, fraction):
+    root = tmp_path / "root"
+    shutil.copytree(egoexo_root / "takes" / TAKE1, root / "takes" / TAKE1)
+    _faststart_truncated(root, fraction)
+    path = root / VIDEO1
+    with pytest.raises(egoexo.EgoExoError, match="corrupt video: decoding failed after") as e:
+        with egoexo.RgbVideo(path) as video:
+            for _ in video.frames():
+                pass
+    assert str(path) in str(e.value)
+
+
+@pytest.mark.parametrize("images", ["still", "all"])
+def test_a_video_shorter_than_its_timesync_uses_its_frames(root, tmp_path, capsys, images):
+    """A whole video with fewer frames than timesync rows: a warning, and the frames it has."""
+    _rewrite_video(root, slice(0, 100))
+    rc, _, err = _prepare(root, tmp_path / "out", capsys, "--images", images)
+    assert rc == 0, err
+    [line] = [w for w in _lines(err, "warning") if "timesync rows" in w]
+    assert str(root / VIDEO1) in line and "100 video frames" in line and "first 100" in line
+    scene = json.loads((tmp_path / "out" / "scenes" / TAKE1 / "scene.json").read_text())
+    assert scene["frames"] and all(f["index"] < 100 for f in scene["frames"])
 
 
 TAKES, TRAIN = layout.TAKES_JSON, layout.KEYSTEP_FILES["train"]
