@@ -185,6 +185,11 @@ def write_report(out_dir, name: str, result: dict, markdown: str | None = None) 
     return paths
 
 
+def code_block(lines) -> str:
+    """The report lines as one markdown code block (what a text report reads as in a .md)."""
+    return "\n".join(["```", *lines, "```"]) + "\n"
+
+
 def _json_default(x):
     # numpy scalars and arrays, tuples of them: what benchmark results hold.
     if hasattr(x, "tolist"):

@@ -21,6 +21,8 @@ import socket
 import subprocess
 import sys
 
+from benchmarks import common
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BATCH = 16
 
@@ -137,7 +139,7 @@ def run_report(atol: float = 1e-5, **kwargs) -> dict:
 
 
 def markdown(result: dict) -> str:
-    return "\n".join(["```", *report(result["rows"], result["atol"]), "```"]) + "\n"
+    return common.code_block(report(result["rows"], result["atol"]))
 
 
 def figures(result: dict) -> dict:

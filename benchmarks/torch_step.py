@@ -289,7 +289,7 @@ def run_recipes(recipes=("vit_b32", "synthetic"), *, batch=None, repeats=3, phas
 
 
 def markdown(result: dict) -> str:
-    return "```\n" + "\n".join(line for r in result["recipes"] for line in report(r)) + "\n```\n"
+    return common.code_block(line for r in result["recipes"] for line in report(r))
 
 
 def figures(result: dict) -> dict:

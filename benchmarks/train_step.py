@@ -400,7 +400,7 @@ def run_recipes(recipes=("vit_b32", "synthetic"), *, batch=None, repeats=3, dtyp
 
 
 def markdown(result: dict) -> str:
-    return "```\n" + "\n".join(line for r in result["recipes"] for line in report(r)) + "\n```\n"
+    return common.code_block(line for r in result["recipes"] for line in report(r))
 
 
 def figures(result: dict) -> dict:
