@@ -318,6 +318,21 @@ def _local_batch(batch_size: int, process_count: int) -> int:
 # ----------------------------------------------------------------------------
 
 
+def _loader(
+    source, sampler, to_arrays, local, drop_remainder, worker_count, worker_buffer_size, threads
+) -> grain.DataLoader:
+    """Both loaders' DataLoader: decode (`to_arrays`), batches of `local` examples, and
+    `threads` read threads prefetching four batches."""
+    return grain.DataLoader(
+        data_source=source,
+        sampler=sampler,
+        operations=[to_arrays, grain.Batch(batch_size=local, drop_remainder=drop_remainder)],
+        worker_count=worker_count,
+        worker_buffer_size=worker_buffer_size,
+        read_options=grain.ReadOptions(num_threads=threads, prefetch_buffer_size=4 * local),
+    )
+
+
 def make_train_loader(
     data_dir,
     *,
@@ -365,13 +380,8 @@ def make_train_loader(
         num_epochs=num_epochs,
         seed=seed,
     )
-    return grain.DataLoader(
-        data_source=source,
-        sampler=sampler,
-        operations=[_ToArrays(), grain.Batch(batch_size=local, drop_remainder=True)],
-        worker_count=worker_count,
-        worker_buffer_size=worker_buffer_size,
-        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local),
+    return _loader(
+        source, sampler, _ToArrays(), local, True, worker_count, worker_buffer_size, read_threads
     )
 
 
@@ -409,17 +419,12 @@ def make_eval_loader(
     source = _Selection(
         tfds_source, indices[process_index::process_count], length=num_batches * local
     )
-    pad = _padding_row(tfds_source, int(indices[0]))
+    decode = _ToArrays(_padding_row(tfds_source, int(indices[0])))
     sampler = grain.IndexSampler(
         num_records=len(source), shard_options=grain.NoSharding(), shuffle=False, num_epochs=1
     )
-    return grain.DataLoader(
-        data_source=source,
-        sampler=sampler,
-        operations=[_ToArrays(pad), grain.Batch(batch_size=local, drop_remainder=False)],
-        worker_count=worker_count,
-        worker_buffer_size=worker_buffer_size,
-        read_options=grain.ReadOptions(num_threads=read_threads, prefetch_buffer_size=4 * local),
+    return _loader(
+        source, sampler, decode, local, False, worker_count, worker_buffer_size, read_threads
     )
 
 
