@@ -7,7 +7,8 @@
 - `k3_run`: the same with `model.modes=3`, exported with `--workdir/--out`.
 - `tiny_run`: the tiny recipe of tests/run_fixture.py trained for its 5 steps (checkpoints at
   2, 4 and 5), for the checkpoint tests.
-- `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine.
+- `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine
+  (`egoexo_copy`, per test: a copy of them to break).
 
 They are shared: a test reads them and never changes them. A test that damages, extends or
 re-exports one works on its own copy (`shutil.copytree(x, tmp_path / ...)`).
@@ -90,6 +91,14 @@ def tfds_dir(tmp_path_factory) -> pathlib.Path:
 def egoexo_root(tmp_path_factory) -> pathlib.Path:
     """tests/egoexo_fixture.py's two takes, pristine (`egoexo_fixture.truths()`: their truth)."""
     return shared_folder(tmp_path_factory, "egoexo", egoexo_fixture.build)
+
+
+@pytest.fixture
+def egoexo_copy(egoexo_root, tmp_path) -> pathlib.Path:
+    """A copy of `egoexo_root` of this test's own, to break as it likes."""
+    copy = tmp_path / "root"
+    shutil.copytree(egoexo_root, copy)
+    return copy
 
 
 # ------------------------------------------------------------------------------ runs

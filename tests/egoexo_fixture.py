@@ -33,6 +33,7 @@ import numpy as np
 
 from data_pipeline import egoexo_layout as layout
 from data_pipeline import egoexo_writer as writer
+from data_pipeline import prepare
 from slapjax import regions
 
 HEAD_HEIGHT = 1.55
@@ -253,6 +254,15 @@ def build(root) -> list[TruthTake]:
     takes = truths()
     writer.write_dataset(root, [t.spec for t in takes], rephrasings=REPHRASINGS)
     return takes
+
+
+def run_prepare(root, out, capsys, *extra) -> tuple[int, str, str]:
+    """`prepare` from `root` to `out` (stills of 5 frames, then `extra` flags), as the command
+    runs it: (exit status, what it printed, its stderr), read from pytest's `capsys`."""
+    argv = ["--root", str(root), "--out", str(out), "--min-still-frames", "5", *extra]
+    rc = prepare.main(argv)
+    captured = capsys.readouterr()
+    return rc, captured.out, captured.err
 
 
 @dataclasses.dataclass

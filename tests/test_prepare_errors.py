@@ -4,27 +4,19 @@ a summary, a non-zero exit, and never a partial scene left behind."""
 from __future__ import annotations
 
 import json
-import shutil
 
+import egoexo_fixture as fx
 import pytest
 
 from data_pipeline import egoexo_layout as layout
-from data_pipeline import prepare, take_to_scene
+from data_pipeline import take_to_scene
 
 TAKE1, TAKE2 = "fixt_k1_1", "fixt_k1_2"
 
 
 @pytest.fixture
-def root(egoexo_root, tmp_path):
-    copy = tmp_path / "root"
-    shutil.copytree(egoexo_root, copy)
-    return copy
-
-
-def _run(root, out, capsys, *extra):
-    rc = prepare.main(["--root", str(root), "--out", str(out), "--min-still-frames", "5", *extra])
-    captured = capsys.readouterr()
-    return rc, captured.out, captured.err
+def root(egoexo_copy):
+    return egoexo_copy
 
 
 def _error_lines(err: str) -> list[str]:
@@ -89,7 +81,7 @@ BREAKAGES = [
                          ids=[b[0] for b in BREAKAGES])  # fmt: skip
 def test_a_broken_take_fails_alone(root, tmp_path, capsys, rel, breaks, words):
     breaks(root / rel)
-    rc, out, err = _run(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     assert rc == 1
     errors = _error_lines(err)
     assert len(errors) == 1, err
@@ -101,7 +93,7 @@ def test_a_broken_take_fails_alone(root, tmp_path, capsys, rel, breaks, words):
 def test_missing_timesync_fails_both_takes_of_the_capture(root, tmp_path, capsys):
     path = root / "captures/fixt_k1" / layout.TIMESYNC_CSV
     path.unlink()
-    rc, out, err = _run(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     errors = _error_lines(err)
     assert rc == 1 and len(errors) == 2
     for take, line in zip((TAKE1, TAKE2), errors, strict=True):
@@ -117,7 +109,7 @@ def test_timesync_without_rgb_times(root, tmp_path, capsys):
     for row in rows[1:]:
         row[k] = ""
     path.write_text("\n".join(",".join(row) for row in rows) + "\n")
-    rc, out, err = _run(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     errors = _error_lines(err)
     assert rc == 1 and len(errors) == 2 and all("no aria02 RGB times" in e for e in errors)
     assert _scenes(tmp_path / "out") == []
@@ -133,7 +125,7 @@ def test_annotation_naming_an_unknown_take(root, tmp_path, capsys):
         "segments": [],
     }
     path.write_text(json.dumps(doc))
-    rc, out, err = _run(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     errors = _error_lines(err)
     assert rc == 1 and len(errors) == 1
     assert (
@@ -146,7 +138,7 @@ def test_annotation_naming_an_unknown_take(root, tmp_path, capsys):
 def test_unreadable_keystep_file(root, tmp_path, capsys):
     path = root / layout.KEYSTEP_FILES["val"]  # holds take 2
     path.write_text("{")
-    rc, out, err = _run(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     assert rc == 1 and any(str(path) in line for line in _error_lines(err))
     assert _scenes(tmp_path / "out") == [TAKE1]
 
@@ -156,7 +148,7 @@ def test_malformed_segment(root, tmp_path, capsys):
     doc = json.loads(path.read_text())
     del next(iter(doc["annotations"].values()))["segments"][1]["end_time"]
     path.write_text(json.dumps(doc))
-    rc, _, err = _run(root, tmp_path / "out", capsys)
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys)
     [line] = _error_lines(err)
     assert rc == 1 and TAKE1 in line and str(path) in line and "segment 1" in line
     assert _scenes(tmp_path / "out") == [TAKE2]
@@ -164,12 +156,12 @@ def test_malformed_segment(root, tmp_path, capsys):
 
 def test_missing_takes_json(root, tmp_path, capsys):
     (root / layout.TAKES_JSON).unlink()
-    rc, _, err = _run(root, tmp_path / "out", capsys)
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys)
     assert rc == 2 and str(root / layout.TAKES_JSON) in err and "file not found" in err
 
 
 def test_unknown_take_name_on_the_command_line(root, tmp_path, capsys):
-    rc, out, err = _run(root, tmp_path / "out", capsys, "--takes", TAKE2, "nope_9")
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys, "--takes", TAKE2, "nope_9")
     [line] = _error_lines(err)
     assert rc == 1 and "nope_9" in line and "no such take" in line
     assert _scenes(tmp_path / "out") == [TAKE2]
@@ -178,13 +170,13 @@ def test_unknown_take_name_on_the_command_line(root, tmp_path, capsys):
 def test_bad_rephrasings_file(root, tmp_path, capsys):
     path = tmp_path / "r.json"
     path.write_text('{"Boil water": "not a list"}')
-    rc, _, err = _run(root, tmp_path / "out", capsys, "--rephrasings", str(path))
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys, "--rephrasings", str(path))
     assert rc == 2 and str(path) in err
 
 
 def test_a_failure_while_writing_leaves_no_partial_scene(root, tmp_path, capsys, monkeypatch):
     out = tmp_path / "out"
-    assert _run(root, out, capsys)[0] == 0
+    assert fx.run_prepare(root, out, capsys)[0] == 0
     before = (out / "scenes" / TAKE1 / "scene.json").read_text()
     frames_before = sorted((out / "scenes" / TAKE1 / "frames").iterdir())
 
@@ -198,7 +190,7 @@ def test_a_failure_while_writing_leaves_no_partial_scene(root, tmp_path, capsys,
         return real(image, size)
 
     monkeypatch.setattr(take_to_scene, "clip_resize", flaky)
-    rc, out_text, err = _run(root, out, capsys, "--takes", TAKE1, "--image-size", "32")
+    rc, out_text, err = fx.run_prepare(root, out, capsys, "--takes", TAKE1, "--image-size", "32")
     [line] = _error_lines(err)
     assert rc == 1 and TAKE1 in line and "disk full" in line
     # The earlier, complete scene is untouched; no temporary folder is left.
@@ -212,5 +204,5 @@ def test_a_failed_first_run_leaves_nothing(root, tmp_path, capsys, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(take_to_scene, "clip_resize", crash)
-    rc, _, _ = _run(root, tmp_path / "out", capsys)
+    rc, _, _ = fx.run_prepare(root, tmp_path / "out", capsys)
     assert rc == 1 and _scenes(tmp_path / "out") == []

@@ -53,12 +53,6 @@ def root(tmp_path_factory):
     return root
 
 
-def _prepare(root, out, capsys, *extra):
-    rc = prepare.main(["--root", str(root), "--out", str(out), "--min-still-frames", "5", *extra])
-    captured = capsys.readouterr()
-    return rc, captured.out, captured.err
-
-
 def _sha256s(folder) -> dict[str, str]:
     """Every path under `folder` -> "dir" or the sha256 of its bytes."""
     return {
@@ -70,7 +64,7 @@ def _sha256s(folder) -> dict[str, str]:
 
 
 def test_jobs_give_the_serial_bytes_and_lines(root, tmp_path, capsys):
-    rc, out, err = _prepare(root, tmp_path / "serial", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "serial", capsys)
     # The fixture is what it says: one warning, two failures, the rest prepared.
     assert rc == 1 and f"prepared 4 of 6 selected takes into {tmp_path / 'serial'}" in out
     assert [line.split(":")[1].strip() for line in err.splitlines()] == [
@@ -79,7 +73,7 @@ def test_jobs_give_the_serial_bytes_and_lines(root, tmp_path, capsys):
         NO_TRAJECTORY,
     ]
     assert err.splitlines()[0].startswith("warning:")
-    rc2, out2, err2 = _prepare(root, tmp_path / "jobs", capsys, "--jobs", "2")
+    rc2, out2, err2 = fx.run_prepare(root, tmp_path / "jobs", capsys, "--jobs", "2")
     out2 = out2.replace(str(tmp_path / "jobs"), str(tmp_path / "serial"))
     assert (rc2, out2, err2) == (rc, out, err)
     assert _sha256s(tmp_path / "jobs") == _sha256s(tmp_path / "serial")
@@ -89,7 +83,7 @@ def test_jobs_give_the_serial_bytes_and_lines(root, tmp_path, capsys):
 
 
 def test_all_takes_failing_in_workers_leave_no_folder(root, tmp_path, capsys):
-    rc, out, err = _prepare(
+    rc, out, err = fx.run_prepare(
         root, tmp_path / "a" / "b", capsys, "--jobs", "2", "--takes", CORRUPT, NO_TRAJECTORY
     )
     assert rc == 1 and len(err.splitlines()) == 2
@@ -167,7 +161,7 @@ def test_build_rejects_a_take_in_two_folders(root, tmp_path, capsys):
     ],
 )
 def test_bad_flags_give_one_line(root, tmp_path, capsys, flags, line):
-    rc, out, err = _prepare(root, tmp_path / "out", capsys, *flags)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys, *flags)
     assert (rc, out, err.splitlines()) == (2, "", [line])
     assert not (tmp_path / "out").exists()
     with pytest.raises(ValueError, match="--jobs"):

@@ -14,7 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 
@@ -23,7 +22,7 @@ import egoexo_fixture as fx
 import pytest
 import scene_fixture
 
-from data_pipeline import builder, egoexo, prepare
+from data_pipeline import builder, egoexo
 from data_pipeline import egoexo_layout as layout
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -33,16 +32,8 @@ COLUMN = f"aria02_{layout.RGB_STREAM_ID}_capture_timestamp_ns"  # the RGB device
 
 
 @pytest.fixture
-def root(egoexo_root, tmp_path):
-    copy = tmp_path / "root"
-    shutil.copytree(egoexo_root, copy)
-    return copy
-
-
-def _prepare(root, out, capsys, *extra):
-    rc = prepare.main(["--root", str(root), "--out", str(out), "--min-still-frames", "5", *extra])
-    captured = capsys.readouterr()
-    return rc, captured.out, captured.err
+def root(egoexo_copy):
+    return egoexo_copy
 
 
 def _lines(err: str, kind: str) -> list[str]:
@@ -95,7 +86,7 @@ def test_unparseable_timesync_cells_fail_their_take_naming_row_and_column(
 ):
     # Half of take 1's RGB times are not numbers; take 2's rows (same file) are fine.
     path, rows = _edit_timesync(root, TAKE1, _every_other, cell)
-    rc, out, err = _prepare(root, tmp_path / "out", capsys)
+    rc, out, err = fx.run_prepare(root, tmp_path / "out", capsys)
     [line] = _lines(err, "error")
     assert rc == 1 and line.startswith(f"error: {TAKE1}: {path}: row {rows[0]} (line ")
     assert repr(COLUMN) in line and f"{len(rows) - 1} more" in line
@@ -106,10 +97,10 @@ def test_unparseable_timesync_cells_fail_their_take_naming_row_and_column(
 
 def test_a_bad_rerun_keeps_the_earlier_scenes(root, tmp_path, capsys):
     out = tmp_path / "out"
-    assert _prepare(root, out, capsys)[0] == 0
+    assert fx.run_prepare(root, out, capsys)[0] == 0
     before = _snapshot(out)
     _edit_timesync(root, TAKE1, _every_other, "garbage")
-    assert _prepare(root, out, capsys)[0] == 1
+    assert fx.run_prepare(root, out, capsys)[0] == 1
     # Take 1's earlier scene is untouched; take 2's is rewritten with the same bytes.
     assert _snapshot(out) == before
 
@@ -117,7 +108,7 @@ def test_a_bad_rerun_keeps_the_earlier_scenes(root, tmp_path, capsys):
 @pytest.mark.parametrize("cell", ["", "nan", "NaN"])
 def test_empty_or_nan_timesync_cells_only_lose_the_pose_and_say_so(root, tmp_path, capsys, cell):
     path, rows = _edit_timesync(root, TAKE1, lambda rows: rows[10:20], cell)
-    rc, _, err = _prepare(root, tmp_path / "out", capsys)
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys)
     assert rc == 0 and not _lines(err, "error")
     # The frames lack a time, not a trajectory sample: the warning names timesync.csv.
     [line] = _lines(err, "warning")
@@ -134,7 +125,7 @@ def test_frames_beyond_the_trajectory_warn_naming_the_trajectory(root, tmp_path,
     path = root / "takes" / TAKE1 / layout.TRAJECTORY_CSV
     lines = path.read_text().splitlines()
     path.write_text("\n".join(lines[: -int(fx.TRAJ_RATE_HZ * 1.3)]) + "\n")
-    rc, _, err = _prepare(root, tmp_path / "out", capsys)
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys)
     [line] = _lines(err, "warning")
     assert rc == 0 and line.startswith(f"warning: {TAKE1}: {path}: ") and "no pose" in line
 
@@ -258,7 +249,7 @@ def test_a_broken_input_is_one_line_naming_file_and_field(
     root, tmp_path, capsys, breaks, rel, words, status
 ):
     breaks(root)
-    rc, _, err = _prepare(root, tmp_path / "out", capsys)  # a traceback would raise here
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys)  # a traceback would raise here
     [line] = _lines(err, "error")
     assert rc == status and str(root / rel) in line and words in line, line
     assert len(err.splitlines()) <= 3, err
@@ -269,7 +260,7 @@ def test_a_broken_input_is_one_line_naming_file_and_field(
 def test_a_failed_only_take_leaves_no_output_folder(root, tmp_path, capsys):
     _faststart_truncated(root)  # fails while writing frames, after prepare made its folders
     out = tmp_path / "deep" / "out"
-    rc, _, err = _prepare(root, out, capsys, "--takes", TAKE1)
+    rc, _, err = fx.run_prepare(root, out, capsys, "--takes", TAKE1)
     assert rc == 1 and len(_lines(err, "error")) == 1
     assert not (tmp_path / "deep").exists()  # not even the folders prepare made for it
 
