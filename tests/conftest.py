@@ -3,7 +3,8 @@
 - `tfds_dir`: the scene fixture's three takes (tests/scene_fixture.py), built into a TFDS
   dataset with split seed 0.
 - `smoke_run`: a one-step `smoke` run on that dataset, exported with
-  `python -m slapjax export --exp smoke` (verified against JAX on the way).
+  `python -m slapjax export --exp smoke` (verified against JAX on the way);
+  `smoke_predictor`: its export loaded by the torch predictor.
 - `k3_run`: the same with `model.modes=3`, exported with `--workdir/--out`.
 - `tiny_run`: the tiny recipe of tests/run_fixture.py trained for its 5 steps (checkpoints at
   2, 4 and 5), for the checkpoint tests.
@@ -144,6 +145,14 @@ def smoke_run(tmp_path_factory, tfds_dir) -> dict:
 
 
 K = 3  # the mixture runs' number of modes
+
+
+@pytest.fixture(scope="session")
+def smoke_predictor(smoke_run):
+    """The torch predictor of `smoke_run`'s export (a test that patches it undoes the patch)."""
+    from slapjax.export import torch_predictor  # torch: only for the tests that ask
+
+    return torch_predictor.SlapPredictor.from_export(smoke_run["export"])
 
 
 @pytest.fixture(scope="session")

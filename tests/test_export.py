@@ -38,26 +38,15 @@ STRINGS = [*TASKS, "cut bread", "wash a pan", *RANDOM_TASKS]
 
 
 @pytest.fixture(scope="module")
-def run(smoke_run):
-    """The session's one-step smoke run and its export (tests/conftest.py)."""
-    return smoke_run
-
-
-@pytest.fixture(scope="module")
-def predictor(run):
-    return tp.SlapPredictor.from_export(run["export"])
-
-
-@pytest.fixture(scope="module")
-def jax_ref(run):
+def jax_ref(smoke_run):
     """JAX outputs for 4 random images x STRINGS, in one jitted call (one compile).
 
     The head sees each (image, string) pair on its own, so any per-image task list is a
     gather from this grid.
     """
-    params, clip_config = run["params"], run["clip_config"]
-    head = model.head_from_config(run["config"])
-    images = random_images(run, 4, seed=2)
+    params, clip_config = smoke_run["params"], smoke_run["clip_config"]
+    head = model.head_from_config(smoke_run["config"])
+    images = random_images(smoke_run, 4, seed=2)
     ids = clip_lib.tokenize(STRINGS)
 
     @jax.jit
@@ -85,15 +74,17 @@ def jax_ref(run):
 # =============================================================================
 
 
-def test_folder_holds_the_trained_run(run):
-    export = run["export"]
+def test_folder_holds_the_trained_run(smoke_run):
+    export = smoke_run["export"]
     names = sorted(str(p.relative_to(export)) for p in export.rglob("*") if p.is_file())
     assert names == sorted([*tp.REQUIRED_FILES, "manifest.json", "README.md"])
     # Nothing left beside it: the temporary build folder was renamed into place.
     assert sorted(p.name for p in export.parent.iterdir() if p.name.startswith(".")) == []
     # The exported CLIP is the run's, bit for bit: trained vision tower, frozen text tower.
     _, exported = clip_lib.load(export / "clip")
-    for a, b in zip(jax.tree.leaves(exported), jax.tree.leaves(run["params"]["clip"]), strict=True):
+    for a, b in zip(
+        jax.tree.leaves(exported), jax.tree.leaves(smoke_run["params"]["clip"]), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
     spec = json.loads((export / "head.json").read_text())
     assert spec["layer_norm_eps"] == 1e-6 and spec["activation"] == "gelu_tanh"
@@ -103,7 +94,7 @@ def test_folder_holds_the_trained_run(run):
     ]  # fmt: skip
     head = load_file(str(export / "head.safetensors"))
     np.testing.assert_array_equal(
-        head["in_image.weight"], run["params"]["head"]["in_image"]["kernel"].T
+        head["in_image.weight"], smoke_run["params"]["head"]["in_image"]["kernel"].T
     )
     assert "in_text.bias" not in head
     pre = json.loads((export / "preprocess.json").read_text())
@@ -117,9 +108,9 @@ def current_umask():
     return umask
 
 
-def test_transformers_clip_reproduces_jax_embeddings(run, jax_ref):
+def test_transformers_clip_reproduces_jax_embeddings(smoke_run, jax_ref):
     clip_model, info = transformers.CLIPModel.from_pretrained(
-        run["export"] / "clip", output_loading_info=True
+        smoke_run["export"] / "clip", output_loading_info=True
     )
     assert not any(info[k] for k in ("missing_keys", "unexpected_keys", "mismatched_keys")), info
     clip_model.eval()
@@ -139,9 +130,9 @@ def test_transformers_clip_reproduces_jax_embeddings(run, jax_ref):
 # =============================================================================
 
 
-def test_torch_predictor_matches_jax(predictor, jax_ref):
+def test_torch_predictor_matches_jax(smoke_predictor, jax_ref):
     images = jax_ref["images"]
-    mean, sigma = predictor.predict(images, STRINGS)
+    mean, sigma = smoke_predictor.predict(images, STRINGS)
     assert mean.shape == (4, len(STRINGS), 3) and sigma.shape == (4, len(STRINGS))
     assert isinstance(mean, torch.Tensor) and bool((sigma > 0).all())
     np.testing.assert_allclose(mean.numpy(), jax_ref["mean"], atol=1e-4)
@@ -149,33 +140,33 @@ def test_torch_predictor_matches_jax(predictor, jax_ref):
     # One task list per image, and images as a list of PIL images.
     picks = [[0, 4], [5, 0]]
     pil = [Image.fromarray(a) for a in images[:2]]
-    mean, sigma = predictor.predict(pil, [[STRINGS[t] for t in row] for row in picks])
+    mean, sigma = smoke_predictor.predict(pil, [[STRINGS[t] for t in row] for row in picks])
     for b, row in enumerate(picks):
         np.testing.assert_allclose(mean[b].numpy(), jax_ref["mean"][b, row], atol=1e-4)
         np.testing.assert_allclose(sigma[b].numpy(), jax_ref["sigma"][b, row], atol=1e-4)
 
 
-def test_tokens_match_the_trainer_and_text_is_embedded_once(predictor, monkeypatch):
-    ids = predictor.token_ids(STRINGS).numpy()
+def test_tokens_match_the_trainer_and_text_is_embedded_once(smoke_predictor, monkeypatch):
+    ids = smoke_predictor.token_ids(STRINGS).numpy()
     np.testing.assert_array_equal(ids, clip_lib.tokenize(STRINGS))
-    predictor.text_embeddings(["turn on the stove"])  # cached whatever ran before this test
+    smoke_predictor.text_embeddings(["turn on the stove"])  # cached whatever ran before this test
     calls = []
-    real = predictor.clip.get_text_features
+    real = smoke_predictor.clip.get_text_features
     monkeypatch.setattr(
-        predictor.clip,
+        smoke_predictor.clip,
         "get_text_features",
         lambda input_ids: calls.append(len(input_ids)) or real(input_ids=input_ids),
     )
-    predictor.text_embeddings(["a new task", "turn on the stove", "a new task"])
-    predictor.text_embeddings(["a new task", "another new task"])
+    smoke_predictor.text_embeddings(["a new task", "turn on the stove", "a new task"])
+    smoke_predictor.text_embeddings(["a new task", "another new task"])
     assert calls == [1, 1]  # only the strings not yet cached, each once
 
 
-def test_other_image_sizes_get_clip_preprocessing(predictor):
+def test_other_image_sizes_get_clip_preprocessing(smoke_predictor):
     image = np.random.default_rng(3).integers(0, 256, (45, 70, 3), dtype=np.uint8)
     np.testing.assert_allclose(
-        predictor.pixels(image).permute(0, 2, 3, 1).numpy(),
-        clip_lib.preprocess_images(image, predictor.image_size),
+        smoke_predictor.pixels(image).permute(0, 2, 3, 1).numpy(),
+        clip_lib.preprocess_images(image, smoke_predictor.image_size),
         atol=1e-6,
     )
 
@@ -203,21 +194,21 @@ sys.exit(code)
 """
 
 
-def test_predictor_and_predict_cli_run_without_jax(run, predictor, tmp_path):
-    images = random_images(run, 2, seed=4)
+def test_predictor_and_predict_cli_run_without_jax(smoke_run, smoke_predictor, tmp_path):
+    images = random_images(smoke_run, 2, seed=4)
     np.save(tmp_path / "images.npy", images)
     photo = np.random.default_rng(5).integers(0, 256, (60, 80, 3), dtype=np.uint8)
     Image.fromarray(photo).save(tmp_path / "photo.jpg")
     res = subprocess.run(
         [
-            sys.executable, "-c", NO_JAX, str(run["export"]), str(tmp_path / "images.npy"),
+            sys.executable, "-c", NO_JAX, str(smoke_run["export"]), str(tmp_path / "images.npy"),
             str(tmp_path / "out.npz"), str(tmp_path / "photo.jpg"), str(tmp_path / "plot.png"),
         ],
         cwd=REPO, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     got = np.load(tmp_path / "out.npz")
-    mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+    mean, sigma = smoke_predictor.predict(images, ["turn on the stove", "wash the dishes"])
     np.testing.assert_allclose(got["mean"], mean.numpy(), atol=1e-6)
     np.testing.assert_allclose(got["sigma"], sigma.numpy(), atol=1e-6)
     assert "'turn on the stove': stand" in res.stdout and "sigma" in res.stdout
@@ -230,9 +221,9 @@ def test_predictor_and_predict_cli_run_without_jax(run, predictor, tmp_path):
 # =============================================================================
 
 
-def broken_copy(run, tmp_path, name="broken"):
+def broken_copy(smoke_run, tmp_path, name="broken"):
     folder = tmp_path / name
-    shutil.copytree(run["export"], folder)
+    shutil.copytree(smoke_run["export"], folder)
     return folder
 
 
@@ -248,43 +239,43 @@ def expect_error(folder, pattern):
         tp.SlapPredictor.from_export(folder)
 
 
-def test_broken_exports_name_the_bad_file(run, tmp_path):
+def test_broken_exports_name_the_bad_file(smoke_run, tmp_path):
     expect_error(tmp_path / "nowhere", "nowhere: export folder does not exist")
 
-    folder = broken_copy(run, tmp_path, "no_head")
+    folder = broken_copy(smoke_run, tmp_path, "no_head")
     (folder / "head.safetensors").unlink()
     expect_error(folder, r"head\.safetensors: missing")
 
-    folder = broken_copy(run, tmp_path, "no_manifest")
+    folder = broken_copy(smoke_run, tmp_path, "no_manifest")
     (folder / "manifest.json").unlink()
     expect_error(folder, r"manifest\.json: missing")
 
-    folder = broken_copy(run, tmp_path, "truncated")
+    folder = broken_copy(smoke_run, tmp_path, "truncated")
     path = folder / "clip" / "model.safetensors"
     path.write_bytes(path.read_bytes()[:1000])
     expect_error(folder, r"clip/model\.safetensors: corrupted or incomplete \(1000 bytes")
 
-    folder = broken_copy(run, tmp_path, "flipped")
+    folder = broken_copy(smoke_run, tmp_path, "flipped")
     path = folder / "head.safetensors"
     data = bytearray(path.read_bytes())
     data[-5] ^= 0xFF
     path.write_bytes(bytes(data))
     expect_error(folder, r"head\.safetensors: corrupted \(sha256")
 
-    folder = broken_copy(run, tmp_path, "bad_json")
+    folder = broken_copy(smoke_run, tmp_path, "bad_json")
     (folder / "head.json").write_text("{not json")
     writer.write_manifest(folder)
     expect_error(folder, r"head\.json: not valid JSON")
 
-    folder = broken_copy(run, tmp_path, "no_width")
+    folder = broken_copy(smoke_run, tmp_path, "no_width")
     edit_json(folder, "head.json", lambda s: s.pop("width"))
     expect_error(folder, r"head\.json: missing field 'width'")
 
-    folder = broken_copy(run, tmp_path, "wrong_size")
+    folder = broken_copy(smoke_run, tmp_path, "wrong_size")
     edit_json(folder, "preprocess.json", lambda s: s.update(image_size=64))
     expect_error(folder, r"preprocess\.json: image_size 64 differs from 32")
 
-    folder = broken_copy(run, tmp_path, "short_head")
+    folder = broken_copy(smoke_run, tmp_path, "short_head")
     tensors = load_file(str(folder / "head.safetensors"))
     del tensors["norm_1.bias"]
     save_file(tensors, str(folder / "head.safetensors"))
@@ -293,12 +284,12 @@ def test_broken_exports_name_the_bad_file(run, tmp_path):
         folder, r"head\.safetensors: does not match head\.json \(missing \['norm_1.bias'\]"
     )
 
-    folder = broken_copy(run, tmp_path, "bad_clip")
+    folder = broken_copy(smoke_run, tmp_path, "bad_clip")
     edit_json(folder, "clip/config.json", lambda s: s["vision_config"].update(hidden_size=48))
     expect_error(folder, r"clip: transformers cannot load this CLIP")
 
 
-def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, monkeypatch):
+def test_failed_export_leaves_no_folder_and_keeps_the_old_one(smoke_run, tmp_path, monkeypatch):
     def wrong(params, clip_config, head, images, tasks, modes=1):
         n, t, d = len(images), len(tasks), clip_config.projection_dim
         zeros = dict(e_v=(n, d), e_l=(t, d), mean=(n, t, 3), sigma=(n, t))
@@ -307,25 +298,25 @@ def test_failed_export_leaves_no_folder_and_keeps_the_old_one(run, tmp_path, mon
     # The torch-vs-JAX check runs on the finished temporary folder, just before the rename.
     monkeypatch.setattr(writer, "jax_predictions", wrong)
     with pytest.raises(tp.ExportError, match="disagrees with JAX beyond 0.0001: e_v max"):
-        writer.export_run(run["workdir"], tmp_path / "new")
+        writer.export_run(smoke_run["workdir"], tmp_path / "new")
     assert list(tmp_path.iterdir()) == []
-    old = broken_copy(run, tmp_path, "old")
+    old = broken_copy(smoke_run, tmp_path, "old")
     before = (old / "manifest.json").read_bytes()
     with pytest.raises(tp.ExportError, match="disagrees with JAX"):
-        writer.export_run(run["workdir"], old)
+        writer.export_run(smoke_run["workdir"], old)
     assert [p.name for p in tmp_path.iterdir()] == ["old"]
     assert (old / "manifest.json").read_bytes() == before
     tp.check_export(old)
 
 
-def test_export_refuses_bad_targets_and_steps(run, tmp_path, capsys):
+def test_export_refuses_bad_targets_and_steps(smoke_run, tmp_path, capsys):
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("not an export")
     with pytest.raises(writer.ExportError, match="not an export folder; refusing"):
-        writer.export_run(run["workdir"], mine, check=False)
+        writer.export_run(smoke_run["workdir"], mine, check=False)
     assert (mine / "notes.txt").exists()
-    code = export_cli.main(["--workdir", str(run["workdir"]), "--out", str(tmp_path / "x"),
+    code = export_cli.main(["--workdir", str(smoke_run["workdir"]), "--out", str(tmp_path / "x"),
                             "--step", "7"])  # fmt: skip
     assert code == 2 and "no step 7 (have 1)" in capsys.readouterr().err
     assert export_cli.main(["--workdir", str(tmp_path), "--out", str(tmp_path / "x")]) == 2

@@ -30,19 +30,9 @@ CLIP_WEIGHTS = "clip/model.safetensors"
 TASKS = ["turn on the stove", "wash the dishes"]
 
 
-@pytest.fixture(scope="module")
-def run(smoke_run):
-    return smoke_run
-
-
-@pytest.fixture(scope="module")
-def predictor(run):
-    return tp.SlapPredictor.from_export(run["export"])
-
-
-def edited_export(run, folder, file, name, change):
+def edited_export(smoke_run, folder, file, name, change):
     """A copy of the export with tensor `name` of `file` changed in place; manifest rewritten."""
-    shutil.copytree(run["export"], folder)
+    shutil.copytree(smoke_run["export"], folder)
     path = folder / file
     tensors = load_file(str(path))
     change(tensors[name])
@@ -56,14 +46,16 @@ def set_first(value):
 
 
 @pytest.fixture(scope="module")
-def overflowing(run, tmp_path_factory):
+def overflowing(smoke_run, tmp_path_factory):
     """Every weight finite, every region not: the head's last layer at 3e38 overflows."""
     folder = tmp_path_factory.mktemp("overflow") / "export"
-    return edited_export(run, folder, "head.safetensors", "out.weight", lambda t: t.fill_(3e38))
+    return edited_export(
+        smoke_run, folder, "head.safetensors", "out.weight", lambda t: t.fill_(3e38)
+    )
 
 
-def images(run, n, seed=0):
-    size = run["clip_config"].vision.image_size
+def images(smoke_run, n, seed=0):
+    size = smoke_run["clip_config"].vision.image_size
     return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
@@ -82,17 +74,17 @@ def images(run, n, seed=0):
     ],
 )
 def test_a_non_finite_weight_is_refused_on_load_naming_file_and_tensor(
-    run, tmp_path, file, name, value
+    smoke_run, tmp_path, file, name, value
 ):
-    folder = edited_export(run, tmp_path / "nan", file, name, set_first(value))
+    folder = edited_export(smoke_run, tmp_path / "nan", file, name, set_first(value))
     pattern = rf"{file}: tensor '{name}' holds 1 non-finite value\(s\) \(NaN or infinity\)"
     with pytest.raises(tp.ExportError, match=pattern):
         tp.SlapPredictor.from_export(folder)
 
 
-def test_no_non_finite_region_is_returned(run, overflowing, tmp_path):
+def test_no_non_finite_region_is_returned(smoke_run, overflowing, tmp_path):
     predictor = tp.SlapPredictor.from_export(overflowing)  # its weights are all finite
-    batch = images(run, 3)
+    batch = images(smoke_run, 3)
     with pytest.raises(tp.NonFiniteError, match=r"^image 0, task 'turn on the stove': the model "
                        r"gave a non-finite region \(mean \[") as error:  # fmt: skip
         predictor.predict(batch, TASKS)
@@ -105,9 +97,9 @@ def test_no_non_finite_region_is_returned(run, overflowing, tmp_path):
         predictor.predict_each(batch[:2], [["a"], ["b", "c"]])
 
 
-def test_only_the_non_finite_pair_is_named(predictor, run, monkeypatch):
+def test_only_the_non_finite_pair_is_named(smoke_predictor, smoke_run, monkeypatch):
     """A model finite for every pair but one (image 1, task 'b'): that pair is the one named."""
-    real = predictor.head.forward
+    real = smoke_predictor.head.forward
 
     def one_bad_pair(e_v, e_l):
         mean, sigma = real(e_v, e_l)
@@ -115,9 +107,9 @@ def test_only_the_non_finite_pair_is_named(predictor, run, monkeypatch):
         sigma[1, 1] = float("nan")
         return mean, sigma
 
-    monkeypatch.setattr(predictor.head, "forward", one_bad_pair)
+    monkeypatch.setattr(smoke_predictor.head, "forward", one_bad_pair)
     with pytest.raises(tp.NonFiniteError, match=r"^image 1, task 'b': .* sigma nan\); 1 of 6"):
-        predictor.predict(images(run, 3), ["a", "b"])
+        smoke_predictor.predict(images(smoke_run, 3), ["a", "b"])
 
 
 # =============================================================================
@@ -128,24 +120,24 @@ BLANK = ["", "   ", "\t\n", "&nbsp;", "\u3000", "&amp;nbsp;"]
 
 
 @pytest.mark.parametrize("blank", BLANK)
-def test_the_predictor_refuses_an_empty_task_naming_its_position(predictor, run, blank):
-    image = images(run, 2)
+def test_the_predictor_refuses_an_empty_task_naming_its_position(smoke_predictor, smoke_run, blank):
+    image = images(smoke_run, 2)
     empty = re.escape(f"empty or only whitespace ({blank!r}); a task must be some text")
     with pytest.raises(ValueError, match=rf"^tasks\[1\]: {empty}$"):
-        predictor.predict(image, ["wash the dishes", blank])
+        smoke_predictor.predict(image, ["wash the dishes", blank])
     with pytest.raises(ValueError, match=r"^tasks\[1\]\[0\]: empty"):
-        predictor.predict(image, [["wash"], [blank]])
+        smoke_predictor.predict(image, [["wash"], [blank]])
     with pytest.raises(ValueError, match=r"^task_lists\[0\]\[2\]: empty"):
-        predictor.predict_each(image, [["a", "b", blank], ["c"]])
+        smoke_predictor.predict_each(image, [["a", "b", blank], ["c"]])
     with pytest.raises(ValueError, match=r"^texts\[0\]: empty"):
-        predictor.text_embeddings([blank])
+        smoke_predictor.text_embeddings([blank])
     with pytest.raises(ValueError, match=r"^tasks\[0\]: empty"):
-        predictor.predict(image, blank)
+        smoke_predictor.predict(image, blank)
 
 
-def test_the_jax_run_refuses_an_empty_task(run):
-    model = run_lib.Run(run["config"], run["clip_config"], run["params"])
-    image = images(run, 1)
+def test_the_jax_run_refuses_an_empty_task(smoke_run):
+    model = run_lib.Run(smoke_run["config"], smoke_run["clip_config"], smoke_run["params"])
+    image = images(smoke_run, 1)
     for blank in BLANK:
         with pytest.raises(ValueError, match=r"^texts\[1\]: empty or only whitespace"):
             model.predict(image, ["wash the dishes", blank])
@@ -175,7 +167,7 @@ def png_claiming(width: int, height: int) -> bytes:
 
 
 @pytest.fixture(scope="module")
-def inputs(run, overflowing, tmp_path_factory):
+def inputs(smoke_run, overflowing, tmp_path_factory):
     """A folder with the good and bad inputs of the table; the command runs in it."""
     root = tmp_path_factory.mktemp("predict_cli")
     photo = np.random.default_rng(5).integers(0, 256, (60, 80, 3), dtype=np.uint8)
@@ -189,10 +181,10 @@ def inputs(run, overflowing, tmp_path_factory):
     (root / "notes.txt").write_text("not an image")
     (root / "plots").mkdir()
     nan = edited_export(
-        run, root / "nan_export", CLIP_WEIGHTS, "text_model.final_layer_norm.weight",
+        smoke_run, root / "nan_export", CLIP_WEIGHTS, "text_model.final_layer_norm.weight",
         set_first(float("nan")),
     )  # fmt: skip
-    return dict(root=root, export=run["export"], nan=nan, overflowing=overflowing)
+    return dict(root=root, export=smoke_run["export"], nan=nan, overflowing=overflowing)
 
 
 def snapshot(folder) -> dict:

@@ -142,29 +142,19 @@ def test_the_predictor_runs_the_trainers_tokenizer_file():
     assert tp.clip_tokenizer.tokenize(STRINGS).tolist() == clip_lib.tokenize(STRINGS).tolist()
 
 
-@pytest.fixture(scope="module")
-def run(smoke_run):
-    return smoke_run
-
-
-@pytest.fixture(scope="module")
-def predictor(run):
-    return tp.SlapPredictor.from_export(run["export"])
-
-
 @pytest.mark.parametrize("strings", [SPECIAL, STRINGS], ids=["special", "all"])
-def test_predictor_token_ids_are_the_trainers(predictor, strings):
-    got = predictor.token_ids(strings).numpy()
-    want = clip_lib.tokenize(strings, predictor.context_length)
+def test_predictor_token_ids_are_the_trainers(smoke_predictor, strings):
+    got = smoke_predictor.token_ids(strings).numpy()
+    want = clip_lib.tokenize(strings, smoke_predictor.context_length)
     bad = [s for s, a, b in zip(strings, got, want, strict=True) if not np.array_equal(a, b)]
     assert not bad, f"{len(bad)} strings tokenize apart from training: {bad[:8]}"
 
 
-def test_predictor_text_embeddings_are_jaxs(run, predictor):
-    clip_config = run["clip_config"].replace(dtype="float32")
+def test_predictor_text_embeddings_are_jaxs(smoke_run, smoke_predictor):
+    clip_config = smoke_run["clip_config"].replace(dtype="float32")
     ids = clip_lib.tokenize(STRINGS, clip_config.text.max_position_embeddings)
     embed = jax.jit(lambda p, ids: model.text_embeddings(p, clip_config, ids))
-    want = np.asarray(embed(run["params"]["clip"], ids))
-    got = predictor.text_embeddings(STRINGS).numpy()
+    want = np.asarray(embed(smoke_run["params"]["clip"], ids))
+    got = smoke_predictor.text_embeddings(STRINGS).numpy()
     assert got.shape == want.shape
     np.testing.assert_allclose(got, want, atol=1e-4)
