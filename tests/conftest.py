@@ -105,7 +105,7 @@ def egoexo_copy(egoexo_root, tmp_path) -> pathlib.Path:
 # ------------------------------------------------------------------------------ runs
 
 
-def smoke_config(tfds_dir, *overrides):
+def one_step_config(tfds_dir, *overrides):
     """The one-step runs' config: `smoke` on the fixture dataset, one epoch of batches of 8."""
     base = [f"data.dir={tfds_dir}", "train.epochs=1", "train.batch_size=8"]
     return cfg.load_experiment("smoke", None, [*base, *overrides])
@@ -128,7 +128,7 @@ def smoke_run(tmp_path_factory, tfds_dir) -> dict:
 
     {root, workdir, export, config, clip_config, params}; the export is `workdir/export`.
     """
-    config = smoke_config(tfds_dir)
+    config = one_step_config(tfds_dir)
     root = shared_folder(
         tmp_path_factory, "smoke_run", lambda f: _one_step_run(f, config, ["--exp", "smoke"])
     )
@@ -161,7 +161,7 @@ def k3_run(tmp_path_factory, tfds_dir) -> dict:
 
     {root, workdir, export}: load it with `slapjax.run.Run.from_workdir(workdir)`.
     """
-    config = smoke_config(tfds_dir, f"model.modes={K}")
+    config = one_step_config(tfds_dir, f"model.modes={K}")
     argv = ["--workdir", "runs/smoke", "--out", "export"]
     root = shared_folder(tmp_path_factory, "k3_run", lambda f: _one_step_run(f, config, argv))
     return dict(root=root, workdir=root / "runs" / "smoke", export=root / "export")

@@ -58,6 +58,26 @@ def write_run(workdir, config, clip_config, steps: dict):
     return str(workdir)
 
 
+# ------------------------------------------------------------------ smoke runs, and what runs log
+
+
+def smoke_config(tfds_dir, *overrides):
+    """`smoke` on the scene fixture's dataset, batches of 8, every step logged; then `overrides`."""
+    base = [f"data.dir={tfds_dir}", "train.batch_size=8", "train.log_every=1"]
+    return cfg.load_experiment("smoke", None, [*base, *overrides])
+
+
+def metrics(workdir) -> list[dict]:
+    """Every record of the run's metrics.jsonl, in order."""
+    with open(os.path.join(workdir, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def losses(workdir) -> list[float]:
+    """The logged training losses, in order."""
+    return [r["loss"] for r in metrics(workdir) if "loss" in r]
+
+
 # ------------------------------------------------------------------ the tiny trained run
 
 TINY = [

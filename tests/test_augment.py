@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import run_fixture
 
 from slapjax import augment, checkpoints, geometry, train
 from slapjax import config as cfg
@@ -220,15 +221,6 @@ def test_config_fields_are_checked_and_old_runs_resume_without_them(tmp_path):
 # In training
 # =============================================================================
 
-
-def smoke_config(tfds_dir, *overrides):
-    return cfg.load_experiment(
-        "smoke",
-        None,
-        [f"data.dir={tfds_dir}", "train.batch_size=8", "train.log_every=1", *overrides],
-    )
-
-
 ALL_SWITCHES = ("augment.flip=true", "augment.crop=true", "augment.color=true", "augment.roll=true")
 
 
@@ -249,7 +241,9 @@ def test_every_cache_mode_feeds_its_images_through_the_augmentation(
         return original(self, batch, rng)
 
     monkeypatch.setattr(augment.Augment, "__call__", recording)
-    config = smoke_config(tfds_dir, "train.epochs=1", f"data.cache={cache}", *ALL_SWITCHES)
+    config = run_fixture.smoke_config(
+        tfds_dir, "train.epochs=1", f"data.cache={cache}", *ALL_SWITCHES
+    )
     final = train.train_and_evaluate(config, str(tmp_path), stop_after=2, progress=False)
     assert np.isfinite(final["loss"])
     # Traced once, in the update, on the step's whole batch of images.
@@ -257,8 +251,10 @@ def test_every_cache_mode_feeds_its_images_through_the_augmentation(
 
 
 def test_augmented_training_resumes_exactly(tfds_dir, tmp_path):
-    config = smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2", *ALL_SWITCHES)
-    plain = smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
+    config = run_fixture.smoke_config(
+        tfds_dir, "train.epochs=1", "train.checkpoint_every=2", *ALL_SWITCHES
+    )
+    plain = run_fixture.smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
     whole, split = tmp_path / "whole", tmp_path / "split"
     train.train_and_evaluate(config, str(whole), stop_after=4, progress=False)
     train.train_and_evaluate(plain, str(tmp_path / "plain"), stop_after=4, progress=False)
@@ -277,7 +273,7 @@ def test_augmented_training_resumes_exactly(tfds_dir, tmp_path):
 
 
 def test_cached_embeddings_say_augmentation_is_off(tfds_dir, tmp_path, capsys):
-    config = smoke_config(
+    config = run_fixture.smoke_config(
         tfds_dir, "train.epochs=1", "model.train_vision=false", "augment.flip=true"
     )
     train.train_and_evaluate(config, str(tmp_path / "frozen"), stop_after=1, progress=False)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
+import run_fixture
 
 from slapjax import checkpoints, input_pipeline, model, regions, train, train_step
 from slapjax import clip as clip_lib
@@ -284,11 +285,6 @@ def modes_config(tfds_dir, *overrides):
     )
 
 
-def losses(workdir):
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [json.loads(line)["loss"] for line in f if '"loss"' in line]
-
-
 @pytest.fixture(scope="module")
 def trained(tfds_dir, tmp_path_factory):
     """A K = 3 run on two-mode targets (30 steps, saved every 5)."""
@@ -301,7 +297,7 @@ def trained(tfds_dir, tmp_path_factory):
 
 def test_three_modes_train_on_target_mixtures(trained):
     workdir, final = trained
-    curve = losses(workdir)
+    curve = run_fixture.losses(workdir)
     assert len(curve) == final["step"] == 30 and np.all(np.isfinite(curve))
     assert np.mean(curve[-5:]) < 0.9 * np.mean(curve[:5])
     assert np.isfinite(final["eval/unseen_dF"]) and final["eval/unseen_pairs"] > 0
@@ -311,13 +307,13 @@ def test_three_modes_train_on_target_mixtures(trained):
 def test_three_modes_train_on_single_targets(tfds_dir, trained, tmp_path, monkeypatch):
     with_targets(monkeypatch, "single")
     final = train.train_and_evaluate(modes_config(tfds_dir), str(tmp_path), progress=False)
-    curve = losses(tmp_path)
+    curve = run_fixture.losses(tmp_path)
     assert len(curve) == 30 and np.all(np.isfinite(curve))
     assert np.mean(curve[-5:]) < 0.9 * np.mean(curve[:5])
     assert np.isfinite(final["eval/seen_dF"])
     print("single curve", np.round(curve, 3).tolist(), final)
     # The same start and first batch: the first loss differs only by the targets it is to.
-    assert abs(curve[0] - losses(trained[0])[0]) > 1e-3
+    assert abs(curve[0] - run_fixture.losses(trained[0])[0]) > 1e-3
 
 
 def test_a_three_mode_run_loads_and_predicts_its_modes(trained):

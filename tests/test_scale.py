@@ -15,6 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+import run_fixture
 from tolerances import FORWARD, TRAINED, assert_close
 
 from slapjax import checkpoints, sharding, train, train_step
@@ -27,28 +28,10 @@ MESHES = ((8, 1), (4, 2), (2, 4), (1, 8))
 KINDS = {"trained": [], "frozen": ["model.train_vision=False"]}
 
 
-def config(tfds_dir, *overrides):
-    return cfg.load_experiment(
-        "smoke",
-        None,
-        [f"data.dir={tfds_dir}", "train.log_every=1", "train.epochs=1", *overrides],
-    )
-
-
-def records(workdir):
-    """Every record of the run's metrics.jsonl, in order."""
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        return [json.loads(line) for line in f]
-
-
-def losses(workdir):
-    return [r["loss"] for r in records(workdir) if "loss" in r]
-
-
 def run(tfds_dir, workdir, *overrides, stop_after=None):
-    c = config(tfds_dir, *overrides)
+    c = run_fixture.smoke_config(tfds_dir, "train.epochs=1", *overrides)
     train.train_and_evaluate(c, str(workdir), stop_after=stop_after, progress=False)
-    return losses(workdir)
+    return run_fixture.losses(workdir)
 
 
 def assert_trained_close(actual: dict, desired: dict):
@@ -79,7 +62,9 @@ def test_accumulating_four_micro_batches_is_one_batch_four_times_larger(tfds_dir
     flat_big, flat_acc = train_step.flatten(big), train_step.flatten(acc)
     assert flat_big.keys() == flat_acc.keys()
     assert_trained_close(flat_acc, flat_big)
-    assert_close(losses(tmp_path / "accum"), losses(tmp_path / "big"), ulps=FORWARD)
+    assert_close(
+        run_fixture.losses(tmp_path / "accum"), run_fixture.losses(tmp_path / "big"), ulps=FORWARD
+    )
 
 
 def test_accumulation_logs_the_losses_of_the_larger_batch(tfds_dir, tmp_path):
@@ -186,7 +171,9 @@ def worker_meshes(out_path, data):
     # Params restored onto (2, 4) shardings are bit-identical to the saved ones.
     import orbax.checkpoint as ocp
 
-    c = config(data, "mesh.data=2", "mesh.fsdp=4", "mesh.min_shard_bytes=0")
+    c = run_fixture.smoke_config(
+        data, "train.epochs=1", "mesh.data=2", "mesh.fsdp=4", "mesh.min_shard_bytes=0"
+    )
     mesh24 = sharding.make_mesh(c)
     _, _, saved_params = checkpoints.load_params(saved)
     mask = train_step.trainable_mask(saved_params, train_step.effective_rules(c))
@@ -312,7 +299,7 @@ def test_fsdp_across_two_hosts_trains_evaluates_and_saves_as_one_host(tfds_dir, 
         _finish(proc)
     one = str(tmp_path / "one_host")
     _finish(_train_cli(tfds_dir, one, 8))
-    got, want = records(two), records(one)
+    got, want = run_fixture.metrics(two), run_fixture.metrics(one)
     assert [r["step"] for r in got] == [r["step"] for r in want]
     for g, w in zip(got, want, strict=True):
         for key in ("loss", "pairs", "eval/unseen_dF", "eval/seen_dF", "eval/seen_pairs"):

@@ -9,6 +9,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+import run_fixture
 from tolerances import FORWARD, assert_close
 
 from slapjax import checkpoints, model, train, train_step
@@ -18,25 +19,11 @@ from slapjax import config as cfg
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def smoke_config(tfds_dir, *overrides):
-    return cfg.load_experiment(
-        "smoke",
-        None,
-        [f"data.dir={tfds_dir}", "train.batch_size=8", "train.log_every=1", *overrides],
-    )
-
-
-def losses(workdir):
-    with open(os.path.join(workdir, "metrics.jsonl")) as f:
-        rows = [json.loads(line) for line in f]
-    return [r["loss"] for r in rows if "loss" in r]
-
-
 @pytest.mark.slow
 def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
-    config = smoke_config(tfds_dir, "train.epochs=20", "train.checkpoint_every=30")
+    config = run_fixture.smoke_config(tfds_dir, "train.epochs=20", "train.checkpoint_every=30")
     final = train.train_and_evaluate(config, str(tmp_path), progress=False)
-    curve = losses(tmp_path)
+    curve = run_fixture.losses(tmp_path)
     assert len(curve) == final["step"] == 20 * 5  # 44 training images // 8
     # The fixture's frames are flat colours with random poses, so little is
     # learnable beyond the targets' spread; tests/test_smoke.py checks learning
@@ -48,8 +35,7 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
     assert np.isfinite(final["eval/unseen_dF"]) and final["eval/unseen_pairs"] > 0
     # The norms are logged; param_norm (computed at log time, outside the step) is that of
     # the final parameters.
-    with open(os.path.join(tmp_path, "metrics.jsonl")) as f:
-        last = [json.loads(line) for line in f if '"loss"' in line][-1]
+    last = [r for r in run_fixture.metrics(tmp_path) if "loss" in r][-1]
     _, _, params = checkpoints.load_params(str(tmp_path))
     mask = train_step.trainable_mask(params, train_step.effective_rules(config))
     trained = [v for k, v in train_step.flatten(params).items() if mask[k]]
@@ -59,9 +45,9 @@ def test_loss_goes_down_and_outputs_are_written(tfds_dir, tmp_path):
 
 
 def test_resuming_a_mismatched_checkpoint_says_which_and_why(tfds_dir, tmp_path):
-    config = smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
+    config = run_fixture.smoke_config(tfds_dir, "train.epochs=1", "train.checkpoint_every=2")
     train.train_and_evaluate(config, str(tmp_path), stop_after=2, progress=False)
-    other = smoke_config(tfds_dir, "train.epochs=1", "model.head_depth=3")
+    other = run_fixture.smoke_config(tfds_dir, "train.epochs=1", "model.head_depth=3")
     # Refused by the run folder's config, before any restore...
     with pytest.raises(train.TrainingError, match=r"model\.head_depth 4 -> 3"):
         train.train_and_evaluate(other, str(tmp_path), progress=False)
@@ -76,7 +62,9 @@ def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path, cache):
     # none: grain's iterator state; host and device: the decoded cache's (epoch, position);
     # frozen: E_V frozen, batches of cached image embeddings (a HostCache of them).
     which = ["model.train_vision=false"] if cache == "frozen" else [f"data.cache={cache}"]
-    config = smoke_config(tfds_dir, "train.epochs=2", "train.checkpoint_every=5", *which)
+    config = run_fixture.smoke_config(
+        tfds_dir, "train.epochs=2", "train.checkpoint_every=5", *which
+    )
     train.train_and_evaluate(config, str(tmp_path / "whole"), progress=False)
     # "Killed" after 7 steps: the last checkpoint is step 5, so 2 steps are redone.
     train.train_and_evaluate(config, str(tmp_path / "split"), stop_after=7, progress=False)
@@ -91,7 +79,7 @@ def test_resume_matches_an_uninterrupted_run(tfds_dir, tmp_path, cache):
 
 
 def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
-    config = smoke_config(tfds_dir, "train.epochs=1")
+    config = run_fixture.smoke_config(tfds_dir, "train.epochs=1")
     clip_config, init = train_step.init_clip(
         config, jax.random.fold_in(jax.random.key(config.seed), 1)
     )
@@ -113,7 +101,7 @@ def test_frozen_parts_stay_bit_identical(tfds_dir, tmp_path):
     ]
     assert max(moved) > 0
     # E_V frozen (cached image embeddings): the whole CLIP stays put.
-    frozen = smoke_config(tfds_dir, "train.epochs=1", "model.train_vision=false")
+    frozen = run_fixture.smoke_config(tfds_dir, "train.epochs=1", "model.train_vision=false")
     train.train_and_evaluate(frozen, str(tmp_path / "frozen"), progress=False)
     _, _, params = checkpoints.load_params(str(tmp_path / "frozen"))
     for a, b in zip(jax.tree.leaves(init), jax.tree.leaves(params["clip"]), strict=True):
@@ -140,7 +128,7 @@ def test_base_head_has_about_a_million_parameters():
 
 
 def test_text_tower_is_not_in_the_step(tfds_dir, monkeypatch):
-    config = smoke_config(tfds_dir)
+    config = run_fixture.smoke_config(tfds_dir)
     clip_config, clip_params = train_step.init_clip(config, jax.random.key(0))
     calls = []
     real = clip_lib.encode_text
@@ -196,7 +184,7 @@ def test_non_finite_loss_names_the_step(tfds_dir, tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(train, "device_batch", poisoned)
-    config = smoke_config(tfds_dir, "train.epochs=1", "train.log_every=5")
+    config = run_fixture.smoke_config(tfds_dir, "train.epochs=1", "train.log_every=5")
     with pytest.raises(train.TrainingError, match="non-finite loss nan at step 3"):
         train.train_and_evaluate(config, str(tmp_path), progress=False)
 
@@ -229,7 +217,7 @@ def test_eight_fake_devices_give_the_same_losses(tfds_dir, tmp_path):
         )
         assert res.returncode == 0, res.stderr[-2000:]
         assert res.stdout.strip().splitlines()[-1] == str(n)
-        out[n] = losses(tmp_path / str(n))
+        out[n] = run_fixture.losses(tmp_path / str(n))
     assert len(out[1]) == 5
     assert_close(out[8], out[1], ulps=FORWARD)  # 8 devices, 1 device: two programs
 
@@ -251,7 +239,7 @@ def test_init_from_a_clip_checkpoint_then_finetune_from_the_run(tfds_dir, tmp_pa
     clip_config = clip_lib.preset("tiny")
     clip_params = jax.tree.map(np.asarray, clip_lib.init_params(clip_config, jax.random.key(7)))
     clip_lib.save_hf(clip_config, clip_params, tmp_path / "clip")
-    config = smoke_config(tfds_dir, "train.epochs=1", f"clip.init={tmp_path / 'clip'}")
+    config = run_fixture.smoke_config(tfds_dir, "train.epochs=1", f"clip.init={tmp_path / 'clip'}")
     train.train_and_evaluate(config, str(tmp_path / "base"), progress=False)
     _, _, base = checkpoints.load_params(str(tmp_path / "base"))
     for a, b in zip(
@@ -289,10 +277,10 @@ def test_bfloat16_trains_like_float32_with_float32_parameters(tfds_dir, tmp_path
     common = ("train.epochs=1000", "train.checkpoint_every=1000", "train.eval_every=0")
     final = {}
     for dtype in ("float32", "bfloat16"):
-        config = smoke_config(tfds_dir, *common, f"model.dtype={dtype}")
+        config = run_fixture.smoke_config(tfds_dir, *common, f"model.dtype={dtype}")
         workdir = str(tmp_path / dtype)
         train.train_and_evaluate(config, workdir, stop_after=200, progress=False)
-        run_losses = losses(workdir)
+        run_losses = run_fixture.losses(workdir)
         assert len(run_losses) == 200
         final[dtype] = float(np.mean(run_losses[-20:]))
         _, _, params = checkpoints.load_params(workdir)
