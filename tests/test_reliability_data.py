@@ -183,9 +183,7 @@ def _faststart_truncated(root, fraction=0.6):
 
 
 @pytest.mark.parametrize("fraction", [0.45, 0.6, 0.75, 0.9, 0.99])
-def test_a_video_cut_short_is_named_wherever_the_cut_falls(egoexo_root, tmp_path, fraction):
-    root = tmp_path / "root"
-    shutil.copytree(egoexo_root / "takes" / TAKE1, root / "takes" / TAKE1)
+def test_a_video_cut_short_is_named_wherever_the_cut_falls(root, fraction):
     _faststart_truncated(root, fraction)
     path = root / VIDEO1
     with pytest.raises(egoexo.EgoExoError, match="corrupt video: decoding failed after") as e:
@@ -199,7 +197,7 @@ def test_a_video_cut_short_is_named_wherever_the_cut_falls(egoexo_root, tmp_path
 def test_a_video_shorter_than_its_timesync_uses_its_frames(root, tmp_path, capsys, images):
     """A whole video with fewer frames than timesync rows: a warning, and the frames it has."""
     _rewrite_video(root, slice(0, 100))
-    rc, _, err = _prepare(root, tmp_path / "out", capsys, "--images", images)
+    rc, _, err = fx.run_prepare(root, tmp_path / "out", capsys, "--images", images)
     assert rc == 0, err
     [line] = [w for w in _lines(err, "warning") if "timesync rows" in w]
     assert str(root / VIDEO1) in line and "100 video frames" in line and "first 100" in line
