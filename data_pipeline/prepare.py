@@ -47,7 +47,10 @@ a `warning:` line names the file that lacks it. The exit status is 1 if any
 take failed or any problem was found (2 for bad arguments or an unreadable
 takes.json). A scene is written to a temporary folder and renamed into place,
 so a failed take never leaves a partial scene (nor an empty output folder); a
-scene from an earlier run is replaced only on success.
+scene from an earlier run is replaced only on success, and the temporary folders
+a killed run left for the takes being prepared are removed first. `--jobs`
+workers exit by themselves when the `prepare` that started them is gone (kill -9
+included), and so, with them, the fork server and multiprocessing's resource tracker.
 """
 
 from __future__ import annotations
@@ -58,7 +61,11 @@ import dataclasses
 import json
 import multiprocessing
 import multiprocessing.forkserver
+import os
+import shutil
 import sys
+import threading
+import time
 from pathlib import Path
 
 from tqdm import tqdm
@@ -219,6 +226,7 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
             continue
         selected.append((take, record))
 
+    remove_stale_temporaries(out / SCENES_DIR, [take.take_name for take, _ in selected])
     prepared = []
     jobs = [(root, take, record, out, options, table) for take, record in selected]
     for k, (warnings, problem) in enumerate(_run(jobs, options.jobs, context)):
@@ -239,6 +247,25 @@ def prepare(root, out, options: PrepareOptions, takes=None) -> PrepareSummary:
         problems,
         options.shard,
     )
+
+
+def remove_stale_temporaries(scenes_dir: Path, takes) -> list[Path]:
+    """Removes the `.<take>.<random>.tmp` folders of `takes` in `scenes_dir`; returns them.
+
+    A take is written into such a folder and renamed into place; a run killed meanwhile
+    leaves it behind. The take is about to be prepared again, by this run alone (each take
+    belongs to one shard), so whatever such a folder holds is a dead run's.
+    """
+    if not scenes_dir.is_dir():
+        return []
+    takes, removed = set(takes), []
+    for path in sorted(scenes_dir.iterdir()):
+        name = path.name
+        if path.is_dir() and name.startswith(".") and name.endswith(".tmp"):
+            if name[1:-4].rsplit(".", 1)[0] in takes:
+                shutil.rmtree(path, ignore_errors=True)
+                removed.append(path)
+    return removed
 
 
 def _prepare_one(root, take, record, out, options, table) -> tuple[list[str], str | None]:
@@ -275,9 +302,45 @@ def _prepare_one(root, take, record, out, options, table) -> tuple[list[str], st
 _stop = None
 
 
-def _init_worker(stop) -> None:
+def _running(pid: int) -> bool:
+    """`pid` exists and is not a zombie (a killed parent waits as one for its own parent)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+    except OSError:  # no /proc: ask the kernel whether it exists at all
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:
+            pass
+        return True
+
+
+def exit_with(owner: int, poll_s: float = 0.2) -> threading.Thread:
+    """Ends this process once `owner` (the `prepare` that started it) is gone, by any means.
+
+    A worker's parent is the fork server, not `owner`, so PR_SET_PDEATHSIG would wait for
+    the server; after a kill -9 of `prepare` nobody tells the pool to stop, and its workers
+    would go on writing into --out. A daemon thread polls `owner` instead.
+    """
+
+    def watch():
+        while _running(owner):
+            time.sleep(poll_s)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="prepare-exit-with-owner", daemon=True)
+    thread.start()
+    return thread
+
+
+def _init_worker(stop, owner: int) -> None:
     global _stop
     _stop = stop
+    exit_with(owner)
 
 
 def _worker_context():
@@ -310,7 +373,10 @@ def _run(jobs: list[tuple], processes: int, context):
         scenes_dir.mkdir(parents=True, exist_ok=True)
         stop = context.Event()
         pool = concurrent.futures.ProcessPoolExecutor(
-            min(processes, len(jobs)), context, initializer=_init_worker, initargs=(stop,)
+            min(processes, len(jobs)),
+            context,
+            initializer=_init_worker,
+            initargs=(stop, os.getpid()),
         )
         try:
             futures = [pool.submit(_prepare_one, *job) for job in jobs]

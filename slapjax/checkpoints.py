@@ -32,6 +32,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -47,6 +48,7 @@ from flax import traverse_util
 
 from slapjax import augment, files, model
 from slapjax import clip as clip_lib
+from slapjax import lock as lock_lib
 
 CONFIG = "config.json"
 CONFIG_HISTORY = "config_history.jsonl"
@@ -100,13 +102,29 @@ def write_manifest(folder) -> None:
     files.atomic_write_json(folder / MANIFEST, manifest, indent=1)
 
 
-def verify(folder) -> bool:
+# The items a step must hold, each with the file orbax writes last into it. The manifest lists
+# only what was there when it was sealed: a step another writer saved half (two trainers on
+# one folder) is sealed without opt_state/ and would pass on the manifest alone.
+ITEM_FILES = {"params": "_METADATA", "opt_state": "_METADATA", "data": "metadata"}
+TRAINER_ITEMS = ("params", "opt_state", "data")  # what the trainer saves and resumes from
+READER_ITEMS = ("params",)  # what evaluation, export and fine-tuning read
+
+
+def verify(folder, items: tuple[str, ...] = ()) -> bool:
     """True when every file of `folder` matches its manifest; False when it has none.
 
     Raises CheckpointCorrupt naming the first file that is missing, of another size, or
-    whose sha256 differs.
+    whose sha256 differs, and (manifest or not) naming an item of `items` (e.g.
+    TRAINER_ITEMS) that the step does not hold whole.
     """
     folder = Path(folder)
+    for item in items:
+        marker = folder / item / ITEM_FILES[item]
+        if not marker.is_file():
+            raise CheckpointCorrupt(
+                f"{folder / item}: missing or incomplete (no {ITEM_FILES[item]}); a step holds "
+                f"{', '.join(items)}"
+            )
     path = folder / MANIFEST
     if not path.is_file():
         return False
@@ -159,33 +177,45 @@ class Picked(NamedTuple):
     verified: bool  # False: the step has no manifest
 
 
-def pick_step(workdir, step: int | None = None, say: Callable[[str], None] = _say) -> Picked:
+def pick_step(
+    workdir,
+    step: int | None = None,
+    say: Callable[[str], None] = _say,
+    *,
+    items: tuple[str, ...] = READER_ITEMS,
+    below: int | None = None,
+    problems: tuple[str, ...] = (),
+) -> Picked:
     """The step to read, checked against its manifest, and the newer damaged steps skipped.
 
-    With `step`, that step or CheckpointCorrupt. Without, the newest intact step: each
-    damaged newer one is reported through `say` (one line naming the file), then which step
-    is used instead. RunError when the run holds no checkpoint, or no intact one.
+    With `step`, that step or CheckpointCorrupt. Without, the newest intact step (older
+    than `below`, when given): each damaged newer one is reported through `say` (one line
+    naming the file), then which step is used instead. A step must hold every item of
+    `items`. `problems`: lines about steps already found damaged (by reading them), said
+    with the others. RunError when the run holds no checkpoint, or no intact one.
     """
     workdir = Path(workdir).absolute()
     steps = checkpoint_steps(workdir)
-    if not steps:
+    if not steps and not problems:
         raise RunError(f"{workdir / CHECKPOINTS} holds no checkpoint")
     if step is not None:
         if step not in steps:
             have = ", ".join(map(str, steps))
             raise RunError(f"{workdir / CHECKPOINTS}: no step {step} (have {have})")
-        return Picked(step, [], verify(step_dir(workdir, step)))
-    skipped, problems = [], []
+        return Picked(step, [], verify(step_dir(workdir, step), items))
+    skipped, problems = [], list(problems)
     for candidate in reversed(steps):
+        if below is not None and candidate >= below:
+            continue
         try:
-            verified = verify(step_dir(workdir, candidate))
+            verified = verify(step_dir(workdir, candidate), items)
         except CheckpointCorrupt as e:
             skipped.append(candidate)
             problems.append(f"step {candidate}: {e}")
             continue
         for problem in problems:
             say(f"skipping checkpoint {problem}")
-        if skipped:
+        if problems:
             say(f"using checkpoint step {candidate}, the newest intact one")
         return Picked(candidate, skipped, verified)
     # One line, whatever the number of steps: every problem is in it.
@@ -221,6 +251,13 @@ def _drop_closed_loop_reports(previous):
     return hook
 
 
+def quiet_closed_loop() -> None:
+    """Drops the "Event loop is closed" reports TensorStore leaves after a failed read or
+    write (see `reading`); installed once per process."""
+    if not getattr(sys.unraisablehook, "slapjax_closed_loop", False):
+        sys.unraisablehook = _drop_closed_loop_reports(sys.unraisablehook)
+
+
 def read_failure(error: BaseException) -> str | None:
     """The line of an orbax/TensorStore error (or its causes) naming the file it failed on."""
     chain, seen = [], error
@@ -253,8 +290,7 @@ def reading(folder, passthrough: tuple[type[BaseException], ...] = ()):
     (hundreds of lines). They say nothing the raised error does not, so those reports, and
     only those, are dropped.
     """
-    if not getattr(sys.unraisablehook, "slapjax_closed_loop", False):
-        sys.unraisablehook = _drop_closed_loop_reports(sys.unraisablehook)
+    quiet_closed_loop()
     try:
         yield
     except RunError:
@@ -270,14 +306,34 @@ def reading(folder, passthrough: tuple[type[BaseException], ...] = ()):
 # =============================================================================
 
 
+def _remove_partial(folder: Path, name: str) -> None:
+    """Removes what orbax left of an unfinished save of `name` in `folder` (its tmp folders)."""
+    if jax.process_index() != 0 or not folder.is_dir():
+        return
+    for path in folder.iterdir():
+        if path.name.startswith(f"{name}.orbax-checkpoint-tmp"):
+            shutil.rmtree(path, ignore_errors=True)
+
+
 def save_frozen(workdir: str, frozen) -> None:
-    """Writes the frozen parameters once; a run that resumes keeps the first copy."""
+    """Writes the frozen parameters once; a run that resumes keeps the first copy.
+
+    A storage failure is one StorageError naming frozen/, and leaves no frozen/ (nor orbax's
+    temporary folder): the next run writes it again.
+    """
     path = os.path.join(os.path.abspath(workdir), FROZEN)
     if frozen and not os.path.exists(path):
-        with ocp.StandardCheckpointer() as ckptr:
-            ckptr.save(path, frozen)
-        if jax.process_index() == 0:
-            write_manifest(path)
+        try:
+            with files.writing(path, "saving the frozen parameters"):
+                with ocp.StandardCheckpointer() as ckptr:
+                    ckptr.save(path, frozen)
+                if jax.process_index() == 0:
+                    write_manifest(path)
+        except files.StorageError:
+            _remove_partial(Path(path).parent, FROZEN)
+            if jax.process_index() == 0:
+                shutil.rmtree(path, ignore_errors=True)
+            raise
 
 
 def check_frozen(workdir) -> bool:
@@ -602,22 +658,59 @@ class Checkpointer:
     def __init__(self, workdir, config: ml_collections.ConfigDict, say=_say):
         self.workdir, self.config, self.say = Path(workdir).absolute(), config, say
         check_workdir(self.workdir)
-        self.changes = config_changes(config, self.workdir)
-        self.start: int | None = None
-        self.damaged: list[int] = []
-        if checkpoint_steps(self.workdir):
-            self.start, self.damaged, verified = pick_step(self.workdir, say=say)
-            if not verified:
-                say(unverified([step_dir(self.workdir, self.start)]))
-            check_frozen(self.workdir)  # only export reads it, but damaged is damaged
+        # One writer per run folder (process 0 for the job): taken before the folder is read,
+        # so that what is resumed from is what nobody else is changing. A new folder is
+        # locked by `begin`, which makes it.
+        self._lock = lock_lib.RunLock(self.workdir, "slapjax train", say=say)
+        # orbax logs a failed background save from every thread it ran in, with tracebacks;
+        # the failure is reported once, as one StorageError line (see `_storage`).
+        files.quiet_storage_logs()
+        quiet_closed_loop()
         self._mngr: ocp.CheckpointManager | None = None
         self._unsealed: list[int] = []  # saved steps whose files have no manifest yet
+        self._existed = self.workdir.is_dir()
+        if self._existed:
+            self._take_lock()
+        try:
+            self.changes = config_changes(config, self.workdir)
+            self.start: int | None = None
+            self.damaged: list[int] = []
+            if checkpoint_steps(self.workdir):
+                self.start, self.damaged, verified = pick_step(
+                    self.workdir, say=say, items=TRAINER_ITEMS
+                )
+                if not verified:
+                    say(unverified([step_dir(self.workdir, self.start)]))
+                check_frozen(self.workdir)  # only export reads it, but damaged is damaged
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _take_lock(self) -> None:
+        if jax.process_index() != 0:
+            return
+        try:
+            self._lock.acquire()
+        except lock_lib.LockError as e:
+            raise RunError(str(e)) from None
 
     def begin(self, clip_config: clip_lib.ClipConfig, frozen) -> None:
         """Makes the run folder: damaged steps set aside (they would stop those steps from
         being saved again), config.json and clip_config.json written once (a resumed run
         keeps them; its allowed changes go to config_history.jsonl), frozen/ saved once."""
         os.makedirs(self.workdir, exist_ok=True)
+        if not self._existed:
+            self._take_lock()
+            # Made by another writer since the checks (which it then locked): what was
+            # checked is not what is here.
+            if jax.process_index() == 0 and (
+                (self.workdir / CONFIG).exists() or checkpoint_steps(self.workdir)
+            ):
+                self._lock.release()
+                raise RunError(
+                    f"{self.workdir}: another run started in this folder meanwhile; run again "
+                    "to resume it, or use another --workdir"
+                )
         if jax.process_index() == 0:
             for step in self.damaged:
                 self.say(f"moved damaged step {step} to {set_aside(self.workdir, step)}")
@@ -626,11 +719,13 @@ class Checkpointer:
                 (CLIP_CONFIG, clip_config.to_hf()),
             ):
                 if not (self.workdir / name).exists():
-                    files.atomic_write_json(self.workdir / name, value)
+                    with files.writing(self.workdir / name, "writing the run's config"):
+                        files.atomic_write_json(self.workdir / name, value)
             if self.changes:
                 when = time.strftime("%Y-%m-%dT%H:%M:%S%z")
                 entry = {"time": when, "step": int(self.start or 0), "changes": self.changes}
-                record_config_change(self.workdir, entry)
+                with files.writing(self.workdir / CONFIG_HISTORY, "recording the changes"):
+                    record_config_change(self.workdir, entry)
                 shown = ", ".join(f"{k} {v['old']} -> {v['new']}" for k, v in self.changes.items())
                 self.say(f"resuming with {shown} (recorded in {CONFIG_HISTORY})")
         self._mngr = manager(self.workdir, self.config.train.keep_checkpoints)
@@ -640,9 +735,32 @@ class Checkpointer:
         """(`state` at step `start`, the input iterator's saved state).
 
         The parameters and optimizer state are read straight into `state`'s shardings,
-        whatever mesh the step was saved on. RunError when a file is damaged (naming it) or
-        the saved trees do not match this run's.
+        whatever mesh the step was saved on. A step that cannot be read (a file orbax fails
+        on, which its manifest did not catch) is named, set aside and the next older intact
+        step read instead, as `pick_step` does for a corrupt one; RunError when none is left
+        or the saved trees do not match this run's.
         """
+        problems: list[str] = []
+        while True:
+            try:
+                return self._restore(state)
+            except CheckpointCorrupt as e:
+                bad = self.start
+                problems.append(f"step {bad}: {e}")
+                if jax.process_index() == 0:
+                    target = set_aside(self.workdir, bad)
+                    problems[-1] += f" (moved to {target})"
+                    # The manager lists its steps when made: make it again without this one.
+                    self._mngr.close()
+                    self._mngr = manager(self.workdir, self.config.train.keep_checkpoints)
+                picked = pick_step(
+                    self.workdir, say=self.say, items=TRAINER_ITEMS, below=bad, problems=problems
+                )
+                self.start = picked.step
+                if not picked.verified:
+                    self.say(unverified([step_dir(self.workdir, self.start)]))
+
+    def _restore(self, state) -> tuple[Any, Any]:
         folder = step_dir(self.workdir, self.start)
         try:
             with reading(folder, (ValueError,)):
@@ -675,32 +793,69 @@ class Checkpointer:
         `step` (orbax writes in the background); seals the previous save first."""
         self.seal()  # orbax's save waits for the previous one anyway
         self._unsealed.append(step)
-        self._mngr.save(
-            step,
-            args=ocp.args.Composite(
-                params=ocp.args.StandardSave(state.params),
-                opt_state=ocp.args.StandardSave(state.opt_state),
-                data=ocp.args.JsonSave(_encode_iter_state(data_state)),
-            ),
-        )
+        with self._storage(step):
+            self._mngr.save(
+                step,
+                args=ocp.args.Composite(
+                    params=ocp.args.StandardSave(state.params),
+                    opt_state=ocp.args.StandardSave(state.opt_state),
+                    data=ocp.args.JsonSave(_encode_iter_state(data_state)),
+                ),
+            )
 
     def seal(self) -> None:
         """Waits for orbax, then writes the manifest of every step saved since the last seal."""
-        # Only between saves: orbax has finished (and deleted what it drops), nothing writes.
-        self._mngr.wait_until_finished()
-        for step in self._unsealed:
-            if jax.process_index() == 0 and step_dir(self.workdir, step).is_dir():
-                write_manifest(step_dir(self.workdir, step))
+        if not self._unsealed:
+            return
+        with self._storage(self._unsealed[-1]):
+            # Only between saves: orbax has finished (and deleted what it drops), nothing
+            # writes.
+            self._mngr.wait_until_finished()
+            for step in self._unsealed:
+                if jax.process_index() == 0 and step_dir(self.workdir, step).is_dir():
+                    with files.writing(step_dir(self.workdir, step), f"sealing step {step}"):
+                        write_manifest(step_dir(self.workdir, step))
         self._unsealed.clear()
 
-    def close(self) -> None:
-        if self._mngr is not None:
-            with contextlib.suppress(Exception):  # the error being raised is the one to report
-                self.seal()
-            self._mngr.close()
+    @contextlib.contextmanager
+    def _storage(self, step: int):
+        """A storage failure while saving `step` becomes one StorageError naming the step;
+        the unsealed steps' files are removed (orbax's temporary folders, and a finished
+        step without its manifest), so that the next run resumes from the last sealed one."""
+        try:
+            with files.writing(step_dir(self.workdir, step), f"saving checkpoint step {step}"):
+                yield
+        except files.StorageError as e:
+            for unsealed in self._unsealed:
+                _remove_partial(self.workdir / CHECKPOINTS, str(unsealed))
+                folder = step_dir(self.workdir, unsealed)
+                if jax.process_index() == 0 and not (folder / MANIFEST).exists():
+                    shutil.rmtree(folder, ignore_errors=True)
+            self._unsealed.clear()
+            done = [s for s in checkpoint_steps(self.workdir) if s < step]
+            after = f"; the run resumes from step {done[-1]}" if done else ""
+            raise files.StorageError(f"{e}{after}") from e
+
+    def close(self, failing: bool = False) -> None:
+        """Seals what was saved, closes the manager and releases the folder's lock.
+
+        `failing`: an error is on its way out, and is the one to report: a failure here
+        (e.g. orbax re-raising a failed background save) is dropped.
+        """
+        try:
+            if self._mngr is not None:
+                with contextlib.suppress(Exception):  # the error being raised is the one
+                    self.seal()
+                if failing:
+                    with contextlib.suppress(Exception):
+                        self._mngr.close()
+                else:
+                    self._mngr.close()
+        finally:
+            self._lock.release()
 
     def __enter__(self) -> Checkpointer:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, kind, value, tb) -> None:
+        self.close(failing=kind is not None)

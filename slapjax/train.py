@@ -37,6 +37,7 @@ of checksums; a resume starts from the newest intact step.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import os
@@ -54,7 +55,7 @@ from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from slapjax import augment as augment_lib
-from slapjax import checkpoints, data_cache, input_pipeline, model, sharding, text_cache
+from slapjax import checkpoints, data_cache, files, input_pipeline, model, sharding, text_cache
 from slapjax import clip as clip_lib
 from slapjax import config as config_lib
 from slapjax.checkpoints import merge_params
@@ -405,29 +406,65 @@ def make_evaluator(config, data_dir, clip_config, head, mesh) -> Callable[[Train
 # =============================================================================
 
 
-class MetricWriter:
-    """metrics.jsonl plus TensorBoard events; only process 0 writes."""
+METRICS = "metrics.jsonl"
 
-    def __init__(self, workdir: str):
+
+def cut_metrics(path: str, start: int) -> None:
+    """Keeps the rows of metrics.jsonl up to step `start`, the step a run resumes from.
+
+    The rows past it are a stopped attempt's (killed, or out of disk space): the resumed run
+    writes those steps again, so every step appears once. A last line cut short is dropped.
+    """
+    if not os.path.exists(path):
+        return
+    with open(path, "rb") as f:
+        lines = f.read().splitlines(keepends=True)
+    kept = []
+    for line in lines:
+        try:
+            row = json.loads(line)
+        except ValueError:  # half a row, written as the disk filled up or the process died
+            continue
+        if isinstance(row, dict) and int(row.get("step", 0)) <= start and line.endswith(b"\n"):
+            kept.append(line)
+    if len(kept) != len(lines):
+        with files.writing(path, "cutting it back to the restored step"):
+            files.atomic_write_bytes(path, b"".join(kept))
+
+
+class MetricWriter:
+    """metrics.jsonl plus TensorBoard events; only process 0 writes.
+
+    Made for a run that starts at step `start` (0: a new one), it first cuts metrics.jsonl
+    back to that step. A storage failure writing a row is one StorageError naming the file.
+    """
+
+    def __init__(self, workdir: str, start: int = 0):
         self.enabled = jax.process_index() == 0
+        self.path = os.path.join(workdir, METRICS)
         if self.enabled:
             from tensorboardX import SummaryWriter
 
-            self.jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a")
+            cut_metrics(self.path, start)
+            with files.writing(self.path, "opening it"):
+                self.jsonl = open(self.path, "a")
             self.tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
 
     def write(self, step: int, metrics: dict) -> None:
         if not self.enabled:
             return
         row = {"step": int(step), **{k: float(v) for k, v in metrics.items()}}
-        self.jsonl.write(json.dumps(row) + "\n")
-        self.jsonl.flush()
+        with files.writing(self.path, f"writing the metrics of step {int(step)}"):
+            self.jsonl.write(json.dumps(row) + "\n")
+            self.jsonl.flush()
         for k, v in metrics.items():
             self.tb.add_scalar(k, float(v), int(step))
 
     def close(self) -> None:
         if self.enabled:
-            self.jsonl.close()
+            # A row that could not be flushed would fail again here: the write reported it.
+            with contextlib.suppress(OSError):
+                self.jsonl.close()
             self.tb.close()
 
 
@@ -438,7 +475,7 @@ class TrainLog:
 
     def __init__(self, workdir, config, start, total, steps_per_epoch, progress: bool):
         self.writer, self.every, self.steps_per_epoch = (
-            MetricWriter(workdir),
+            MetricWriter(workdir, start),
             config.train.log_every,
             steps_per_epoch,
         )
@@ -509,68 +546,68 @@ def train_and_evaluate(
         ckpt = checkpoints.Checkpointer(workdir, config, say=say)
     except checkpoints.RunError as e:
         raise TrainingError(str(e)) from None
-    data_dir = check_data_dir(config)
-    rng = jax.random.key(config.seed)
+    # The folder's lock (one writer) is held from here to the end, also on failure.
+    with ckpt:
+        data_dir = check_data_dir(config)
+        rng = jax.random.key(config.seed)
 
-    # --- model, text cache, parameters -------------------------------------
-    head = model.head_from_config(config)
-    clip_config, params = init_params(config, head, rng)
-    tasks = load_tasks(data_dir, head, clip_config)
-    text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
-    mask = trainable_mask(params, effective_rules(config))
-    cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
-    augment = make_augment(config, cached_images, say)
+        # --- model, text cache, parameters -------------------------------------
+        head = model.head_from_config(config)
+        clip_config, params = init_params(config, head, rng)
+        tasks = load_tasks(data_dir, head, clip_config)
+        text = text_cache.build(params["clip"], clip_config, tasks, progress=progress)
+        mask = trainable_mask(params, effective_rules(config))
+        cached_images = not any(m for k, m in mask.items() if k.startswith("clip/"))
+        augment = make_augment(config, cached_images, say)
 
-    # --- data ----------------------------------------------------------------
-    mesh = make_mesh(config)
-    batches = make_batches(
-        config, data_dir, mesh, clip_config, params["clip"], cached_images=cached_images
-    )
-    total_steps = config.train.epochs * batches.steps_per_epoch
+        # --- data ----------------------------------------------------------------
+        mesh = make_mesh(config)
+        batches = make_batches(
+            config, data_dir, mesh, clip_config, params["clip"], cached_images=cached_images
+        )
+        total_steps = config.train.epochs * batches.steps_per_epoch
 
-    # --- state and step --------------------------------------------------------
-    state, state_sharding, optimizer, frozen = init_state(
-        config, params, mask, text, total_steps, mesh
-    )
-    update = compile_update(
-        config, clip_config, head, optimizer, mesh, state_sharding, cached_images, augment
-    )
-    evaluate = make_evaluator(config, data_dir, clip_config, head, mesh)
+        # --- state and step --------------------------------------------------------
+        state, state_sharding, optimizer, frozen = init_state(
+            config, params, mask, text, total_steps, mesh
+        )
+        update = compile_update(
+            config, clip_config, head, optimizer, mesh, state_sharding, cached_images, augment
+        )
+        evaluate = make_evaluator(config, data_dir, clip_config, head, mesh)
 
-    # --- run folder, and resume --------------------------------------------------
-    ckpt.begin(clip_config, frozen)  # the folder is made only now, once the inputs are good
-    if ckpt.start is not None:
-        try:
-            state, data_state = ckpt.restore(state)
-        except checkpoints.RunError as e:
-            raise TrainingError(str(e)) from e
-        state = jax.device_put(state, state_sharding)
-        batches.set_state(data_state)
-    start = int(ckpt.start or 0)
+        # --- run folder, and resume --------------------------------------------------
+        ckpt.begin(clip_config, frozen)  # the folder is made only now, once the inputs are good
+        if ckpt.start is not None:
+            try:
+                state, data_state = ckpt.restore(state)
+            except checkpoints.RunError as e:
+                raise TrainingError(str(e)) from e
+            state = jax.device_put(state, state_sharding)
+            batches.set_state(data_state)
+        start = int(ckpt.start or 0)
 
-    # --- loop -----------------------------------------------------------------
-    end = total_steps if stop_after is None else min(total_steps, start + stop_after)
-    tc = config.train
-    with (
-        ckpt,
-        TrainLog(workdir, config, start, total_steps, batches.steps_per_epoch, progress) as log,
-    ):
-        for step in range(start, end):
-            state, metrics = update(state, next(batches), rng)
-            done = step + 1
-            log.step(done, metrics, state.params, last=done == end)
-            if done % tc.checkpoint_every == 0 and done != end:
-                ckpt.save(done, state, batches.get_state())
-            if tc.eval_every and done % tc.eval_every == 0 and done != end:
-                log.write(done, evaluate(state))
-        if end > start or start == 0:
-            ckpt.save(end, state, batches.get_state())
-        ckpt.seal()
-        final = {k: float(v) for k, v in log.last.items()}
-        if end == total_steps:
-            evals = evaluate(state)
-            log.write(end, evals)
-            final.update(evals)
+        # --- loop -----------------------------------------------------------------
+        end = total_steps if stop_after is None else min(total_steps, start + stop_after)
+        tc = config.train
+        log = TrainLog(workdir, config, start, total_steps, batches.steps_per_epoch, progress)
+        with log:
+            for step in range(start, end):
+                state, metrics = update(state, next(batches), rng)
+                done = step + 1
+                log.step(done, metrics, state.params, last=done == end)
+                if done % tc.checkpoint_every == 0 and done != end:
+                    ckpt.save(done, state, batches.get_state())
+                if tc.eval_every and done % tc.eval_every == 0 and done != end:
+                    log.write(done, evaluate(state))
+            if end > start or start == 0:
+                ckpt.save(end, state, batches.get_state())
+            ckpt.seal()
+            final = {k: float(v) for k, v in log.last.items()}
+            if end == total_steps:
+                evals = evaluate(state)
+                log.write(end, evals)
+                final.update(evals)
     final["step"] = end
     return final
 
@@ -632,6 +669,12 @@ def main(argv=None) -> int:
         return 2
     except OSError as e:  # a file the library could not read or write; the error names it
         print(f"error: {one_line(e)}", file=sys.stderr)
+        return 1
+    except Exception as e:  # a storage failure in a wrapped form no writer above named
+        reason = files.storage_reason(e)
+        if reason is None:
+            raise
+        print(f"error: {workdir}: {reason} ({one_line(e)[:300]})", file=sys.stderr)
         return 1
     print(json.dumps(metrics, indent=2))
     print(f"run folder: {workdir}")

@@ -130,6 +130,7 @@ def adapt(
     from data_pipeline.take_to_scene import PrepareOptions
     from slapjax import config as config_lib
     from slapjax import files, input_pipeline
+    from slapjax.lock import RunLock
     from slapjax.online import Adapter, AdapterConfig, TaskEvent, checkpoint
     from slapjax.run import Run
 
@@ -182,110 +183,126 @@ def adapt(
                 }
             )
 
-    base = _score(adapter, sets, task_emb, run.params, cache)
-    state_path = os.path.join(out, STATE)
-    curve_path = os.path.join(out, CURVE_PARTIAL)
-    skip = 0
-    if resume and os.path.exists(state_path):
-        meta = checkpoint.restore(adapter, state_path)
-        skip = adapter.observed
-        say(f"resumed from {state_path}: {skip} observations, {meta['version']} updates")
-        if os.path.exists(curve_path):
-            with open(curve_path) as f:
-                version = adapter.published.version
-                curve.extend(c for c in json.load(f) if c["version"] < version)
-    os.makedirs(out, exist_ok=True)
+    # One writer per output folder: a second `adapt` on it would interleave checkpoints.
+    with RunLock(out, "slapjax adapt"):
+        base = _score(adapter, sets, task_emb, run.params, cache)
+        state_path = os.path.join(out, STATE)
+        curve_path = os.path.join(out, CURVE_PARTIAL)
+        skip = 0
+        if resume:
+            if not os.path.exists(state_path):
+                raise ValueError(
+                    f"--resume: no adapter checkpoint {state_path} to continue from; run without "
+                    "--resume to stream the take from its start"
+                )
+            try:
+                meta = checkpoint.restore(adapter, state_path)
+            except checkpoint.CheckpointError as e:
+                raise ValueError(
+                    f"{e}; --resume cannot continue from it: run without --resume to stream the "
+                    "take from its start (it replaces the file)"
+                ) from None
+            skip = adapter.observed
+            say(f"resumed from {state_path}: {skip} observations, {meta['version']} updates")
+            if os.path.exists(curve_path):
+                with open(curve_path) as f:
+                    version = adapter.published.version
+                    curve.extend(c for c in json.load(f) if c["version"] < version)
+        os.makedirs(out, exist_ok=True)
 
-    def save_state():
-        checkpoint.save(adapter, state_path)  # waits for the queued updates first
-        with lock:
-            files.atomic_write_json(curve_path, sorted(curve, key=lambda c: c["version"]))
+        def save_state():
+            with files.writing(state_path, "saving the adapter's state"):
+                checkpoint.save(adapter, state_path)  # waits for the queued updates first
+            with lock, files.writing(curve_path, "saving the curve so far"):
+                files.atomic_write_json(curve_path, sorted(curve, key=lambda c: c["version"]))
 
-    p = adapter.published
-    record(p, {"seconds": None, "loss": None})
+        p = adapter.published
+        record(p, {"seconds": None, "loss": None})
 
-    # Predictions all through the stream, timed; the thread runs until the last update.
-    latencies: list[tuple[float, bool]] = []
-    stop = threading.Event()
-    probe = next(iter(sets.values()))["images"][:1]
-    texts = [t["description"] for t in table["tasks"] if t["take_name"] == take]
+        # Predictions all through the stream, timed; the thread runs until the last update.
+        latencies: list[tuple[float, bool]] = []
+        stop = threading.Event()
+        probe = next(iter(sets.values()))["images"][:1]
+        texts = [t["description"] for t in table["tasks"] if t["take_name"] == take]
 
-    def ask():
-        while not stop.is_set():
-            busy = adapter.updating
-            t0 = time.perf_counter()
-            adapter.predict(probe, texts)
-            latencies.append(((time.perf_counter() - t0) * 1e3, busy and adapter.updating))
-            time.sleep(0.005)
+        def ask():
+            while not stop.is_set():
+                busy = adapter.updating
+                t0 = time.perf_counter()
+                adapter.predict(probe, texts)
+                latencies.append(((time.perf_counter() - t0) * 1e3, busy and adapter.updating))
+                time.sleep(0.005)
 
-    adapter.on_update = record
-    adapter.predict(probe, texts)  # compiled before the timing starts
-    asker = threading.Thread(target=ask, name="adapt-predict", daemon=True)
-    options = PrepareOptions(
-        velocity_threshold=cfg.velocity_threshold,
-        min_still_frames=cfg.min_still_frames,
-        sample_fps=cfg.sample_fps,
-        frame_stride=cfg.frame_stride or None,
-    )
-    size = int(table.get("image_size", run.image_size))
-    say(f"streaming {take} from {root} at {'max speed' if not speed else f'{speed}x'}")
-    t_stream[0] = time.perf_counter()
-    asker.start()
-    try:
-        n = 0
-        next_save = checkpoint_every if checkpoint_every > 0 else float("inf")
-        for obs in take_stream(root, take, size, options, pace=speed):
-            if isinstance(obs, TaskEvent) and obs.task_id in unseen_ids:
-                continue  # the test tasks are never shown
-            n += 1
-            if n <= skip:
-                continue
-            adapter.observe(obs)
-            t = getattr(obs, "time_s", None)
-            if t is not None and t >= next_save:
-                save_state()
-                next_save = (t // checkpoint_every + 1) * checkpoint_every
-        adapter.wait()
-    finally:
-        stop.set()
-        asker.join()
-        adapter.close()
-    stream_seconds = time.perf_counter() - t_stream[0]
-    save_state()
+        adapter.on_update = record
+        adapter.predict(probe, texts)  # compiled before the timing starts
+        asker = threading.Thread(target=ask, name="adapt-predict", daemon=True)
+        options = PrepareOptions(
+            velocity_threshold=cfg.velocity_threshold,
+            min_still_frames=cfg.min_still_frames,
+            sample_fps=cfg.sample_fps,
+            frame_stride=cfg.frame_stride or None,
+        )
+        size = int(table.get("image_size", run.image_size))
+        say(f"streaming {take} from {root} at {'max speed' if not speed else f'{speed}x'}")
+        t_stream[0] = time.perf_counter()
+        asker.start()
+        try:
+            n = 0
+            next_save = checkpoint_every if checkpoint_every > 0 else float("inf")
+            for obs in take_stream(root, take, size, options, pace=speed):
+                if isinstance(obs, TaskEvent) and obs.task_id in unseen_ids:
+                    continue  # the test tasks are never shown
+                n += 1
+                if n <= skip:
+                    continue
+                adapter.observe(obs)
+                t = getattr(obs, "time_s", None)
+                if t is not None and t >= next_save:
+                    save_state()
+                    next_save = (t // checkpoint_every + 1) * checkpoint_every
+            adapter.wait()
+        finally:
+            stop.set()
+            asker.join()
+            adapter.close()
+        stream_seconds = time.perf_counter() - t_stream[0]
+        save_state()
 
-    curve.sort(key=lambda c: c["version"])
-    last = curve[-1]
-    during = [ms for ms, busy in latencies if busy]
-    summary = {
-        "run": run.workdir,
-        "take": take,
-        "kitchen": kitchen,
-        "speed": speed or "max",
-        "unseen_tasks": sorted(unseen_ids),
-        "tasks_fitted": [
-            {"task_id": t.task_id, "text": t.text, **t.region.to_json()} for t in adapter.fitted()
-        ],
-        "config": dict(exp.online),
-        "final": {
-            "unseen_dF": last["unseen_dF"],
-            "base_unseen_dF": base.get("unseen"),
-            "finetune_head_dF": _finetune_head(run.workdir, take),
-            "trained_kitchens_dF_before": base.get("trained"),
-            "trained_kitchens_dF_after": last["trained_kitchens_dF"],
-            "updates": last["version"],
-        },
-        "update_seconds": _percentiles(adapter.update_seconds),
-        "predict_ms": _percentiles(during),
-        "predict_ms_all": _percentiles([ms for ms, _ in latencies]),
-        "curve": curve,
-        "stream_seconds": round(stream_seconds, 2),
-        "seconds": round(time.time() - t_start, 1),
-        "plots": {"curve": CURVE_PLOT, "latency": LATENCY_PLOT},
-    }
-    os.makedirs(out, exist_ok=True)
-    draw_curve(summary, os.path.join(out, CURVE_PLOT))
-    draw_latency(summary, adapter.update_seconds, latencies, os.path.join(out, LATENCY_PLOT))
-    files.atomic_write_json(os.path.join(out, ADAPT_JSON), summary)
+        curve.sort(key=lambda c: c["version"])
+        last = curve[-1]
+        during = [ms for ms, busy in latencies if busy]
+        summary = {
+            "run": run.workdir,
+            "take": take,
+            "kitchen": kitchen,
+            "speed": speed or "max",
+            "unseen_tasks": sorted(unseen_ids),
+            "tasks_fitted": [
+                {"task_id": t.task_id, "text": t.text, **t.region.to_json()}
+                for t in adapter.fitted()
+            ],
+            "config": dict(exp.online),
+            "final": {
+                "unseen_dF": last["unseen_dF"],
+                "base_unseen_dF": base.get("unseen"),
+                "finetune_head_dF": _finetune_head(run.workdir, take),
+                "trained_kitchens_dF_before": base.get("trained"),
+                "trained_kitchens_dF_after": last["trained_kitchens_dF"],
+                "updates": last["version"],
+            },
+            "update_seconds": _percentiles(adapter.update_seconds),
+            "predict_ms": _percentiles(during),
+            "predict_ms_all": _percentiles([ms for ms, _ in latencies]),
+            "curve": curve,
+            "stream_seconds": round(stream_seconds, 2),
+            "seconds": round(time.time() - t_start, 1),
+            "plots": {"curve": CURVE_PLOT, "latency": LATENCY_PLOT},
+        }
+        os.makedirs(out, exist_ok=True)
+        draw_curve(summary, os.path.join(out, CURVE_PLOT))
+        draw_latency(summary, adapter.update_seconds, latencies, os.path.join(out, LATENCY_PLOT))
+        with files.writing(os.path.join(out, ADAPT_JSON), "writing the summary"):
+            files.atomic_write_json(os.path.join(out, ADAPT_JSON), summary)
     f = summary["final"]
     say(
         f"unseen d_F {_m(f['base_unseen_dF'])} -> {_m(f['unseen_dF'])} m (offline FT A: "
@@ -395,6 +412,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     from data_pipeline import egoexo
     from slapjax.config import ConfigError
+    from slapjax.files import StorageError
+    from slapjax.lock import LockError
     from slapjax.run import RunError
 
     try:
@@ -413,4 +432,10 @@ def main(argv=None) -> int:
     except (ConfigError, RunError, ValueError, FileNotFoundError, egoexo.EgoExoError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except LockError as e:  # another adapt writes into --out
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except StorageError as e:  # the disk filled up (or went read-only) under --out
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     return 0

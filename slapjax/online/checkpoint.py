@@ -81,40 +81,112 @@ def save(adapter: Adapter, path) -> None:
         raise
 
 
+class CheckpointError(ValueError):
+    """The adapter checkpoint cannot be used; the one-line message names the file."""
+
+
+# What `meta` must hold, with the type each field is read as.
+_META = {
+    "format": int,
+    "step": int,
+    "requests": int,
+    "version": int,
+    "tasks_seen": int,
+    "stream_time": (int, float),
+    "replay_position": int,
+    "observed": int,
+    "frames": int,
+    "update_seconds": list,
+    "regions": dict,
+    "tasks": list,
+}
+
+
+def read(path) -> tuple[dict, dict]:
+    """(arrays, meta) of the checkpoint `path`, checked for the fields `restore` reads.
+
+    CheckpointError naming the file for every damaged form: missing, empty, truncated,
+    random bytes (np.load would try them as a pickle: refused), another .npz, missing or
+    malformed fields.
+    """
+    path = os.fspath(path)
+
+    def bad(why: str) -> CheckpointError:
+        return CheckpointError(f"{path}: not a usable adapter checkpoint ({why})")
+
+    try:
+        size = os.path.getsize(path)
+    except OSError as e:
+        raise bad(e.strerror or type(e).__name__) from None
+    if size == 0:
+        raise bad("empty file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if not hasattr(z, "files"):  # a bare .npy array, not an archive
+                raise bad("a single array, not an .npz archive")
+            arrays = {k: z[k] for k in z.files}
+    except CheckpointError:
+        raise
+    except Exception as e:  # zipfile.BadZipFile, EOFError, ValueError (pickle), OSError...
+        first = (str(e).splitlines() or [""])[0][:200]
+        raise bad(f"{type(e).__name__}: {first}" if first else type(e).__name__) from None
+    if "meta" not in arrays:
+        raise bad(f"no 'meta' array; it holds {sorted(arrays)[:8]}")
+    try:
+        meta = json.loads(arrays.pop("meta").tobytes().decode())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise bad(f"meta is not JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise bad("meta is not a JSON object")
+    if meta.get("format") != FORMAT:
+        raise bad(f"format {meta.get('format')!r}, this slapjax reads {FORMAT}")
+    for field, kind in _META.items():
+        if not isinstance(meta.get(field), kind) or isinstance(meta.get(field), bool):
+            raise bad(f"meta field {field!r} missing or not {getattr(kind, '__name__', kind)}")
+    if "text_stream" not in arrays:
+        raise bad("no 'text_stream' array")
+    for key in (f"frame_{k}" for k in _FRAME_KEYS):
+        if key in arrays and len(arrays[key]) != meta["frames"]:
+            raise bad(f"{key} holds {len(arrays[key])} frames, meta says {meta['frames']}")
+    if meta["frames"] and not all(f"frame_{k}" in arrays for k in ("index", "time_s", "yaw")):
+        raise bad(f"meta says {meta['frames']} frames, the frame arrays are missing")
+    return arrays, meta
+
+
 def restore(adapter: Adapter, path) -> dict:
     """Loads `path` into a fresh `adapter` of the same run and config; returns its meta.
 
-    ValueError naming the file when it is not an adapter checkpoint or does not fit.
+    CheckpointError (a ValueError) naming the file when it is not an adapter checkpoint
+    (see `read`) or does not fit this adapter; the adapter is then unchanged.
     """
     adapter.wait()
-    try:
-        with np.load(os.fspath(path)) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(arrays.pop("meta").tobytes().decode())
-    except (OSError, ValueError, KeyError) as e:
-        raise ValueError(f"{path}: not a readable adapter checkpoint: {e}") from e
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: adapter checkpoint format {meta.get('format')!r}, need {FORMAT}")
+    arrays, meta = read(path)
+    if arrays["text_stream"].shape != np.shape(adapter._text_stream):
+        raise CheckpointError(
+            f"{path}: text_stream has shape {arrays['text_stream'].shape}, the adapter's "
+            f"{np.shape(adapter._text_stream)} (another run or config?)"
+        )
 
     def tree(name, template):
         leaves, treedef = jax.tree.flatten(template)
         loaded = [arrays.get(f"{name}_{i}") for i in range(len(leaves))]
         count = sum(1 for k in arrays if k.startswith(f"{name}_"))
         if count != len(leaves):
-            raise ValueError(
+            raise CheckpointError(
                 f"{path}: {count} {name} arrays, the adapter has {len(leaves)} "
                 "(another run or config?)"
             )
         for i, (old, new) in enumerate(zip(leaves, loaded, strict=True)):
             if new is None or np.shape(old) != new.shape:
-                raise ValueError(
+                raise CheckpointError(
                     f"{path}: {name} leaf {i} has shape {None if new is None else new.shape}, "
                     f"the adapter's has {np.shape(old)} (another run or config?)"
                 )
         return jax.tree.unflatten(treedef, [jax.numpy.asarray(v) for v in loaded])
 
-    adapter._trainable = tree("param", adapter._trainable)
-    adapter._opt_state = tree("opt", adapter._opt_state)
+    # Both trees checked before either is set: a refused checkpoint leaves the adapter as it was.
+    trainable, opt_state = tree("param", adapter._trainable), tree("opt", adapter._opt_state)
+    adapter._trainable, adapter._opt_state = trainable, opt_state
     adapter._step = int(meta["step"])
     adapter._requests = int(meta["requests"])
     adapter.replay.position = int(meta["replay_position"])
