@@ -42,12 +42,16 @@ def main(argv=None) -> int:
 
     import transformers
 
+    from slapjax import files
     from slapjax.export import writer
 
     transformers.utils.logging.disable_progress_bar()  # the weight-loading bar of the check
 
     try:
-        summary = writer.export_run(workdir, out, args.step, check=args.verify)
+        # A full disk (or quota, read-only, I/O error) in any writer's form is one line naming
+        # the folder; the export is built in a temporary sibling, removed on failure.
+        with files.writing(out, "writing the export"):
+            summary = writer.export_run(workdir, out, args.step, check=args.verify)
     except writer.ExportError as e:  # a damaged checkpoint included: the message names it
         print(f"error: {e}", file=sys.stderr)
         return 2
