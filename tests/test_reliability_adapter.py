@@ -91,8 +91,11 @@ def _leaves(adapter):
 
 
 def lines(capsys) -> list[str]:
-    """stderr's lines but a library's one-time warnings."""
-    return [x for x in capsys.readouterr().err.splitlines() if x and not x.startswith("WARNING:")]
+    """The `error:` lines of stderr, which holds no traceback (the fixture's run, written
+    without checksums, is said to load unverified)."""
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err[-3000:]
+    return [x for x in err.splitlines() if x.startswith("error:")]
 
 
 def _adapt_argv(world, out):  # noqa: F811
@@ -130,7 +133,9 @@ def test_resume_without_a_usable_checkpoint_says_how_to_start_over(
     err = lines(capsys)
     assert len(err) == 1 and "no adapter checkpoint" in err[0], err
     assert "run without --resume" in err[0]
+    assert not out.exists()  # refused before any work
     state = out / adapt.STATE
+    out.mkdir()
     state.write_bytes(saved[1][:100])  # truncated
     assert adapt.main(argv) == 2
     err = lines(capsys)

@@ -85,6 +85,28 @@ def _score(adapter, sets, task_emb, params, cache) -> dict:
     return out
 
 
+START_OVER = (
+    "--resume cannot continue from it: run without --resume to stream the take from its start "
+    "(that replaces the file)"
+)
+
+
+def _check_resumable(state_path: str) -> None:
+    """ValueError, one line saying how to start over, unless `state_path` is a readable
+    adapter checkpoint (whether it fits the run is known once the adapter is made)."""
+    from slapjax.online import checkpoint
+
+    if not os.path.exists(state_path):
+        raise ValueError(
+            f"--resume: no adapter checkpoint {state_path} to continue from; run without "
+            "--resume to stream the take from its start"
+        )
+    try:
+        checkpoint.read(state_path)
+    except checkpoint.CheckpointError as e:
+        raise ValueError(f"{e}; {START_OVER}") from None
+
+
 def _percentiles(values, scale=1.0) -> dict:
     v = np.asarray(values, np.float64) * scale
     if not len(v):
@@ -144,9 +166,12 @@ def adapt(
 
     exp = config_lib.load_experiment("online", arg, overrides)
     cfg = AdapterConfig.from_dict(exp.online)
+    out = out or os.path.join(os.path.abspath(workdir), "adapt", take)
+    state_path = os.path.join(out, STATE)
+    if resume:  # before any work: a stream that cannot continue says so at once
+        _check_resumable(state_path)
     run = Run.from_workdir(workdir)
     data_dir = data_dir or run.config.data.dir
-    out = out or os.path.join(run.workdir, "adapt", take)
     if root is None:
         root = run.config.data.get("egoexo_root", "") or ""
         if not root and "synthetic" in run.config:
@@ -186,22 +211,13 @@ def adapt(
     # One writer per output folder: a second `adapt` on it would interleave checkpoints.
     with RunLock(out, "slapjax adapt"):
         base = _score(adapter, sets, task_emb, run.params, cache)
-        state_path = os.path.join(out, STATE)
         curve_path = os.path.join(out, CURVE_PARTIAL)
         skip = 0
         if resume:
-            if not os.path.exists(state_path):
-                raise ValueError(
-                    f"--resume: no adapter checkpoint {state_path} to continue from; run without "
-                    "--resume to stream the take from its start"
-                )
             try:
                 meta = checkpoint.restore(adapter, state_path)
-            except checkpoint.CheckpointError as e:
-                raise ValueError(
-                    f"{e}; --resume cannot continue from it: run without --resume to stream the "
-                    "take from its start (it replaces the file)"
-                ) from None
+            except checkpoint.CheckpointError as e:  # of another run or config
+                raise ValueError(f"{e}; {START_OVER}") from None
             skip = adapter.observed
             say(f"resumed from {state_path}: {skip} observations, {meta['version']} updates")
             if os.path.exists(curve_path):
