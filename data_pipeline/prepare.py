@@ -1,3 +1,4 @@
+# Over 500 lines: the selection, the --jobs pool (workers that exit with it) and the flags.
 """Ego-Exo4D takes (or the synthetic kitchens) -> prepared scenes.
 
     python -m data_pipeline prepare --root EGOEXO_ROOT --out DATA_DIR \\

@@ -1,7 +1,7 @@
 """What a run folder holds on disk, and reading it back.
 
-(About 500 lines: the folder's layout, its integrity manifests and the resume rules are one
-contract, kept together.)
+(About 850 lines: the folder's layout, its integrity manifests, the resume rules and what a
+failed save leaves are one contract, kept together.)
 
 `python -m slapjax train` leaves in its workdir:
 
@@ -23,7 +23,13 @@ orbax records no checksum, so a flipped byte would load silently: each finished
 step (and frozen/) carries a manifest of its files, checked before orbax reads
 them. When the newest step is damaged `pick_step` says which file and falls
 back to the newest intact step; a step written before manifests existed loads
-"unverified".
+"unverified". A step must also hold every item its reader needs (`verify`'s `items`): the
+manifest only lists what was there when it was sealed.
+
+One writer at a time: the `Checkpointer` holds the folder's lock (`slapjax.lock`, process 0
+of a job) from before it reads the folder until it closes. A storage failure while saving (a
+full disk, in orbax's wrapped form too) is one `files.StorageError` naming the step, and the
+steps left unsealed are removed, so the next run resumes from the last sealed one.
 """
 
 from __future__ import annotations

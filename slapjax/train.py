@@ -31,7 +31,9 @@ A run folder is made once the inputs are checked and keeps the config it was
 started with: resuming with another one is refused, naming each field, unless
 every change is one `checkpoints.RESUMABLE` lists (then it is recorded in
 config_history.jsonl). Each finished checkpoint step is sealed with a manifest
-of checksums; a resume starts from the newest intact step.
+of checksums; a resume starts from the newest intact step and cuts metrics.jsonl back to
+it. One trainer writes a run folder at a time (`slapjax.lock`); a storage failure (a full
+disk, ...) ends the command in one `error:` line naming the path.
 """
 
 from __future__ import annotations
