@@ -75,6 +75,7 @@ from pathlib import Path
 import uvicorn
 
 from slapjax.export.serving.app import Options, Service, create_app
+from slapjax.export.serving.connections import connection_class
 from slapjax.export.serving.inputs import Limits
 
 log = logging.getLogger("slapjax.serve")
@@ -127,6 +128,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--graceful-timeout-s", type=int, default=30)
     parser.add_argument("--log-level", default="info")
     parser.add_argument("--access-log", action="store_true", help="log every request")
+    parser.add_argument(
+        "--header-timeout-s", type=float, default=10.0,
+        help="a request's head must arrive within this (then 408 and close); %(default)s",
+    )  # fmt: skip
+    parser.add_argument(
+        "--keep-alive-s", type=int, default=5,
+        help="an idle keep-alive connection is closed after this; %(default)s",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-requests-per-connection", type=int, default=1000,
+        help="the answer to the Nth request on one connection closes it; %(default)s",
+    )  # fmt: skip
     for f in dataclasses.fields(Limits):
         flag = f"--{f.name.replace('_', '-')}"
         parser.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
@@ -150,11 +163,15 @@ def options_from_args(args: argparse.Namespace) -> Options:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("max_batch", "max_queue", "text_cache"):
+    for name in ("max_batch", "max_queue", "text_cache", "max_requests_per_connection",
+                 "max_json_depth", "keep_alive_s"):  # fmt: skip
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.max_wait_ms < 0 or args.threads < 0:
         parser.error("--max-wait-ms and --threads must be >= 0")
+    for name in ("header_timeout_s", "body_timeout_s"):
+        if not getattr(args, name) > 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0")
     if not Path(args.export).is_dir():
         print(f"error: {args.export}: export folder does not exist", file=sys.stderr)
         return 2
@@ -162,12 +179,20 @@ def main(argv=None) -> int:
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     asgi_app, service = create_app(options_from_args(args))
+    protocol = connection_class(
+        header_timeout_s=args.header_timeout_s,
+        body_timeout_s=args.body_timeout_s,
+        max_requests=args.max_requests_per_connection,
+        on_timeout=service.metrics.timeouts,
+    )
     config = uvicorn.Config(
         asgi_app,
         host=args.host,
         port=args.port,
+        http=protocol,
         log_level=args.log_level,
         access_log=args.access_log,
+        timeout_keep_alive=args.keep_alive_s,
         timeout_graceful_shutdown=args.graceful_timeout_s,
     )
     server = Server(config, service)
@@ -187,9 +212,10 @@ def main(argv=None) -> int:
     traffic = service.traffic
     signalled = server.in_flight_at_stop
     log.info(
-        "stopped: %d prediction request(s) accepted, %d answered%s",
+        "stopped: %d prediction request(s) accepted, %d answered%s, %d client(s) hung up",
         traffic.accepted, traffic.answered,
         "" if signalled is None else f" ({signalled} in flight at the signal)",
+        traffic.disconnected,
     )  # fmt: skip
     return server.exit_code
 

@@ -5,8 +5,10 @@
 The app answers from the moment it listens: the model loads on a background thread (torch
 and transformers are imported there, not when this module is), and until it has loaded and
 run a warm-up batch `/healthz` and both prediction routes answer 503. Every request-borne
-problem is a `RequestError` answered with its 4xx; anything else a request triggers is a 500
-naming the error (uvicorn logs its traceback), and the process goes on.
+problem is a `RequestError` answered with its 4xx; a client that hangs up before its body
+has arrived is no error of ours either: it is logged in one line and counted in /metrics as
+status="disconnected" (metrics.py). Anything else a request triggers is a 500 naming the
+error (uvicorn logs its traceback), and the process goes on.
 
 Task strings pass the predictor's own rule as well (`torch_predictor.check_tasks`: nothing
 left once cleaned, e.g. "&nbsp;", is a 422 naming `tasks[i]`). A region the model answers
@@ -28,6 +30,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 
 from slapjax import obstacles
 from slapjax.export.serving import answers
@@ -188,8 +191,8 @@ class Service:
         self.require_ready()
         limits = self.options.limits
         with self.batcher.coming():
-            body = await read_body(request, limits.max_body_bytes)
-            query = await parse_query(request, body, fields)
+            body = await read_body(request, limits)
+            query = await parse_query(request, body, fields, limits)
             tasks = check_tasks(query.tasks, limits)
             try:  # the predictor's rule too: no text left once cleaned ("&nbsp;")
                 tasks = self.check_tasks(tasks)
@@ -240,8 +243,14 @@ def create_app(options: Options) -> tuple[MetricsMiddleware, Service]:
 
     @app.exception_handler(RequestError)
     async def refused(request, e: RequestError):
-        headers = {"Retry-After": "1"} if e.status == 503 else None
+        headers = {"Retry-After": "1"} if e.status == 503 else {}
+        if e.close:
+            headers["Connection"] = "close"
         return JSONResponse({"error": e.message}, status_code=e.status, headers=headers)
+
+    @app.exception_handler(ClientDisconnect)
+    async def gone(request, e: ClientDisconnect):  # nobody reads it; the middleware logs it
+        return Response(status_code=499)
 
     @app.exception_handler(HTTPException)
     async def http_error(request, e: HTTPException):  # 404, 405: the same JSON shape

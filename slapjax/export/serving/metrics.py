@@ -3,7 +3,12 @@
 `GET /metrics` serves, in Prometheus' text format (one registry per app, so two apps in one
 process do not share counts):
 
-    slap_requests_total{endpoint, status}   HTTP requests answered
+    slap_requests_total{endpoint, status}   HTTP requests answered; status="disconnected"
+                                            for a client that hung up before its answer
+    slap_connection_timeouts_total{phase}   connections closed by a timeout: "head" (the
+                                            request's head not complete in time) or "body"
+                                            (its body not complete, the backstop of the
+                                            app's 408; connections.py)
     slap_request_seconds{endpoint}          latency histogram, request start to last byte
     slap_in_flight_requests                 requests being handled now
     slap_batch_size                         images per forward pass (histogram)
@@ -13,12 +18,16 @@ process do not share counts):
     slap_ready                              1 once the model is loaded and warmed up
 
 `MetricsMiddleware` measures every HTTP request (the endpoint label is the route, or
-"other", so a client cannot grow the label set) and counts the predictions accepted and
-answered, which the server logs when it stops.
+"other", so a client cannot grow the label set) and counts the predictions accepted,
+answered and disconnected, which the server logs when it stops. A disconnect (the server
+told the app `http.disconnect` before the answer was complete, e.g. a client gone mid-body)
+is logged in one line and counted as status="disconnected", never as a 500: an error-rate
+alert on 5xx pages for the service's faults only.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 
 from prometheus_client import (
@@ -34,6 +43,9 @@ ENDPOINTS = ("/v1/predict", "/v1/task-obstacle", "/healthz", "/metrics")
 PREDICTIONS = ("/v1/predict", "/v1/task-obstacle")
 LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+DISCONNECTED = "disconnected"  # the status label of a request whose client hung up
+
+log = logging.getLogger("slapjax.serve")
 
 
 class Metrics:
@@ -73,6 +85,12 @@ class Metrics:
         self.cache_entries = Gauge(
             "slap_text_cache_entries", "task embeddings in the cache", registry=registry
         )
+        self.timeouts = Counter(
+            "slap_connection_timeouts",
+            "connections closed because a request's head or body did not arrive in time",
+            ["phase"],
+            registry=registry,
+        )
         self.ready = Gauge(
             "slap_ready", "1 once the model is loaded and warmed up", registry=registry
         )
@@ -90,6 +108,7 @@ class MetricsMiddleware:
         self.metrics = metrics
         self.accepted = 0  # prediction requests that reached the app (whatever the answer)
         self.answered = 0  # ... whose answer was handed, whole, to the server
+        self.disconnected = 0  # ... whose client hung up first
         self.in_flight = 0
 
     async def __call__(self, scope, receive, send):
@@ -99,7 +118,17 @@ class MetricsMiddleware:
         endpoint = path if path in ENDPOINTS else "other"
         prediction = endpoint in PREDICTIONS
         status = 500  # if the app fails before it answers
-        finished = False
+        finished = disconnected = False
+        received = 0
+
+        async def receive_and_watch():
+            nonlocal disconnected, received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+            elif message["type"] == "http.disconnect" and not finished:
+                disconnected = True
+            return message
 
         async def send_and_watch(message):
             nonlocal status, finished
@@ -114,10 +143,20 @@ class MetricsMiddleware:
         self.metrics.in_flight.inc()
         self.accepted += prediction
         try:
-            await self.app(scope, receive, send_and_watch)
+            await self.app(scope, receive_and_watch, send_and_watch)
         finally:
             self.in_flight -= 1
             self.metrics.in_flight.dec()
-            self.answered += prediction and finished
-            self.metrics.requests.labels(endpoint, str(status)).inc()
+            if disconnected:
+                self.disconnected += prediction
+                declared = dict(scope["headers"]).get(b"content-length", b"?").decode("latin-1")
+                host, port = scope.get("client") or ("?", "?")
+                log.info(
+                    "client %s:%s hung up before its answer: %s %s, %d of %s body bytes received",
+                    host, port, scope["method"], path, received, declared,
+                )  # fmt: skip
+            else:
+                self.answered += prediction and finished
+            label = DISCONNECTED if disconnected else str(status)
+            self.metrics.requests.labels(endpoint, label).inc()
             self.metrics.latency.labels(endpoint).observe(time.perf_counter() - start)
