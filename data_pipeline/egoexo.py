@@ -46,9 +46,10 @@ from pathlib import Path
 
 import av
 import numpy as np
+from PIL import Image
 
 from data_pipeline import egoexo_layout as layout
-from slapjax import geometry
+from slapjax import geometry, images
 
 # Image-up directions (camera-frame vectors) for `geometry.ego_frame`.
 UPRIGHT_IMAGE_UP = (0.0, -1.0, 0.0)
@@ -588,6 +589,19 @@ class RgbVideo:
                 f"corrupt video: decoding failed after {count} frames (the file ends "
                 f"{missing} bytes before its last box does: cut short)",
             )
+
+
+def frame_image(frame: av.VideoFrame) -> Image.Image:
+    """A decoded frame as an 8-bit RGB image, by the project's one rule (`slapjax.images`).
+
+    8-bit video is FFmpeg's conversion to rgb24, as it always was. Deeper video (10-bit
+    HEVC, 16-bit FFV1, ...) is converted to 16-bit RGB and its high byte kept, the rule of a
+    16-bit PNG, rather than to rgb24 directly, where swscale's rounding and dithering put
+    some pixels one level off the 8-bit original.
+    """
+    if max(c.bits for c in frame.format.components) <= 8:
+        return frame.to_image()
+    return Image.fromarray(images.rgb8(frame.to_ndarray(format="rgb48le")))
 
 
 # ---------------------------------------------------------------------------

@@ -119,7 +119,7 @@ def take_stream(
             pose = bool(has_pose[i])
             image = None
             if i % stride == 0:
-                image = np.asarray(clip_resize(frame.to_image(), image_size), np.uint8)
+                image = np.asarray(clip_resize(egoexo.frame_image(frame), image_size), np.uint8)
             yield events.Frame(
                 index=i,
                 time_s=t,

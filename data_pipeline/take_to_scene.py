@@ -268,7 +268,7 @@ def prepare_take(
             for i, frame in video.frames():
                 num_video += 1
                 if i < len(imaged) and imaged[i] and i % stride == 0:
-                    clip_resize(frame.to_image(), options.image_size).save(
+                    clip_resize(egoexo.frame_image(frame), options.image_size).save(
                         tmp / "frames" / f"{i:06d}.jpg", quality=95
                     )
         n = min(num_video, len(device_ns))

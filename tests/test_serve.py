@@ -8,7 +8,9 @@ The server runs as `python -m slapjax.export.serve` would, in a subprocess on a 
 
 import asyncio
 import base64
+import collections
 import concurrent.futures
+import contextlib
 import io
 import json
 import os
@@ -24,6 +26,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from image_fixture import png16, widened
 from PIL import Image
 from safetensors.torch import load_file, save_file
 from starlette.testclient import TestClient
@@ -31,7 +34,7 @@ from starlette.testclient import TestClient
 from slapjax import obstacles
 from slapjax.export import serve, writer
 from slapjax.export import torch_predictor as tp
-from slapjax.export.serving import answers
+from slapjax.export.serving import answers, inputs
 from slapjax.export.serving.app import Options, Service, create_app
 from slapjax.export.serving.batcher import Batcher, Overloaded, TextCache
 from slapjax.export.serving.inputs import RequestError
@@ -188,7 +191,8 @@ def metric(server, pattern) -> float:
 
 
 def served_predictions(server) -> float:
-    return metric(server, r'slap_requests_total\{endpoint="/v1/(predict|task-obstacle)"')
+    """Prediction requests answered (whatever the status; not those whose client hung up)."""
+    return metric(server, r'slap_requests_total\{endpoint="/v1/(predict|task-obstacle)",status="\d')
 
 
 # =============================================================================
@@ -310,6 +314,20 @@ def bad_json(what, status, pattern, **body):
     return bad(what, status, pattern, json={"image": GOOD_IMAGE, "tasks": ["a"], **body})
 
 
+def raw_json(tasks: str, extra: str = "") -> dict:
+    """A body whose `tasks` (and `extra` fields) are JSON text, which Python values cannot
+    always spell (a lone surrogate, deep nesting, a 5000-digit number)."""
+    text = f'{{"image": "{GOOD_IMAGE}", "tasks": {tasks}{extra}}}'
+    return dict(content=text.encode(), headers=JSON)
+
+
+def nested(depth: int) -> str:
+    return "[" * depth + "]" * depth
+
+
+NOT_UTF8 = '["caf\xe9"]'.encode("latin-1")  # "café" in Latin-1: not UTF-8
+
+
 BAD = [
     bad("body too large", 413, r"^body: 400002 bytes, at most 300000",
         content=b"{" + b" " * 400000 + b"}", headers=JSON),
@@ -354,6 +372,22 @@ BAD = [
         data={"tasks": '["a"]', "image": "abc"}, files={"tasks2": ("x", b"")}),
     bad("multipart, not a form", 400, r"^body: not a valid multipart form",
         content=b"garbage", headers={"content-type": "multipart/form-data; boundary=x"}),
+    # Issue 27: each of these was a 500.
+    bad("task a lone surrogate", 400,
+        r"^tasks\[1\]: not valid Unicode text \('\\ud800' at character 2: surrogates",
+        **raw_json('["a", "ab\\ud800"]')),
+    bad("task a lone low surrogate", 400, r"^tasks\[0\]: not valid Unicode text",
+        **raw_json('["\\udc80 wash"]')),
+    bad("JSON nested 17 deep", 400, r"^body: JSON nested deeper than 16 levels$",
+        **raw_json(nested(16))),
+    bad("JSON nested 100000 deep", 400, r"^body: JSON nested deeper than 16 levels$",
+        **raw_json(nested(100000))),
+    bad("a 5000-digit number", 400, r"^body: not valid JSON \(Exceeds the limit",
+        **raw_json('["a"]', ', "n": ' + "9" * 5000)),
+    bad("multipart, tasks not UTF-8", 400, r"^tasks: not valid UTF-8 text \(.*byte 0xe9",
+        data={"tasks": NOT_UTF8}, files={"image": ("k.png", png(32, 32))}),
+    bad("multipart, tasks nested", 400, r"^tasks: JSON nested deeper than 16 levels$",
+        data={"tasks": "[" * 40 + "]" * 40}, files={"image": ("k.png", png(32, 32))}),
 ]  # fmt: skip
 
 
@@ -367,7 +401,10 @@ def test_every_bad_request_gets_its_4xx_and_the_server_goes_on(
     assert post_json(server.http, GOOD_IMAGE, ["wash the dishes"]).status_code == 200
 
 
-@pytest.mark.parametrize("value", [-1, 0, 5.5, "2", True, float("nan"), float("inf")])
+@pytest.mark.parametrize(
+    "value",
+    [-1, 0, 5.5, "2", True, float("nan"), float("inf"), pytest.param(10**400, id="10**400")],
+)
 def test_a_bad_sigma_bound_gets_a_422(server, value):
     body = json.dumps({"image": GOOD_IMAGE, "tasks": ["a"], "sigma_bound": value})
     reply = server.http.post("/v1/task-obstacle", content=body, headers=JSON, timeout=60)
@@ -387,6 +424,273 @@ def test_other_routes_and_methods_answer_in_json(server):
     assert server.http.get("/nowhere").json() == {"error": "Not Found"}
     assert server.http.get("/healthz").status_code == 200
     assert metric(server, r'slap_requests_total\{endpoint="/v1/predict",status="422"\}') >= 10
+
+
+def test_a_16_bit_png_is_answered_as_its_8_bit_copy(server, predictor):
+    colour = image_array(40, 48, seed=50)
+    gray = colour[..., 0]
+    copies = {  # each is `colour` or `gray` once read by the rule (tests/test_images.py)
+        "16-bit gray, v * 257": (png16(gray.astype(np.uint16) * 257), gray),
+        "16-bit gray, noisy low byte": (png16(widened(gray, seed=1)), gray),
+        "16-bit colour": (png16(widened(colour, seed=2)), colour),
+    }
+    for name, (data, eight) in copies.items():
+        expected = regions_array(post_json(server.http, image_b64(encode(eight)), TASKS).json())
+        for reply in (
+            post_json(server.http, image_b64(data), TASKS),
+            server.http.post("/v1/predict", files={"image": ("k.png", data)},
+                             data={"tasks": json.dumps(TASKS)}),
+        ):  # fmt: skip
+            assert reply.status_code == 200, (name, reply.text)
+            for got, want in zip(regions_array(reply.json()), expected, strict=True):
+                np.testing.assert_allclose(got, want, rtol=0, atol=1e-3, err_msg=name)
+    # And not the all-white image's answer, which is what clipping gave.
+    white = image_b64(encode(np.full((40, 48, 3), 255, np.uint8)))
+    white = regions_array(post_json(server.http, white, TASKS).json())
+    assert np.abs(white[0] - expected[0]).max() > 1e-3
+
+
+def test_an_image_mode_with_no_safe_reading_is_a_415_naming_it(monkeypatch, tmp_path):
+    # No JPEG or PNG decodes to such a mode; a float TIFF does, if the service took TIFFs.
+    monkeypatch.setattr(inputs, "IMAGE_FORMATS", ("JPEG", "PNG", "TIFF"))
+    Image.fromarray(np.linspace(0, 3, 32 * 32, dtype=np.float32).reshape(32, 32)).save(
+        tmp_path / "f.tiff"
+    )
+    with pytest.raises(RequestError, match=r"^image: mode 'F': float pixels from 0 to 3, "
+                       r"outside \[0, 1\]; no safe 8-bit scaling") as refused:  # fmt: skip
+        inputs.decode_image((tmp_path / "f.tiff").read_bytes(), inputs.Limits())
+    assert refused.value.status == 415
+
+
+def raw_request(server, body_part: bytes, length: int, path="/v1/predict") -> socket.socket:
+    """A connection that sent a request's head (content-length `length`) and `body_part`."""
+    host, port = server.url.removeprefix("http://").split(":")
+    conn = socket.create_connection((host, int(port)), timeout=60)
+    head = f"POST {path} HTTP/1.1\r\nhost: {host}\r\ncontent-type: application/json\r\n"
+    conn.sendall(f"{head}content-length: {length}\r\n\r\n".encode() + body_part)
+    return conn
+
+
+def test_a_client_gone_mid_body_is_one_line_and_no_500(server):
+    pattern = r'slap_requests_total\{endpoint="/v1/predict",status="%s"\}'
+    gone, errors = metric(server, pattern % "disconnected"), metric(server, pattern % "500")
+    log_before = len(server.text())
+    body = json.dumps({"image": GOOD_IMAGE, "tasks": ["a"]}).encode()
+    for _ in range(3):
+        conn = raw_request(server, body[:100], len(body))
+        time.sleep(0.2)  # the server is reading the body
+        conn.close()
+    deadline = time.monotonic() + 30
+    while metric(server, pattern % "disconnected") < gone + 3:
+        assert time.monotonic() < deadline, server.text()[log_before:]
+        time.sleep(0.05)
+    assert metric(server, pattern % "500") == errors
+    log = server.text()[log_before:]
+    lines = re.findall(r".*hung up.*", log)
+    assert len(lines) == 3, log
+    assert re.search(r"client 127\.0\.0\.1:\d+ hung up before its answer: POST /v1/predict, "
+                     rf"100 of {len(body)} body bytes received$", lines[0]), lines  # fmt: skip
+    assert "Traceback" not in log and "ClientDisconnect" not in log, log
+    assert post_json(server.http, GOOD_IMAGE, ["wash the dishes"]).status_code == 200
+
+
+def mutations(rng: np.random.Generator, count: int):
+    """`count` requests, each a valid one mutated at random: (what, httpx keyword arguments)."""
+    image = png(36, 40, seed=60)
+    values = [None, True, -1, 0, 2.5, 1e308, 10**30, "", "x" * 200, "\u00e9\u4e2d\U0001f600",
+              "\x00\x01", [], {}, [[["a"]]], ["a"] * 70, {"tasks": ["a"]}]  # fmt: skip
+
+    def body():
+        fields = {"image": image_b64(image), "tasks": ["wash the dishes", "open fridge"]}
+        if rng.random() < 0.3:
+            fields["sigma_bound"] = 1.5
+        return fields
+
+    for _ in range(count):
+        kind = rng.integers(8)
+        fields = body()
+        if kind == 0:  # a field's value replaced
+            key = rng.choice(sorted(fields) + ["other"])
+            fields[key] = values[rng.integers(len(values))]
+            yield "field value", dict(json=fields)
+        elif kind == 1:  # a task replaced by random code points (surrogates included)
+            points = rng.integers(0, 0x110000, rng.integers(1, 20))
+            task = "".join(chr(int(p)) for p in points)
+            text = json.dumps({**fields, "tasks": [task]})  # \\u escapes: surrogates survive
+            yield "task text", dict(content=text.encode(), headers=JSON)
+        elif kind in (2, 3):  # bytes of the JSON body flipped, dropped, inserted, cut
+            data = bytearray(json.dumps(fields).encode())
+            for _ in range(rng.integers(1, 8)):
+                at = int(rng.integers(len(data)))
+                op = rng.integers(4)
+                if op == 0:
+                    data[at] = int(rng.integers(256))
+                elif op == 1:
+                    del data[at]
+                elif op == 2:
+                    data.insert(at, int(rng.choice(list(b'{}[]",:\\\x00\xff9e-'))))
+                else:
+                    data = data[:at]
+                    break
+            yield "body bytes", dict(content=bytes(data), headers=JSON)
+        elif kind == 4:  # bytes of the image file changed, then sent well-formed
+            data = bytearray(image)
+            for _ in range(rng.integers(1, 6)):
+                data[int(rng.integers(len(data)))] = int(rng.integers(256))
+            if rng.random() < 0.3:
+                data = data[: int(rng.integers(len(data)))]
+            yield "image bytes", dict(json={**fields, "image": image_b64(bytes(data))})
+        elif kind == 5:  # a multipart form, changed
+            data = {"tasks": json.dumps(fields["tasks"])}
+            files = {"image": ("k.png", image)}
+            change = rng.integers(4)
+            if change == 0:
+                data["tasks"] = bytes(rng.integers(0, 256, 12, dtype=np.uint8))
+            elif change == 1:
+                files = {"image": ("k.png", bytes(rng.integers(0, 256, 50, dtype=np.uint8)))}
+            elif change == 2:
+                data["tasks"] = "[" * int(rng.integers(1, 3000))
+            else:
+                data["sigma_bound"] = str(values[rng.integers(len(values))])
+            yield "multipart", dict(data=data, files=files)
+        elif kind == 6:  # a random content type, or none
+            types = ["text/plain", "application/json; charset=latin-1", "", "multipart/form-data",
+                     "application/x-www-form-urlencoded", "image/png"]  # fmt: skip
+            header = types[rng.integers(len(types))]
+            yield (
+                "content type",
+                dict(content=json.dumps(fields).encode(), headers={"content-type": header}),
+            )
+        else:  # nesting, or a body that is not an object
+            depth = int(rng.integers(1, 5000))
+            texts = [raw_json(nested(depth))["content"], b"[" * depth, b"null", b"1e999",
+                     json.dumps([fields]).encode()]  # fmt: skip
+            yield "nesting", dict(content=texts[rng.integers(len(texts))], headers=JSON)
+
+
+def test_fuzz_every_answer_is_200_or_4xx_and_the_server_goes_on(server, predictor):
+    rng = np.random.default_rng(27)
+    errors = metric(server, r'slap_requests_total\{endpoint="[^"]+",status="5\d\d"\}')
+    statuses = collections.Counter()
+    start = time.monotonic()
+    for what, request in mutations(rng, 300):
+        route = "/v1/task-obstacle" if rng.random() < 0.3 else "/v1/predict"
+        reply = server.http.post(route, **request)
+        statuses[reply.status_code] += 1
+        assert reply.status_code == 200 or 400 <= reply.status_code < 500, (what, reply.text)
+        assert reply.status_code == 200 or "error" in reply.json(), (what, reply.text)
+    assert statuses[200] > 10 and len(statuses) >= 4, statuses  # 200s and three kinds of 4xx
+    assert metric(server, r'slap_requests_total\{endpoint="[^"]+",status="5\d\d"\}') == errors
+    data = png(40, 40, seed=61)
+    mean, sigma = predictor.predict(decoded(data), TASKS)
+    reply = post_json(server.http, image_b64(data), TASKS)
+    assert reply.status_code == 200
+    got_mean, got_sigma = regions_array(reply.json())
+    np.testing.assert_allclose(got_mean, mean[0].numpy(), rtol=0, atol=ALONE)
+    assert time.monotonic() - start < 120
+
+
+# =============================================================================
+# Timeouts and the keep-alive limit (a server of this process, with short limits)
+# =============================================================================
+
+HEAD_S, BODY_S = 1.0, 1.5
+
+
+@pytest.fixture(scope="module")
+def strict(export):
+    """`python -m slapjax.export.serve`'s server, built by its flags, on a thread of this
+    process: a request's head within 1 s, its body within 1.5 s, 3 requests a connection."""
+    argv = ["--export", str(export), "--port", "0", "--max-batch", "1", "--log-level", "warning",
+            "--header-timeout-s", str(HEAD_S), "--body-timeout-s", str(BODY_S),
+            "--keep-alive-s", "2", "--max-requests-per-connection", "3"]  # fmt: skip
+    server = serve.make_server(serve.build_parser().parse_args(argv))
+    thread = threading.Thread(target=server.run, name="strict-server", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 120
+    while not server.started:
+        assert thread.is_alive() and time.monotonic() < deadline
+        time.sleep(0.02)
+    host, port = server.servers[0].sockets[0].getsockname()[:2]
+    server.url = f"http://{host}:{port}"
+    server.http = httpx.Client(base_url=server.url, timeout=60)
+    while server.http.get("/healthz").status_code != 200:
+        assert server.service.state == "loading" and time.monotonic() < deadline
+        time.sleep(0.05)
+    yield server
+    server.http.close()
+    server.should_exit = True
+    thread.join(timeout=60)
+
+
+def read_all(conn: socket.socket) -> tuple[bytes, float]:
+    """Everything the server sends until it closes the connection, and when it closed."""
+    start, got = time.monotonic(), b""
+    while chunk := conn.recv(1 << 16):
+        got += chunk
+    conn.close()
+    return got, time.monotonic() - start
+
+
+def test_a_slow_request_head_is_a_408_and_an_idle_connection_is_closed(strict):
+    timeouts = metric(strict, r'slap_connection_timeouts_total\{phase="head"\}')
+    host, port = strict.url.removeprefix("http://").split(":")
+    conn = socket.create_connection((host, int(port)), timeout=30)
+    conn.sendall(b"POST /v1/predict HTTP/1.1\r\nhost: x\r\ncontent-")  # and no more
+    reply, seconds = read_all(conn)
+    assert reply.startswith(b"HTTP/1.1 408 "), reply
+    assert json.loads(reply.split(b"\r\n\r\n", 1)[1]) == {
+        "error": "request head not complete within 1 s; the connection is closed"
+    }
+    assert HEAD_S - 0.1 < seconds < HEAD_S + 5
+    # A head sent a byte at a time gains nothing: the clock runs from its first byte.
+    conn = socket.create_connection((host, int(port)), timeout=30)
+    start = time.monotonic()
+    with contextlib.suppress(OSError):  # the server may close while we still write
+        for byte in b"GET /healthz HTTP/1.1\r\nhost: x\r\n\r\n":
+            conn.sendall(bytes([byte]))
+            time.sleep(0.1)
+    assert time.monotonic() - start < HEAD_S + 5  # closed well before the 3.6 s it needed
+    conn.close()
+    # A connection on which nothing is asked is closed, silently.
+    conn = socket.create_connection((host, int(port)), timeout=30)
+    assert read_all(conn)[0] == b""
+    assert metric(strict, r'slap_connection_timeouts_total\{phase="head"\}') == timeouts + 2
+    assert strict.http.get("/healthz").status_code == 200
+
+
+def test_a_slow_body_is_a_408_and_closes_its_connection(strict):
+    body = json.dumps({"image": GOOD_IMAGE, "tasks": ["a"]}).encode()
+    conn = raw_request(strict, body[:50], len(body))
+    reply, seconds = read_all(conn)
+    assert reply.startswith(b"HTTP/1.1 408 "), reply
+    assert b"connection: close" in reply.lower()
+    assert json.loads(reply.split(b"\r\n\r\n", 1)[1]) == {
+        "error": f"body: not received within 1.5 s (50 of {len(body)} bytes came); "
+        "the connection is closed"
+    }
+    assert BODY_S - 0.1 < seconds < BODY_S + 5
+    # A route that never reads its body (a 405 here) answers at once; the trickle that
+    # follows is cut off a second after the body's deadline.
+    conn = raw_request(strict, b"ab", 1000, path="/healthz")
+    start, reply = time.monotonic(), b""
+    with contextlib.suppress(OSError):
+        while chunk := conn.recv(1 << 16):
+            reply += chunk
+            conn.sendall(b"x")
+    conn.close()
+    assert reply.startswith(b"HTTP/1.1 405 ")
+    assert time.monotonic() - start < BODY_S + 5
+    assert metric(strict, r'slap_connection_timeouts_total\{phase="body"\}') >= 1
+    assert metric(strict, r'slap_requests_total\{endpoint="/v1/predict",status="408"\}') >= 1
+
+
+def test_a_connection_carries_at_most_max_requests(strict):
+    with httpx.Client(base_url=strict.url, timeout=30) as client:
+        replies = [client.get("/healthz") for _ in range(7)]
+    assert all(r.status_code == 200 for r in replies)
+    closes = [r.headers.get("connection") == "close" for r in replies]
+    assert closes == [False, False, True, False, False, True, False]
 
 
 def test_metrics_count_requests_batches_and_text_cache_hits(server):
@@ -587,6 +891,7 @@ def test_sigterm_during_a_burst_loses_no_accepted_request(server, predictor):
     mean, sigma = predictor.predict(decoded(data), tasks)
     image = image_b64(data)
     answered_before = served_predictions(server)
+    hung_up_before = metric(server, r'slap_requests_total\{endpoint="/v1/.*status="disconnected"')
     outcomes, lock, stop = [], threading.Lock(), threading.Event()
 
     # One request surely in flight at the signal: only half its body is sent before it.
@@ -646,10 +951,12 @@ def test_sigterm_during_a_burst_loses_no_accepted_request(server, predictor):
         np.testing.assert_allclose(got_sigma, sigma[0].numpy(), rtol=0, atol=BATCHED)
     log = server.text()
     found = re.search(r"stopped: (\d+) prediction request\(s\) accepted, (\d+) answered "
-                      r"\((\d+) in flight at the signal\)", log)  # fmt: skip
+                      r"\((\d+) in flight at the signal\), (\d+) client\(s\) hung up",
+                      log)  # fmt: skip
     assert found, log[-3000:]
-    accepted, answered, in_flight = (int(g) for g in found.groups())
-    assert accepted == answered, "an accepted request was not answered"
+    accepted, answered, in_flight, hung_up = (int(g) for g in found.groups())
+    assert hung_up == hung_up_before  # no client of this test hung up
+    assert accepted == answered + hung_up, "an accepted request was not answered"
     assert answered == answered_before + len(ok), "an answer did not reach its client"
     assert in_flight >= 1  # at least the slow request
     assert "JAX IMPORT ATTEMPTED" not in log and "JAX MODULES AT EXIT: []" in log

@@ -24,6 +24,8 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image
 
+from slapjax import images as images_lib
+
 CLIP_MEAN = (0.48145466, 0.4578275, 0.40821073)
 CLIP_STD = (0.26862954, 0.26130258, 0.27577711)
 
@@ -83,7 +85,8 @@ def preprocess_images(
     """
     out = []
     for image in _as_pil_list(images):
-        image = image.convert("RGB") if image.mode != "RGB" else image
+        if image.mode != "RGB":  # 16-bit and float too, by the project's one rule
+            image = Image.fromarray(images_lib.rgb8(image))
         array = np.asarray(_resize_shorter(image, image_size))
         array = _center_crop(array, image_size)
         array = (array.astype(np.float64) * (1 / 255)).astype(np.float32)

@@ -19,7 +19,9 @@ plots and writes exactly what it did before mixtures.
 Every bad input is one line on stderr and exit status 2, checked before the model loads
 where it can be, and nothing is written: an empty or blank --task (its number named), an
 --out or --json that cannot be written (a folder, under a file, an unknown plot format, no
-write permission), an image that cannot be read, a decompression bomb (more pixels than
+write permission), an image that cannot be read or whose mode has no safe 8-bit reading
+(`slapjax.images`: 16-bit and [0, 1] float images are scaled, others refused), a
+decompression bomb (more pixels than
 PIL.Image.MAX_IMAGE_PIXELS; PIL itself only warns below twice that, here it is refused
 before decoding), a --device this machine does not have, a broken export, and a region the
 model answers with NaN or infinity.
@@ -41,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slapjax import files
+from slapjax import files, images
 
 # Pixels, the shorter side: the service's default --min-image-side (serving.inputs.Limits).
 MIN_IMAGE_SIDE = 16
@@ -245,8 +247,10 @@ def read_image(path: str) -> np.ndarray:
                 f"{path}: {width}x{height} is too small; the shorter side must be at least "
                 f"{MIN_IMAGE_SIDE} pixels (small images are refused, not upsampled)"
             )
-        try:
-            return np.asarray(image.convert("RGB"))
+        try:  # the project's one rule for modes and bit depths (a 16-bit PNG is scaled)
+            return images.rgb8(image)
+        except images.UnsupportedImage as e:
+            raise InputError(f"{path}: {e}") from None
         except (OSError, ValueError, SyntaxError) as e:  # truncated or corrupted data
             raise InputError(f"{path}: cannot decode the image ({e})") from None
 

@@ -43,11 +43,24 @@ only while other requests are on their way, so a lone client waits for nobody. E
 keeps its own task list; every distinct task string of a batch runs the text tower at most
 once, then stays in a bounded LRU (`--text-cache` strings). `--max-batch 1` turns batching off.
 
-Limits (flags of the same names): body size (413), a body or image that cannot be read (400),
-another content type or image format (415), an image too small or too large, no tasks, too
-many tasks, a task string too long, a bad `sigma_bound`, an unknown field (422); 503 while
-loading and when the queue holds `--max-queue` jobs. Errors are `{"error": "<what and why>"}`.
-A request never stops the process: an unexpected error is a 500 and is logged.
+Limits (flags of the same names): body size (413), a body or image that cannot be read, JSON
+nested deeper than `--max-json-depth`, task text that is not valid Unicode (a lone surrogate)
+or a multipart field that is not UTF-8 (400), a body not received within `--body-timeout-s`
+(408, and the connection is closed), another content type or image format, or an image mode
+with no safe 8-bit reading (415; 16-bit PNGs are scaled, by `slapjax.images`, the rule of
+every image reader of the project), an image too small or too large, no tasks, too many
+tasks, a task string too long, a bad `sigma_bound`, an unknown field (422); 503 while loading
+and when the queue holds `--max-queue` jobs. Errors are `{"error": "<what and why>"}`. A
+request never stops the process, and a 500 is only ever the service's own fault (logged).
+
+Connections (`serving/connections.py`): a request's head must arrive within
+`--header-timeout-s` (10 s; then a 408 and the connection closes, or a silent close if
+nothing came), a body the app does not read is cut off a second after `--body-timeout-s`
+(30 s), an idle keep-alive connection closes after `--keep-alive-s` (5 s), and the answer to
+the `--max-requests-per-connection`-th request (1000) closes its connection. A client that
+hangs up before its answer (mid-body, say) is one log line and counted as
+`status="disconnected"` in /metrics, not as an error; timeouts are counted in
+`slap_connection_timeouts_total{phase}`.
 
 Shutdown: on SIGTERM (or Ctrl-C) the server stops accepting connections, `/healthz` turns
 503, every request already received is answered (up to `--graceful-timeout-s`), then the
@@ -160,6 +173,28 @@ def options_from_args(args: argparse.Namespace) -> Options:
     )
 
 
+def make_server(args: argparse.Namespace) -> Server:
+    """The app, its service and the uvicorn server, with the flags' connection limits."""
+    asgi_app, service = create_app(options_from_args(args))
+    protocol = connection_class(
+        header_timeout_s=args.header_timeout_s,
+        body_timeout_s=args.body_timeout_s,
+        max_requests=args.max_requests_per_connection,
+        on_timeout=service.metrics.timeouts,
+    )
+    config = uvicorn.Config(
+        asgi_app,
+        host=args.host,
+        port=args.port,
+        http=protocol,
+        log_level=args.log_level,
+        access_log=args.access_log,
+        timeout_keep_alive=args.keep_alive_s,
+        timeout_graceful_shutdown=args.graceful_timeout_s,
+    )
+    return Server(config, service)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -178,24 +213,8 @@ def main(argv=None) -> int:
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    asgi_app, service = create_app(options_from_args(args))
-    protocol = connection_class(
-        header_timeout_s=args.header_timeout_s,
-        body_timeout_s=args.body_timeout_s,
-        max_requests=args.max_requests_per_connection,
-        on_timeout=service.metrics.timeouts,
-    )
-    config = uvicorn.Config(
-        asgi_app,
-        host=args.host,
-        port=args.port,
-        http=protocol,
-        log_level=args.log_level,
-        access_log=args.access_log,
-        timeout_keep_alive=args.keep_alive_s,
-        timeout_graceful_shutdown=args.graceful_timeout_s,
-    )
-    server = Server(config, service)
+    server = make_server(args)
+    service = server.service
 
     # uvicorn raises the signal it stopped on again once it has shut down; with these handlers
     # in place that stops nothing more, and the process exits with its own code. (One that

@@ -12,17 +12,21 @@ Needs torch, transformers, safetensors, numpy and PIL, and for the text the trai
 tokenizer: `slapjax.clip.tokenizer` (plain Python on ftfy, regex and numpy, reading CLIP's BPE
 file from the installed open-clip-torch wheel), imported by name: `slapjax/clip/__init__.py`
 loads its modules lazily, so this imports the tokenizer alone and no JAX. Nothing else of
-slapjax is read, so a service can vendor the two files with the package files above them
-(slapjax/__init__.py, slapjax/clip/__init__.py, slapjax/clip/tokenizer.py and
-slapjax/export/__init__.py beside this one).
+slapjax is read but `slapjax.images` (numpy and PIL: how an image of any mode and bit depth
+becomes 8-bit RGB), so a service can vendor these files with the package files above them
+(slapjax/__init__.py, slapjax/images.py, slapjax/clip/__init__.py, slapjax/clip/tokenizer.py
+and slapjax/export/__init__.py beside this one).
 
 What it reproduces (the export's head.json and preprocess.json spell out the numbers):
 
-* images: RGB, resized with PIL bicubic so the shorter side is the model's size, centre
-  cropped to a square, /255 in float32, normalised with CLIP's mean and std. This is CLIP's
-  own preprocessing and the one `python -m data_pipeline prepare` used to cut the training
-  frames, which were stored already square at the model's size; an image already at that
-  size is not resampled at all, so it gives exactly the trainer's numbers.
+* images: 8-bit RGB (a path or PIL image of another mode or bit depth is read by
+  `slapjax.images.rgb8`: 16-bit scaled to its high byte, [0, 1] floats to round(v * 255),
+  others refused with `UnsupportedImage`), resized with PIL bicubic so the shorter side is
+  the model's size, centre cropped to a square, /255 in float32, normalised with CLIP's
+  mean and std. This is CLIP's own preprocessing and the one `python -m data_pipeline
+  prepare` used to cut the training frames, which were stored already square at the model's
+  size; an image already at that size is not resampled at all, so it gives exactly the
+  trainer's numbers.
 * text: tokenized by the trainer's tokenizer itself, so training and serving read the same
   ids: cleaned (ftfy, HTML entities, whitespace, lower case), CLIP BPE, start and end tokens
   (a literal "<|endoftext|>" in a task is text, not a special id), truncated to the context
@@ -71,6 +75,7 @@ import torch.nn.functional as F
 import transformers
 from PIL import Image
 
+from slapjax import images as slap_images
 from slapjax.clip import tokenizer as clip_tokenizer
 
 FORMAT = "slapjax-export"
@@ -374,9 +379,9 @@ def _read_images(images) -> list[tuple[np.ndarray, str | None]]:
     """Images in any accepted form -> (uint8 [H, W, 3] array, path or None) per image."""
     if isinstance(images, (str, Path)):
         with Image.open(images) as image:
-            return [(np.asarray(image.convert("RGB")), str(images))]
+            return [(slap_images.rgb8(image), str(images))]
     if isinstance(images, Image.Image):
-        return [(np.asarray(images.convert("RGB")), None)]
+        return [(slap_images.rgb8(images), None)]
     if isinstance(images, torch.Tensor):
         images = images.detach().cpu().numpy()
     if isinstance(images, np.ndarray):

@@ -296,7 +296,7 @@ def check_sigma_bound(value, limits: Limits, default: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise RequestError(422, f"sigma_bound: expected a number, got {value!r}")
     if isinstance(value, int) and abs(value) > 1 << 53:  # float() of a huge int overflows
-        value = math.copysign(math.inf, value)
+        value = math.inf if value > 0 else -math.inf
     if not math.isfinite(value) or not 0 < value <= limits.max_sigma_bound:
         raise RequestError(
             422, f"sigma_bound: {value!r} is out of range (0, {limits.max_sigma_bound}]"
