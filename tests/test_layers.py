@@ -59,6 +59,7 @@ CORE_MODULES = {
     "files",
     "fusion",
     "geometry",
+    "images",
     "lazy",
     "model",
     "optim",

@@ -6,6 +6,9 @@ The export is the session's one-step smoke run (tests/conftest.py); the broken
 exports are copies with their manifest rewritten, so only the deeper check can catch them.
 """
 
+import functools
+import io
+import json
 import os
 import re
 import shutil
@@ -17,6 +20,7 @@ import zlib
 import numpy as np
 import pytest
 import torch
+from image_fixture import png16, widened
 from PIL import Image
 from safetensors.torch import load_file, save_file
 
@@ -179,6 +183,11 @@ def inputs(smoke_run, overflowing, tmp_path_factory):
     (root / "warned.png").write_bytes(png_claiming(10000, 10000))
     (root / "truncated.png").write_bytes((root / "photo.png").read_bytes()[:200])
     (root / "notes.txt").write_text("not an image")
+    # Modes with no safe 8-bit reading (slapjax.images): floats past [0, 1], 32-bit integers.
+    Image.fromarray(np.linspace(0, 4, 60 * 80, dtype=np.float32).reshape(60, 80)).save(
+        root / "radiance.tiff"
+    )
+    Image.fromarray(photo[..., 0].astype(np.int32) * 1000).save(root / "counts.tiff")
     (root / "plots").mkdir()
     nan = edited_export(
         smoke_run, root / "nan_export", CLIP_WEIGHTS, "text_model.final_layer_norm.weight",
@@ -224,6 +233,11 @@ BAD = [
     bad("truncated image", dict(image="truncated.png"),
         r"^error: truncated\.png: cannot (read|decode) the image"),
     bad("not an image", dict(image="notes.txt"), r"^error: notes\.txt: cannot read the image"),
+    bad("float image past [0, 1]", dict(image="radiance.tiff"),
+        r"^error: radiance\.tiff: mode 'F': float pixels from 0 to 4, outside \[0, 1\]; no safe "
+        r"8-bit scaling"),
+    bad("32-bit integer image", dict(image="counts.tiff"),
+        r"^error: counts\.tiff: mode 'I': 32-bit integer pixels, whose range is unknown"),
     bad("missing image", dict(image="nowhere.png"),
         r"^error: nowhere\.png: cannot read the image"),
     bad("--out a folder", dict(out="plots"), r"^error: --out plots: is a folder"),
@@ -277,6 +291,47 @@ def test_the_good_input_still_plots(inputs):
     assert done.returncode == 0, done.stderr
     assert "'wash the dishes': stand" in done.stdout and (root / "plots/new/p.png").is_file()
     shutil.rmtree(root / "plots/new")
+
+
+def test_a_16_bit_png_predicts_as_its_8_bit_copy(inputs, smoke_predictor, tmp_path, monkeypatch):
+    """`predict` and the predictor read a 16-bit PNG as its 8-bit copy, not clipped to white."""
+    photo = np.random.default_rng(6).integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    gray = photo[..., 1]
+    files = {
+        "gray8.png": encode_png(gray),
+        "gray16.png": png16(widened(gray, seed=1)),
+        "colour8.png": encode_png(photo),
+        "colour16.png": png16(widened(photo, seed=2)),
+        "float.tiff": None,  # the 8-bit colour photo as [0, 1] floats, one channel
+    }
+    for name, data in files.items():
+        if data is not None:
+            (tmp_path / name).write_bytes(data)
+    Image.fromarray(gray.astype(np.float32) / 255).save(tmp_path / "float.tiff")
+    monkeypatch.chdir(tmp_path)
+
+    @functools.cache
+    def answer(name):  # `python -m slapjax predict --json`'s regions: [task, (x, y, z, sigma)]
+        json_path = tmp_path / f"{name}.json"
+        argv = predict(inputs, "--json", str(json_path), image=name, out=f"{name}_plot.png")
+        assert predict_cli.main(argv) == 0
+        regions = json.loads(json_path.read_text())["regions"]
+        return np.array([r["mean"] + [r["sigma"]] for r in regions])
+
+    for sixteen, eight in [("gray16.png", "gray8.png"), ("colour16.png", "colour8.png"),
+                           ("float.tiff", "gray8.png")]:  # fmt: skip
+        expected = answer(eight)
+        np.testing.assert_allclose(answer(sixteen), expected, rtol=0, atol=1e-3, err_msg=sixteen)
+        mean, sigma = smoke_predictor.predict(tmp_path / sixteen, TASKS)  # a path, read alike
+        np.testing.assert_allclose(mean[0].numpy(), expected[:, :3], rtol=0, atol=1e-3)
+    Image.fromarray(np.full((60, 80, 3), 255, np.uint8)).save(tmp_path / "white.png")
+    assert np.abs(answer("white.png") - answer("gray8.png")).max() > 1e-3  # clipping's answer
+
+
+def encode_png(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, format="PNG")
+    return buffer.getvalue()
 
 
 def test_a_plot_that_fails_to_write_is_one_line(inputs, monkeypatch, capsys):
