@@ -685,6 +685,40 @@ def test_a_slow_body_is_a_408_and_closes_its_connection(strict):
     assert metric(strict, r'slap_requests_total\{endpoint="/v1/predict",status="408"\}') >= 1
 
 
+def test_a_client_gone_while_its_batch_runs_is_counted_as_such(strict, monkeypatch):
+    pattern = r'slap_requests_total\{endpoint="/v1/predict",status="%s"\}'
+    gone, answered = metric(strict, pattern % "disconnected"), metric(strict, pattern % "200")
+    real, started = strict.service.predictor.predict_each, threading.Event()
+
+    def slow(*args, **kwargs):  # the forward pass takes a while: the client leaves meanwhile
+        started.set()
+        time.sleep(0.5)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(strict.service.predictor, "predict_each", slow)
+    body = json.dumps({"image": GOOD_IMAGE, "tasks": ["a"]}).encode()
+    conn = raw_request(strict, body, len(body))  # the whole request
+    assert started.wait(30)
+    conn.close()
+    deadline = time.monotonic() + 30
+    while metric(strict, pattern % "disconnected") < gone + 1:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert metric(strict, pattern % "200") == answered  # not counted as answered
+    monkeypatch.undo()
+    assert post_json(strict.http, GOOD_IMAGE, ["a"]).status_code == 200
+
+
+def test_bytes_that_are_not_http_get_a_json_400(strict):
+    host, port = strict.url.removeprefix("http://").split(":")
+    conn = socket.create_connection((host, int(port)), timeout=30)
+    conn.sendall(b"\x16\x03\x01 this is no HTTP\r\n\r\n")  # e.g. TLS spoken to plain HTTP
+    reply, _ = read_all(conn)
+    assert reply.startswith(b"HTTP/1.1 400 "), reply
+    error = json.loads(reply.split(b"\r\n\r\n", 1)[1])["error"]
+    assert error.startswith("not a valid HTTP request (Invalid HTTP request received.)"), error
+
+
 def test_a_connection_carries_at_most_max_requests(strict):
     with httpx.Client(base_url=strict.url, timeout=30) as client:
         replies = [client.get("/healthz") for _ in range(7)]

@@ -21,6 +21,9 @@ connection (and a file descriptor) for ever. Here:
   (uvicorn's `timeout_keep_alive`, the `--keep-alive-s` flag, bounds the idle time between).
 
 Each timeout is logged in one line and counted (`slap_connection_timeouts_total{phase}`).
+A client that hangs up before its answer is marked in its request's scope (`HUNG_UP`), so
+the metrics count it as a disconnect even when the app, busy computing, never hears of it;
+bytes that are not HTTP get uvicorn's 400, in the service's JSON shape.
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ import json
 import logging
 
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+from slapjax.export.serving.metrics import HUNG_UP
 
 log = logging.getLogger("slapjax.serve")
 
@@ -71,7 +76,15 @@ class Connection(HttpToolsProtocol):
 
     def connection_lost(self, exc) -> None:
         self._disarm()
+        if self.cycle is not None and not self.cycle.response_complete:
+            # The client hung up before its answer, perhaps while it was being computed (the
+            # app reads no more, so it would not hear of it): the metrics count it as such.
+            self.cycle.scope[HUNG_UP] = True
         super().connection_lost(exc)
+
+    def send_400_response(self, msg: str) -> None:
+        """Not HTTP at all (the parser gave up): a 400 in the service's JSON shape, closed."""
+        self._write(400, "Bad Request", f"not a valid HTTP request ({msg})")
 
     # The parser's callbacks: a request's head begins, ends; its body ends.
 
@@ -129,7 +142,7 @@ class Connection(HttpToolsProtocol):
                 self.transport.close()  # nothing was asked on it: an idle connection
                 return
             what = f"request head not complete within {self.header_timeout_s:g} s"
-            self._write_408(what)
+            self._write(408, "Request Timeout", f"{what}; the connection is closed")
         else:
             what = f"request body not complete within {self.body_timeout_s:g} s"
             if cycle is not None and not cycle.response_started:
@@ -140,9 +153,9 @@ class Connection(HttpToolsProtocol):
             self.on_timeout.labels(phase).inc()
         self.transport.close()
 
-    def _write_408(self, what: str) -> None:
-        body = json.dumps({"error": f"{what}; the connection is closed"}).encode()
-        self.transport.write(
-            b"HTTP/1.1 408 Request Timeout\r\ncontent-type: application/json\r\n"
-            b"content-length: %d\r\nconnection: close\r\n\r\n%s" % (len(body), body)
-        )
+    def _write(self, status: int, reason: str, error: str) -> None:
+        body = json.dumps({"error": error}).encode()
+        head = f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/json\r\n"
+        head += f"content-length: {len(body)}\r\nconnection: close\r\n\r\n"
+        self.transport.write(head.encode() + body)
+        self.transport.close()

@@ -20,8 +20,9 @@ process do not share counts):
 `MetricsMiddleware` measures every HTTP request (the endpoint label is the route, or
 "other", so a client cannot grow the label set) and counts the predictions accepted,
 answered and disconnected, which the server logs when it stops. A disconnect (the server
-told the app `http.disconnect` before the answer was complete, e.g. a client gone mid-body)
-is logged in one line and counted as status="disconnected", never as a 500: an error-rate
+told the app `http.disconnect` before the answer was complete, e.g. a client gone mid-body,
+or the connection marked the request's scope, e.g. a client gone while its batch ran) is
+logged in one line and counted as status="disconnected", never as a 500: an error-rate
 alert on 5xx pages for the service's faults only.
 """
 
@@ -44,6 +45,7 @@ PREDICTIONS = ("/v1/predict", "/v1/task-obstacle")
 LATENCY_BUCKETS = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0)
 BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
 DISCONNECTED = "disconnected"  # the status label of a request whose client hung up
+HUNG_UP = "slap.hung_up"  # the scope key connections.py sets when a client hangs up
 
 log = logging.getLogger("slapjax.serve")
 
@@ -147,6 +149,7 @@ class MetricsMiddleware:
         finally:
             self.in_flight -= 1
             self.metrics.in_flight.dec()
+            disconnected = disconnected or scope.get(HUNG_UP, False)
             if disconnected:
                 self.disconnected += prediction
                 declared = dict(scope["headers"]).get(b"content-length", b"?").decode("latin-1")
