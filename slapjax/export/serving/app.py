@@ -5,10 +5,11 @@
 The app answers from the moment it listens: the model loads on a background thread (torch
 and transformers are imported there, not when this module is), and until it has loaded and
 run a warm-up batch `/healthz` and both prediction routes answer 503. Every request-borne
-problem is a `RequestError` answered with its 4xx; a client that hangs up before its body
-has arrived is no error of ours either: it is logged in one line and counted in /metrics as
-status="disconnected" (metrics.py). Anything else a request triggers is a 500 naming the
-error (uvicorn logs its traceback), and the process goes on.
+problem is a `RequestError` answered with its 4xx; a client that hangs up before its answer
+(mid-body, or while its batch runs) is no error of ours either: it is logged in one line and
+counted in /metrics as status="disconnected" (metrics.py, connections.py). Anything else a
+request triggers is a 500 naming the error (uvicorn logs its traceback), and the process
+goes on.
 
 Task strings pass the predictor's own rule as well (`torch_predictor.check_tasks`: nothing
 left once cleaned, e.g. "&nbsp;", is a 422 naming `tasks[i]`). A region the model answers

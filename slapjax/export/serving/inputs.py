@@ -31,7 +31,6 @@ import struct
 
 import numpy as np
 from PIL import Image, UnidentifiedImageError
-from starlette.datastructures import FormData
 from starlette.formparsers import MultiPartParser
 from starlette.requests import Request
 
@@ -204,7 +203,8 @@ class _RawFieldParser(MultiPartParser):
 
     starlette decodes a text field as UTF-8 and, where that fails, silently as Latin-1; the
     service decodes it itself, strictly, so bytes that are not UTF-8 are refused as they are
-    in a JSON body.
+    in a JSON body. (It overrides one callback of starlette's parser and reads its current
+    part; tests/test_serve.py's multipart cases would notice a change there.)
     """
 
     def on_part_end(self) -> None:
@@ -221,7 +221,7 @@ async def _multipart_fields(request: Request, body: bytes, max_depth: int) -> di
 
     parser = _RawFieldParser(request.headers, replay(), max_files=1, max_fields=8)
     try:
-        form = FormData(await parser.parse())
+        form = await parser.parse()
     except Exception as e:  # starlette raises its own types for a malformed multipart body
         raise RequestError(400, f"body: not a valid multipart form ({e})") from None
     values = {}
