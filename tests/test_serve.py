@@ -513,10 +513,14 @@ def mutations(rng: np.random.Generator, count: int):
             key = rng.choice(sorted(fields) + ["other"])
             fields[key] = values[rng.integers(len(values))]
             yield "field value", dict(json=fields)
-        elif kind == 1:  # a task replaced by random code points (surrogates included)
-            points = rng.integers(0, 0x110000, rng.integers(1, 20))
-            task = "".join(chr(int(p)) for p in points)
-            text = json.dumps({**fields, "tasks": [task]})  # \\u escapes: surrogates survive
+        elif kind == 1:  # random code points (surrogates included) in or as a task
+            points = rng.integers(0, 0x110000, rng.integers(1, 6))
+            if rng.random() < 0.7:  # mostly surrogates: each new text costs a text-tower pass
+                points[0] = rng.integers(0xD800, 0xE000)
+            task = "".join(chr(int(p)) for p in rng.permutation(points))
+            if rng.random() < 0.5:
+                task = "wash the dishes" + task
+            text = json.dumps({**fields, "tasks": [task]})  # escaped: a surrogate survives
             yield "task text", dict(content=text.encode(), headers=JSON)
         elif kind in (2, 3):  # bytes of the JSON body flipped, dropped, inserted, cut
             data = bytearray(json.dumps(fields).encode())
