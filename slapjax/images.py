@@ -4,10 +4,11 @@
     array = images.rgb8(uint16_array)     # [H, W, 3] arrays too (video frames, rgb48)
 
 Every place an image enters uses it: the service (`serving.inputs.decode_image`),
-`python -m slapjax predict`, the torch predictor given a path or a PIL image, and the data
-pipeline's video frames (`data_pipeline.egoexo.frame_image`: prepare and the online stream).
-PIL's own `convert("RGB")` is right for 8-bit modes but clips a 16-bit grayscale image (mode
-"I;16") to white and cannot convert float ones, so deeper images are scaled here:
+`python -m slapjax predict`, the torch predictor given a path or a PIL image, CLIP's
+preprocessing of PIL images, and the data pipeline's video frames
+(`data_pipeline.egoexo.frame_image`: prepare and the online stream). PIL's own
+`convert("RGB")` is right for 8-bit modes but clips a 16-bit grayscale image (mode "I;16")
+to white and a [0, 1] float one ("F") to black, so deeper images are scaled here:
 
 * 8-bit modes ("1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr"): PIL's
   `convert("RGB")` (alpha is dropped, as before).
