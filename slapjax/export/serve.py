@@ -43,11 +43,24 @@ only while other requests are on their way, so a lone client waits for nobody. E
 keeps its own task list; every distinct task string of a batch runs the text tower at most
 once, then stays in a bounded LRU (`--text-cache` strings). `--max-batch 1` turns batching off.
 
-Limits (flags of the same names): body size (413), a body or image that cannot be read (400),
-another content type or image format (415), an image too small or too large, no tasks, too
-many tasks, a task string too long, a bad `sigma_bound`, an unknown field (422); 503 while
-loading and when the queue holds `--max-queue` jobs. Errors are `{"error": "<what and why>"}`.
-A request never stops the process: an unexpected error is a 500 and is logged.
+Limits (flags of the same names): body size (413), a body or image that cannot be read, JSON
+nested deeper than `--max-json-depth`, task text that is not valid Unicode (a lone surrogate)
+or a multipart field that is not UTF-8 (400), a body not received within `--body-timeout-s`
+(408, and the connection is closed), another content type or image format, or an image mode
+with no safe 8-bit reading (415; 16-bit PNGs are scaled, by `slapjax.images`, the rule of
+every image reader of the project), an image too small or too large, no tasks, too many
+tasks, a task string too long, a bad `sigma_bound`, an unknown field (422); 503 while loading
+and when the queue holds `--max-queue` jobs. Errors are `{"error": "<what and why>"}`. A
+request never stops the process, and a 500 is only ever the service's own fault (logged).
+
+Connections (`serving/connections.py`): a request's head must arrive within
+`--header-timeout-s` (10 s; then a 408 and the connection closes, or a silent close if
+nothing came), a body the app does not read is cut off a second after `--body-timeout-s`
+(30 s), an idle keep-alive connection closes after `--keep-alive-s` (5 s), and the answer to
+the `--max-requests-per-connection`-th request (1000) closes its connection. A client that
+hangs up before its answer (mid-body, say) is one log line and counted as
+`status="disconnected"` in /metrics, not as an error; timeouts are counted in
+`slap_connection_timeouts_total{phase}`.
 
 Shutdown: on SIGTERM (or Ctrl-C) the server stops accepting connections, `/healthz` turns
 503, every request already received is answered (up to `--graceful-timeout-s`), then the
@@ -75,6 +88,7 @@ from pathlib import Path
 import uvicorn
 
 from slapjax.export.serving.app import Options, Service, create_app
+from slapjax.export.serving.connections import connection_class
 from slapjax.export.serving.inputs import Limits
 
 log = logging.getLogger("slapjax.serve")
@@ -127,6 +141,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--graceful-timeout-s", type=int, default=30)
     parser.add_argument("--log-level", default="info")
     parser.add_argument("--access-log", action="store_true", help="log every request")
+    parser.add_argument(
+        "--header-timeout-s", type=float, default=10.0,
+        help="a request's head must arrive within this (then 408 and close); %(default)s",
+    )  # fmt: skip
+    parser.add_argument(
+        "--keep-alive-s", type=int, default=5,
+        help="an idle keep-alive connection is closed after this; %(default)s",
+    )  # fmt: skip
+    parser.add_argument(
+        "--max-requests-per-connection", type=int, default=1000,
+        help="the answer to the Nth request on one connection closes it; %(default)s",
+    )  # fmt: skip
     for f in dataclasses.fields(Limits):
         flag = f"--{f.name.replace('_', '-')}"
         parser.add_argument(flag, type=type(f.default), default=f.default, help="%(default)s")
@@ -147,30 +173,48 @@ def options_from_args(args: argparse.Namespace) -> Options:
     )
 
 
+def make_server(args: argparse.Namespace) -> Server:
+    """The app, its service and the uvicorn server, with the flags' connection limits."""
+    asgi_app, service = create_app(options_from_args(args))
+    protocol = connection_class(
+        header_timeout_s=args.header_timeout_s,
+        body_timeout_s=args.body_timeout_s,
+        max_requests=args.max_requests_per_connection,
+        on_timeout=service.metrics.timeouts,
+    )
+    config = uvicorn.Config(
+        asgi_app,
+        host=args.host,
+        port=args.port,
+        http=protocol,
+        log_level=args.log_level,
+        access_log=args.access_log,
+        timeout_keep_alive=args.keep_alive_s,
+        timeout_graceful_shutdown=args.graceful_timeout_s,
+    )
+    return Server(config, service)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("max_batch", "max_queue", "text_cache"):
+    for name in ("max_batch", "max_queue", "text_cache", "max_requests_per_connection",
+                 "max_json_depth", "keep_alive_s"):  # fmt: skip
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.max_wait_ms < 0 or args.threads < 0:
         parser.error("--max-wait-ms and --threads must be >= 0")
+    for name in ("header_timeout_s", "body_timeout_s"):
+        if not getattr(args, name) > 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0")
     if not Path(args.export).is_dir():
         print(f"error: {args.export}: export folder does not exist", file=sys.stderr)
         return 2
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
-    asgi_app, service = create_app(options_from_args(args))
-    config = uvicorn.Config(
-        asgi_app,
-        host=args.host,
-        port=args.port,
-        log_level=args.log_level,
-        access_log=args.access_log,
-        timeout_graceful_shutdown=args.graceful_timeout_s,
-    )
-    server = Server(config, service)
+    server = make_server(args)
+    service = server.service
 
     # uvicorn raises the signal it stopped on again once it has shut down; with these handlers
     # in place that stops nothing more, and the process exits with its own code. (One that
@@ -187,9 +231,10 @@ def main(argv=None) -> int:
     traffic = service.traffic
     signalled = server.in_flight_at_stop
     log.info(
-        "stopped: %d prediction request(s) accepted, %d answered%s",
+        "stopped: %d prediction request(s) accepted, %d answered%s, %d client(s) hung up",
         traffic.accepted, traffic.answered,
         "" if signalled is None else f" ({signalled} in flight at the signal)",
+        traffic.disconnected,
     )  # fmt: skip
     return server.exit_code
 
