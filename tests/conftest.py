@@ -8,6 +8,8 @@
 - `k3_run`: the same with `model.modes=3`, exported with `--workdir/--out`.
 - `tiny_run`: the tiny recipe of tests/run_fixture.py trained for its 5 steps (checkpoints at
   2, 4 and 5), for the checkpoint tests.
+- `online_world`: those takes prepared at 32 px, a random tiny run reading them and each take
+  as a stream (tests/online_fixture.py), for the online adapter's tests; per worker.
 - `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine
   (`egoexo_copy`, per test: a copy of them to break).
 
@@ -31,6 +33,7 @@ import pathlib
 import shutil
 
 import egoexo_fixture
+import online_fixture
 import pytest
 import run_fixture
 import scene_fixture
@@ -92,6 +95,12 @@ def tfds_dir(tmp_path_factory) -> pathlib.Path:
 def egoexo_root(tmp_path_factory) -> pathlib.Path:
     """tests/egoexo_fixture.py's two takes, pristine (`egoexo_fixture.truths()`: their truth)."""
     return shared_folder(tmp_path_factory, "egoexo", egoexo_fixture.build)
+
+
+@pytest.fixture(scope="session")
+def online_world(tmp_path_factory, egoexo_root) -> dict:
+    """`online_fixture.build_world` of the pristine takes, once per worker (it holds a `Run`)."""
+    return online_fixture.build_world(tmp_path_factory.mktemp("online"), egoexo_root)
 
 
 @pytest.fixture

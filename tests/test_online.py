@@ -15,50 +15,18 @@ import types
 import jax
 import numpy as np
 import pytest
-from run_fixture import tiny, write_run
+from online_fixture import MIN_STILL, SIZE, STRIDE, TAKES, small
 
-from data_pipeline import builder, prepare
-from data_pipeline.stream import take_stream
-from data_pipeline.take_to_scene import PrepareOptions
 from slapjax import config as cfg
 from slapjax.evaluators import online as online_section
 from slapjax.online import Adapter, AdapterConfig, TaskEvent, checkpoint, events
 from slapjax.online.stills import StillRule, TaskRegions
 from slapjax.run import Run
 
-STRIDE, MIN_STILL, SIZE = 2, 5, 32
-OPTIONS = PrepareOptions(image_size=SIZE, frame_stride=STRIDE, min_still_frames=MIN_STILL)
-TAKES = ("fixt_k1_1", "fixt_k1_2")
 
-
-def small(**changes) -> AdapterConfig:
-    base = dict(
-        steps_per_update=3,
-        final_steps=2,
-        batch_size=4,
-        replay_fraction=0.5,
-        replay_size=16,
-        min_still_frames=MIN_STILL,
-        frame_stride=STRIDE,
-        max_tasks=8,
-    )
-    return AdapterConfig(**{**base, **changes})
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory, egoexo_root):
-    root = tmp_path_factory.mktemp("online")
-    raw, prepared, tfds_dir = egoexo_root, root / "prepared", root / "tfds"
-    args = ["--root", str(raw), "--out", str(prepared), "--image-size", str(SIZE)]
-    args += ["--frame-stride", str(STRIDE), "--min-still-frames", str(MIN_STILL)]
-    assert prepare.main(args) == 0
-    assert builder.main(["--data", str(prepared), "--out", str(tfds_dir)]) == 0
-    config, clip_config, params = tiny(0)  # a random tiny model: the machinery
-    config.data.dir = str(tfds_dir)
-    workdir = write_run(root / "run", config, clip_config, {1: params})
-    run = Run.from_workdir(workdir)
-    streams = {t: list(take_stream(raw, t, SIZE, OPTIONS)) for t in TAKES}
-    return {"root": root, "raw": raw, "prepared": prepared, "run": run, "streams": streams}
+@pytest.fixture
+def world(online_world):
+    return online_world
 
 
 def scene(world, take) -> dict:

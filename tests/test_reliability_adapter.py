@@ -3,7 +3,7 @@
 Every damaged form of adapter.npz (truncated, empty, random bytes, another archive, a field
 missing) is one line naming the file; `adapt --resume` without a usable checkpoint says how
 to start over; a second `adapt` on one --out stops in one line. The world (generated takes,
-their dataset and a random tiny run) is tests/test_online.py's.
+their dataset and a random tiny run) is conftest's `online_world`.
 """
 
 from __future__ import annotations
@@ -14,14 +14,19 @@ import os
 
 import numpy as np
 import pytest
-from test_online import MIN_STILL, STRIDE, TAKES, small, world  # noqa: F401 (a fixture)
+from online_fixture import MIN_STILL, STRIDE, TAKES, small
 
 from slapjax import lock
 from slapjax.online import Adapter, checkpoint
 
 
 @pytest.fixture(scope="module")
-def saved(world, tmp_path_factory):  # noqa: F811
+def world(online_world):
+    return online_world
+
+
+@pytest.fixture(scope="module")
+def saved(world, tmp_path_factory):
     """A real adapter.npz of the world's run, and its bytes."""
     path = tmp_path_factory.mktemp("adapter") / "adapter.npz"
     with Adapter(world["run"], small()) as adapter:
@@ -62,7 +67,7 @@ def _npy(array) -> bytes:
     return buffer.getvalue()
 
 
-def test_every_damaged_checkpoint_is_one_line_naming_the_file(world, saved, tmp_path):  # noqa: F811
+def test_every_damaged_checkpoint_is_one_line_naming_the_file(world, saved, tmp_path):
     _, good = saved
     with Adapter(world["run"], small()) as adapter:
         before = [np.asarray(x) for x in _leaves(adapter)]
@@ -98,7 +103,7 @@ def lines(capsys) -> list[str]:
     return [x for x in err.splitlines() if x.startswith("error:")]
 
 
-def _adapt_argv(world, out):  # noqa: F811
+def _adapt_argv(world, out):
     return [
         "--workdir",
         str(world["run"].workdir),
@@ -120,7 +125,7 @@ def _adapt_argv(world, out):  # noqa: F811
 
 
 def test_resume_without_a_usable_checkpoint_says_how_to_start_over(
-    world,  # noqa: F811
+    world,
     saved,
     tmp_path,
     capsys,
@@ -145,7 +150,7 @@ def test_resume_without_a_usable_checkpoint_says_how_to_start_over(
     assert not (out / lock.LOCK).exists()
 
 
-def test_a_second_adapt_on_one_out_folder_stops_in_one_line(world, tmp_path, capsys):  # noqa: F811
+def test_a_second_adapt_on_one_out_folder_stops_in_one_line(world, tmp_path, capsys):
     from experiments.orchestrate import adapt
 
     out = tmp_path / "out"
