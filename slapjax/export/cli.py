@@ -2,12 +2,20 @@
 
     python -m slapjax export --exp smoke [--step 40]          # runs/smoke -> runs/smoke/export
     python -m slapjax export --workdir RUN --out FOLDER [--step N] [--no-verify]
+        [--format torch|onnx|both]
     make export EXP=smoke [STEP=40]
 
-The new folder is checked against the JAX model with the torch predictor before it replaces
-anything (skip with --no-verify); see `slapjax.export.writer`. The checkpoint is verified
-against its checksums first: a damaged newest step is named and the newest intact one
-exported; a damaged `--step` or frozen/ is one line of error.
+--format torch (the default) writes the PyTorch/transformers folder; onnx writes the ONNX
+graphs (onnx/image.onnx, onnx/text.onnx, made by PyTorch's ONNX exporter and checked with
+onnx.checker) instead of the torch weights, for onnxruntime (`python -m slapjax predict
+--backend onnxruntime`, `python -m slapjax.export.serve --backend onnxruntime`) or TensorRT;
+both writes both.
+
+The new folder is checked against the JAX model with the torch predictor (and, for onnx and
+both, with the onnxruntime predictor) before it replaces anything (skip with --no-verify);
+see `slapjax.export.writer`. The checkpoint is verified against its checksums first: a
+damaged newest step is named and the newest intact one exported; a damaged `--step` or
+frozen/ is one line of error.
 """
 
 from __future__ import annotations
@@ -32,7 +40,13 @@ def main(argv=None) -> int:
         "--no-verify",
         dest="verify",
         action="store_false",
-        help="skip the torch-vs-JAX check of the new folder",
+        help="skip the check of the new folder against JAX",
+    )
+    parser.add_argument(
+        "--format",
+        default="torch",
+        choices=("torch", "onnx", "both"),
+        help="torch: the PyTorch folder (default); onnx: the ONNX graphs; both",
     )
     args = parser.parse_args(argv)
     if args.workdir is None and args.exp is None:
@@ -47,7 +61,7 @@ def main(argv=None) -> int:
     transformers.utils.logging.disable_progress_bar()  # the weight-loading bar of the check
 
     try:
-        summary = writer.export_run(workdir, out, args.step, check=args.verify)
+        summary = writer.export_run(workdir, out, args.step, check=args.verify, format=args.format)
     except writer.ExportError as e:  # a damaged checkpoint included: the message names it
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -59,4 +73,8 @@ def main(argv=None) -> int:
         print(f"  {name:<28} {size / 1e6:10.3f} MB")
     if summary["max_abs_diff"] is not None:
         print("torch vs JAX, max |diff|: " + json.dumps(summary["max_abs_diff"]))
+    if summary.get("onnx_max_abs_diff") is not None:
+        print("onnxruntime vs JAX, max |diff|: " + json.dumps(summary["onnx_max_abs_diff"]))
+    if "onnx_exporter" in summary:
+        print("ONNX graphs by " + json.dumps(summary["onnx_exporter"]))
     return 0

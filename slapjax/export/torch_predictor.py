@@ -1,4 +1,3 @@
-# Over 500 lines: one self-contained file a service vendors, every check of the folder in it.
 """SLAP on PyTorch: load an export folder and predict task regions, with no JAX anywhere.
 
     predictor = SlapPredictor.from_export("runs/synthetic/export")        # device="cuda" too
@@ -11,10 +10,11 @@
 Needs torch, transformers, safetensors, numpy and PIL, and for the text the trainer's own
 tokenizer: `slapjax.clip.tokenizer` (plain Python on ftfy, regex and numpy, reading CLIP's BPE
 file from the installed open-clip-torch wheel), imported by name: `slapjax/clip/__init__.py`
-loads its modules lazily, so this imports the tokenizer alone and no JAX. Nothing else of
-slapjax is read, so a service can vendor the two files with the package files above them
-(slapjax/__init__.py, slapjax/clip/__init__.py, slapjax/clip/tokenizer.py and
-slapjax/export/__init__.py beside this one).
+loads its modules lazily, so this imports the tokenizer alone and no JAX. The folder's
+checks and the inputs' rules are `slapjax.export.export_folder` (numpy and PIL), which the
+ONNX predictor shares. Nothing else of slapjax is read, so a service can vendor this file with
+export_folder.py and the package files above them (slapjax/__init__.py,
+slapjax/clip/__init__.py, slapjax/clip/tokenizer.py and slapjax/export/__init__.py).
 
 What it reproduces (the export's head.json and preprocess.json spell out the numbers):
 
@@ -58,10 +58,6 @@ the task instead.
 
 from __future__ import annotations
 
-import functools
-import hashlib
-import json
-import math
 from collections.abc import MutableMapping, Sequence
 from pathlib import Path
 
@@ -69,121 +65,42 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import transformers
-from PIL import Image
 
 from slapjax.clip import tokenizer as clip_tokenizer
 
-FORMAT = "slapjax-export"
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-CLIP_DIR = "clip"
-HEAD_WEIGHTS = "head.safetensors"
-HEAD_JSON = "head.json"
-PREPROCESS_JSON = "preprocess.json"
-README = "README.md"
-# Every file the predictor reads; the manifest must list each with its size and sha256.
-REQUIRED_FILES = (
-    f"{CLIP_DIR}/config.json",
-    f"{CLIP_DIR}/model.safetensors",
-    f"{CLIP_DIR}/tokenizer.json",
-    f"{CLIP_DIR}/tokenizer_config.json",
-    HEAD_WEIGHTS,
+# The folder's names and checks, and the inputs' rules, shared with the ONNX predictor (numpy
+# and PIL only); imported by name here, so `tp.ExportError`, `tp.check_tasks`, ... stay.
+from slapjax.export.export_folder import (  # noqa: F401
+    CLIP_DIR,
+    FORMAT,
+    FORMAT_VERSION,
     HEAD_JSON,
+    HEAD_WEIGHTS,
+    MANIFEST,
+    MODE_LAYOUT,
     PREPROCESS_JSON,
+    README,
+    REQUIRED_FILES,
+    RESIZE_MODE,
+    ExportError,
+    NonFiniteError,
+    as_arrays,
+    check_export,
+    check_preprocess,
+    check_tasks,
+    clean_text,
+    field,
+    head_modes,
+    read_images,
+    read_json,
+    refuse_non_finite,
+    sha256_file,
+    sorted_modes,
+    square_crop,
+    task_grid,
 )
-# Shorter side to the model size with PIL bicubic, then a centre crop (CLIP's processor).
-RESIZE_MODE = "shortest_side_bicubic_center_crop"
+
 ACTIVATIONS = {"gelu_tanh": lambda x: F.gelu(x, approximate="tanh"), "gelu": F.gelu}
-# head.json of a mixture head (K > 1): its "mode_layout" must read exactly this.
-MODE_LAYOUT = (
-    "out(h).reshape(..., K, 5): [..., k, 0] logit, [..., k, 1:4] mean, [..., k, 4] raw sigma"
-)
-
-
-class ExportError(ValueError):
-    """An export folder is missing, incomplete or corrupted; the message names the file."""
-
-
-class NonFiniteError(RuntimeError):
-    """The model gave a NaN or infinite mean or sigma; `image` and `task` say for which pair."""
-
-    def __init__(self, message: str, image: str, task: str):
-        super().__init__(message)
-        self.image = image
-        self.task = task
-
-
-# =============================================================================
-# Reading and checking the folder
-# =============================================================================
-
-
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def read_json(folder: Path, name: str) -> dict:
-    path = folder / name
-    if not path.is_file():
-        raise ExportError(f"{path}: missing (not a complete slapjax export)")
-    try:
-        value = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ExportError(f"{path}: not valid JSON ({e})") from None
-    if not isinstance(value, dict):
-        raise ExportError(f"{path}: expected a JSON object, got {type(value).__name__}")
-    return value
-
-
-def field(spec: dict, key: str, kind, source: Path):
-    """spec[key], checked to be of `kind` (a type or tuple of types)."""
-    if key not in spec:
-        raise ExportError(f"{source}: missing field {key!r}")
-    value = spec[key]
-    # bool is an int to Python, never to a config reader.
-    if (isinstance(value, bool) and kind is not bool) or not isinstance(value, kind):
-        raise ExportError(f"{source}: field {key!r} has a bad value {value!r}")
-    return value
-
-
-def check_export(folder, verify_checksums: bool = True) -> dict:
-    """Checks `folder` against its manifest; returns the manifest. Raises ExportError."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise ExportError(f"{folder}: export folder does not exist")
-    manifest = read_json(folder, MANIFEST)
-    source = folder / MANIFEST
-    if manifest.get("format") != FORMAT:
-        raise ExportError(f"{source}: not a slapjax export (format {manifest.get('format')!r})")
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ExportError(
-            f"{source}: format_version {version!r}, this predictor reads {FORMAT_VERSION}"
-        )
-    files = field(manifest, "files", dict, source)
-    for name in REQUIRED_FILES:
-        path = folder / name
-        if name not in files:
-            raise ExportError(f"{source}: does not list {name}")
-        if not path.is_file():
-            raise ExportError(f"{path}: missing (not a complete slapjax export)")
-        entry = files[name]
-        if not isinstance(entry, dict):
-            raise ExportError(f"{source}: bad entry for {name}: {entry!r}")
-        size = path.stat().st_size
-        if size != entry.get("size"):
-            raise ExportError(
-                f"{path}: corrupted or incomplete ({size} bytes, the export wrote "
-                f"{entry.get('size')})"
-            )
-        if verify_checksums and sha256_file(path) != entry.get("sha256"):
-            raise ExportError(f"{path}: corrupted (sha256 differs from {MANIFEST})")
-    return manifest
-
 
 # =============================================================================
 # The head
@@ -250,21 +167,6 @@ def moment_match(weight, mean, sigma) -> tuple[torch.Tensor, torch.Tensor]:
     offset = mean[..., :2] - centre[..., None, :2]
     variance = (weight * (sigma**2 + 0.5 * (offset**2).sum(dim=-1))).sum(dim=-1)
     return centre, variance.sqrt()
-
-
-def head_modes(spec: dict, source: Path) -> int:
-    """K from head.json's "modes" (1 when absent: every export before mixtures); K > 1 also
-    needs its "mode_layout" to be `MODE_LAYOUT`, so another layout is refused, not misread."""
-    if "modes" not in spec:
-        return 1
-    modes = field(spec, "modes", int, source)
-    if modes < 1:
-        raise ExportError(f"{source}: field 'modes' must be >= 1, got {modes}")
-    if modes > 1 and field(spec, "mode_layout", str, source) != MODE_LAYOUT:
-        raise ExportError(
-            f"{source}: mode_layout {spec['mode_layout']!r}, this predictor reads {MODE_LAYOUT!r}"
-        )
-    return modes
 
 
 def check_finite(path: Path, name: str, value: torch.Tensor) -> None:
@@ -335,84 +237,6 @@ def load_head(folder: Path, spec: dict) -> AffordanceHead:
 
 
 # =============================================================================
-# Preprocessing
-# =============================================================================
-
-
-def clean_text(text: str) -> str:
-    """The trainer tokenizer's cleaning: ftfy, HTML entities twice, whitespace, lower case."""
-    return clip_tokenizer.clean(text)
-
-
-def check_tasks(tasks: Sequence[str], name: str = "tasks") -> list[str]:
-    """`tasks` as strings; ValueError naming `name[i]` for one that is empty once cleaned.
-
-    Empty means no text left for the tokenizer ("", spaces, "&nbsp;"): the tower would embed
-    the start and end tokens alone and the head would still answer a confident region.
-    """
-    tasks = [str(t) for t in tasks]
-    for i, task in enumerate(tasks):
-        if _is_blank(task):
-            raise ValueError(
-                f"{name}[{i}]: empty or only whitespace ({task!r}); a task must be some text"
-            )
-    return tasks
-
-
-@functools.lru_cache(maxsize=1 << 14)
-def _is_blank(text: str) -> bool:
-    # Cached: a service asks the same tasks again and again, and ftfy takes tens of us.
-    return not clean_text(text)
-
-
-def _as_arrays(images) -> list[np.ndarray]:
-    """Images in any accepted form -> list of uint8 [H, W, 3] arrays."""
-    return [array for array, _ in _read_images(images)]
-
-
-def _read_images(images) -> list[tuple[np.ndarray, str | None]]:
-    """Images in any accepted form -> (uint8 [H, W, 3] array, path or None) per image."""
-    if isinstance(images, (str, Path)):
-        with Image.open(images) as image:
-            return [(np.asarray(image.convert("RGB")), str(images))]
-    if isinstance(images, Image.Image):
-        return [(np.asarray(images.convert("RGB")), None)]
-    if isinstance(images, torch.Tensor):
-        images = images.detach().cpu().numpy()
-    if isinstance(images, np.ndarray):
-        if images.dtype != np.uint8 or images.ndim not in (3, 4) or images.shape[-1] != 3:
-            raise ValueError(
-                f"images must be uint8 [H, W, 3] or [B, H, W, 3], got {images.dtype} {images.shape}"
-            )
-        return [(images, None)] if images.ndim == 3 else [(a, None) for a in images]
-    if isinstance(images, Sequence) and len(images) > 0:
-        return [pair for image in images for pair in _read_images(image)]
-    raise TypeError(
-        "images must be a path, a PIL image, a uint8 array or tensor, or a non-empty list of "
-        f"those; got {type(images).__name__}"
-    )
-
-
-def square_crop(array: np.ndarray, size: int) -> np.ndarray:
-    """CLIP's resize (shorter side to `size`, PIL bicubic) and centre crop, in uint8.
-
-    An image already `size` x `size` comes back untouched.
-    """
-    height, width = array.shape[:2]
-    if (height, width) == (size, size):
-        return array
-    short, long = min(height, width), max(height, width)
-    new_long = int(size * long / short)
-    new_size = (size, new_long) if width <= height else (new_long, size)  # PIL: (w, h)
-    image = Image.fromarray(array)
-    if new_size != image.size:
-        image = image.resize(new_size, resample=Image.Resampling.BICUBIC)
-    array = np.asarray(image)
-    top, left = (array.shape[0] - size) // 2, (array.shape[1] - size) // 2
-    return array[top : top + size, left : left + size]
-
-
-# =============================================================================
 # The predictor
 # =============================================================================
 
@@ -461,7 +285,7 @@ class SlapPredictor:
         check_export(folder, verify_checksums=verify_checksums)
         head_spec = read_json(folder, HEAD_JSON)
         pre = read_json(folder, PREPROCESS_JSON)
-        _check_preprocess(pre, folder / PREPROCESS_JSON)
+        check_preprocess(pre, folder / PREPROCESS_JSON)
         head = load_head(folder, head_spec)
 
         clip_dir = folder / CLIP_DIR
@@ -505,8 +329,8 @@ class SlapPredictor:
     # ------------------------------------------------------------------ towers
 
     def pixels(self, images) -> torch.Tensor:
-        """Images (see `_as_arrays`) -> CLIP-normalised float32 [B, 3, S, S] on the device."""
-        arrays = [square_crop(a, self.image_size) for a in _as_arrays(images)]
+        """Images (see `as_arrays`) -> CLIP-normalised float32 [B, 3, S, S] on the device."""
+        arrays = [square_crop(a, self.image_size) for a in as_arrays(images)]
         x = torch.from_numpy(np.stack(arrays)).permute(0, 3, 1, 2).float() / 255.0
         return ((x - self._mean) / self._std).to(self.device)
 
@@ -562,8 +386,8 @@ class SlapPredictor:
 
     def _head_grid(self, images, tasks) -> tuple[torch.Tensor, ...]:
         """The head on the [B, T] grid of `predict` (its outputs, checked finite)."""
-        images = _read_images(images)
-        grid = _task_grid(tasks, len(images))
+        images = read_images(images)
+        grid = task_grid(tasks, len(images))
         e_v = self.image_embeddings([array for array, _ in images])
         flat = [t for row in grid for t in row]
         e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
@@ -640,7 +464,7 @@ class SlapPredictor:
         if any(not row for row in rows):
             raise ValueError("predict_each needs at least one task string for every image")
         rows = [check_tasks(row, f"task_lists[{b}]") for b, row in enumerate(rows)]
-        images = _read_images(images)
+        images = read_images(images)
         e_v = self.image_embeddings([array for array, _ in images])
         if len(rows) != len(e_v):
             raise ValueError(f"predict_each got {len(e_v)} images and {len(rows)} task lists")
@@ -681,12 +505,6 @@ def with_mode_axis(out: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
     return torch.ones_like(sigma)[..., None], mean[..., None, :], sigma[..., None]
 
 
-def sorted_modes(weight, mean, sigma) -> list[tuple[float, np.ndarray, float]]:
-    """One pair's modes (weight [K], mean [K, 3], sigma [K]) as tuples, heaviest first."""
-    order = np.argsort(-np.asarray(weight), kind="stable")
-    return [(float(weight[k]), np.asarray(mean[k]), float(sigma[k])) for k in order]
-
-
 def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None]) -> None:
     """NonFiniteError naming the first (image, task) pair with a region that is not finite.
 
@@ -723,43 +541,13 @@ def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None
     )
 
 
-def _task_grid(tasks, batch: int) -> list[list[str]]:
-    if isinstance(tasks, str):
-        tasks = [tasks]
-    tasks = list(tasks)
-    if not tasks:
-        raise ValueError("predict needs at least one task string")
-    if all(isinstance(t, str) for t in tasks):
-        return [check_tasks(tasks)] * batch
-    if len(tasks) != batch or any(isinstance(t, str) or not t for t in tasks):
-        raise ValueError(
-            f"tasks must be a list of strings or {batch} non-empty lists (one per image)"
-        )
-    rows = [check_tasks(row, f"tasks[{b}]") for b, row in enumerate(tasks)]
-    if len({len(r) for r in rows}) != 1:
-        raise ValueError(
-            f"every image needs the same number of tasks, got {[len(r) for r in rows]}"
-        )
-    return rows
-
-
-def _check_preprocess(pre: dict, source: Path) -> None:
-    size = field(pre, "image_size", int, source)
-    resize = field(pre, "resize", str, source)
-    if resize != RESIZE_MODE:
-        raise ExportError(f"{source}: resize {resize!r}, this predictor does {RESIZE_MODE!r}")
-    if size <= 0:
-        raise ExportError(f"{source}: field 'image_size' must be positive, got {size}")
-    for key in ("mean", "std"):
-        value = field(pre, key, list, source)
-        if len(value) != 3 or not all(
-            isinstance(v, (int, float)) and math.isfinite(v) for v in value
-        ):
-            raise ExportError(f"{source}: field {key!r} must be 3 numbers, got {value!r}")
-    if any(v <= 0 for v in pre["std"]):
-        raise ExportError(f"{source}: field 'std' must be positive, got {pre['std']!r}")
-    field(field(pre, "text", dict, source), "context_length", int, source)
-    embeddings = field(pre, "embeddings", dict, source)
-    if field(embeddings, "l2_normalize", bool, source) is not True:
-        raise ExportError(f"{source}: this predictor needs embeddings.l2_normalize = true")
-    field(embeddings, "eps", (int, float), source)
+def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None]) -> None:
+    """`export_folder.refuse_non_finite` after a check on the device: the outputs come to the
+    CPU only when some value is not finite (to name the first bad pair)."""
+    sigma = out[-1]
+    shape = tuple(sigma.shape[:2])
+    finite = torch.ones(shape, dtype=torch.bool, device=sigma.device)  # [B, T]
+    for value in out:
+        finite &= torch.isfinite(value).reshape(*shape, -1).all(dim=-1)
+    if not bool(finite.all()):
+        refuse_non_finite(tuple(value.cpu().numpy() for value in out), rows, paths)

@@ -10,6 +10,15 @@ model on random images and a few task strings (tolerance 1e-4 on embeddings, mea
 and sigma; for a mixture head every mode's weight, mean and sigma); a failed check leaves
 no folder.
 
+`format` ("torch", the default; "onnx"; "both") says what the folder holds: "torch" is the
+folder above, byte for byte what it always was; "onnx" adds onnx/image.onnx, onnx/text.onnx
+and onnx/onnx.json (`slapjax.export.export_onnx`: PyTorch's ONNX exporter run on the torch
+predictor's own modules, each graph checked with onnx.checker) and drops the torch weights
+(clip/, head.safetensors), so nothing is stored twice; "both" keeps both. Before the folder
+is renamed into place, the torch predictor is checked against JAX as above and, for "onnx"
+and "both", so is the onnxruntime predictor (`slapjax.export.onnx_predictor`), on the same
+images and tasks, to the same tolerance. The manifest of an ONNX folder lists its "formats".
+
 A mixture head (`model.modes` = K > 1) is written with `"modes": K` and `"mode_layout"`
 (`torch_predictor.MODE_LAYOUT`) in head.json and a K * 5-output `out` layer. A K = 1 head
 gets neither field and today's 4 outputs, so its folder is byte for byte what it was and
@@ -37,11 +46,14 @@ from slapjax import clip as clip_lib
 from slapjax import files as files_lib
 from slapjax import model as model_lib
 from slapjax.clip import tokenizer as clip_tokenizer
+from slapjax.export import export_folder
 from slapjax.export import torch_predictor as tp
 from slapjax.export.torch_predictor import ExportError
 from slapjax.run import Run, RunError
 
 VERIFY_TASKS = ("turn on the stove", "wash the dishes in the sink", "Open the fridge.")
+# --format -> the backends the folder holds (manifest.json's "formats").
+FORMATS = {"torch": ("torch",), "onnx": ("onnx",), "both": ("torch", "onnx")}
 
 
 # =============================================================================
@@ -229,12 +241,60 @@ the mixture's moment-matched single region.
 """
 
 
-def write_manifest(folder: Path) -> dict:
+README_ONNX = """
+## ONNX
+
+`onnx/image.onnx` (pixel_values [B, 3, S, S], task_embeddings [B, T, D] -> image_embeddings,
+then each task's region) and `onnx/text.onnx` (input_ids [N, context] -> text_embeddings),
+made by PyTorch's ONNX exporter from the modules above; `onnx/onnx.json` describes them.
+Read them with onnxruntime alone:
+
+```python
+from slapjax.export.onnx_predictor import OnnxPredictor  # numpy + onnxruntime, no torch
+predictor = OnnxPredictor.from_export(".")
+mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+```
+"""
+
+README_ONNX_ONLY = """
+Load it with onnxruntime alone (numpy and the trainer's tokenizer; no torch, no JAX):
+
+```python
+from slapjax.export.onnx_predictor import OnnxPredictor  # or vendor it with export_folder.py
+predictor = OnnxPredictor.from_export(".")
+mean, sigma = predictor.predict(images, ["turn on the stove", "wash the dishes"])
+```
+
+- `onnx/image.onnx`: pixel_values [B, 3, S, S] (preprocess.json) and task_embeddings
+  [B, T, D] (text.onnx's, one row of tasks per image) -> image_embeddings [B, D], then each
+  task's region: mean [B, T, 3] and sigma [B, T] (a mixture head: weight, mean and sigma
+  with a mode axis K). The trained vision tower E_V and the head A_theta.
+- `onnx/text.onnx`: input_ids [N, context] int64 (CLIP BPE as preprocess.json says) ->
+  text_embeddings [N, D]. The frozen text tower E_L.
+- `onnx/onnx.json`: the graphs' inputs, outputs, exporter and opset.
+- `head.json`, `preprocess.json`: the head's description and the preprocessing.
+- `manifest.json`: size and sha256 of every file the predictor reads.
+
+Outputs, per (image, task): `mean` [3], the head position of the person doing the task in
+the image's egocentric frame (origin at the camera, x forward, y left, z up; metres), and
+`sigma`, the ground-plane standard deviation of where they stand (metres).
+"""
+
+
+def write_manifest(folder: Path, formats: tuple[str, ...] = ("torch",)) -> dict:
+    """manifest.json: size and sha256 of every file the `formats`' backends read.
+
+    A torch-only folder's manifest has no "formats" (as before ONNX); others list them.
+    """
+    names = dict.fromkeys(name for f in formats for name in export_folder.BACKEND_FILES[f])
     files = {}
-    for name in tp.REQUIRED_FILES:
+    for name in names:
         path = folder / name
         files[name] = {"size": path.stat().st_size, "sha256": tp.sha256_file(path)}
-    manifest = {"format": tp.FORMAT, "format_version": tp.FORMAT_VERSION, "files": files}
+    manifest = {"format": tp.FORMAT, "format_version": tp.FORMAT_VERSION}
+    if tuple(formats) != ("torch",):
+        manifest["formats"] = list(formats)
+    manifest["files"] = files
     (folder / tp.MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
     return manifest
 
@@ -272,16 +332,31 @@ def jax_predictions(
 
 
 def verify(
-    folder: Path, params, clip_config, head, atol: float = 1e-4, modes: int = 1
+    folder: Path,
+    params,
+    clip_config,
+    head,
+    atol: float = 1e-4,
+    modes: int = 1,
+    backend: str = "torch",
+    reference: dict | None = None,
 ) -> dict[str, float]:
-    """Max |torch - JAX| on random images and VERIFY_TASKS; ExportError beyond `atol`.
+    """Max |predictor - JAX| on random images and VERIFY_TASKS; ExportError beyond `atol`.
 
-    A mixture head (`modes` > 1) is compared mode by mode: weight, mean and sigma.
+    `backend`: "torch" (`SlapPredictor`) or "onnx" (`OnnxPredictor`, onnxruntime). A mixture
+    head (`modes` > 1) is compared mode by mode: weight, mean and sigma. `reference`: the JAX
+    answers (`jax_predictions` on `check_images`), when already computed.
     """
-    size = clip_config.vision.image_size
-    images = np.random.default_rng(0).integers(0, 256, (3, size, size, 3), dtype=np.uint8)
-    ref = jax_predictions(params, clip_config, head, images, VERIFY_TASKS, modes=modes)
-    predictor = tp.SlapPredictor.from_export(folder)
+    images = check_images(clip_config)
+    ref = reference or jax_predictions(params, clip_config, head, images, VERIFY_TASKS, modes)
+    if backend == "torch":
+        predictor = tp.SlapPredictor.from_export(folder)
+        name = "the torch predictor"
+    else:
+        from slapjax.export import onnx_predictor
+
+        predictor = onnx_predictor.OnnxPredictor.from_export(folder)
+        name = "the onnxruntime predictor"
     if predictor.modes != modes:
         raise ExportError(f"{folder / tp.HEAD_JSON}: reads as {predictor.modes} modes, not {modes}")
     got = {
@@ -294,14 +369,24 @@ def verify(
         got["weight"], got["mean"], got["sigma"] = predictor.predict_modes(
             images, list(VERIFY_TASKS)
         )
-    diffs = {k: float(np.abs(got[k].cpu().numpy() - ref[k]).max()) for k in ref}
+    diffs = {k: float(np.abs(_numpy(got[k]) - ref[k]).max()) for k in ref}
     bad = {k: v for k, v in diffs.items() if not v <= atol}
     if bad:
         raise ExportError(
-            f"the torch predictor disagrees with JAX beyond {atol}: "
+            f"{name} disagrees with JAX beyond {atol}: "
             + ", ".join(f"{k} max |diff| {v:.3g}" for k, v in bad.items())
         )
     return diffs
+
+
+def check_images(clip_config) -> np.ndarray:
+    """The export's check images: 3 random uint8 images at the tower's size (seed 0)."""
+    size = clip_config.vision.image_size
+    return np.random.default_rng(0).integers(0, 256, (3, size, size, 3), dtype=np.uint8)
+
+
+def _numpy(value) -> np.ndarray:
+    return value.cpu().numpy() if hasattr(value, "cpu") else np.asarray(value)
 
 
 # =============================================================================
@@ -318,9 +403,20 @@ def _check_target(out: Path) -> None:
 
 
 def export_run(
-    workdir, out, step: int | None = None, *, check: bool = True, atol: float = 1e-4
+    workdir,
+    out,
+    step: int | None = None,
+    *,
+    check: bool = True,
+    atol: float = 1e-4,
+    format: str = "torch",
 ) -> dict:
-    """Writes the export of `workdir` (latest step by default) to `out`; returns a summary."""
+    """Writes the export of `workdir` (latest step by default) to `out`; returns a summary.
+
+    `format`: "torch", "onnx" or "both" (`FORMATS`; see the module docstring).
+    """
+    if format not in FORMATS:
+        raise ExportError(f"format {format!r}: choose one of {', '.join(FORMATS)}")
     workdir, out = Path(workdir).absolute(), Path(out).absolute()
     if not (workdir / checkpoints.CONFIG).is_file():
         raise ExportError(f"{workdir}: not a training run (no {checkpoints.CONFIG})")
@@ -337,16 +433,27 @@ def export_run(
         run = Run.from_workdir(str(workdir), step)
     except RunError as e:
         raise ExportError(str(e)) from None
-    return write_export(run, out, check=check, atol=atol, workdir=workdir)
+    return write_export(run, out, check=check, atol=atol, workdir=workdir, format=format)
 
 
-def write_export(run: Run, out, *, check: bool = True, atol: float = 1e-4, workdir=None) -> dict:
+def write_export(
+    run: Run,
+    out,
+    *,
+    check: bool = True,
+    atol: float = 1e-4,
+    workdir=None,
+    format: str = "torch",
+) -> dict:
     """Writes the export of a loaded `Run` to `out` (atomically, checked); returns a summary.
 
     `export_run` for a run folder; a Run built from parameters in memory (no folder, step
     None) is written the same way. `workdir`: the run folder head.json and README.md name
-    (default `run.workdir`, None for a Run from memory).
+    (default `run.workdir`, None for a Run from memory). `format`: "torch", "onnx" or "both".
     """
+    if format not in FORMATS:
+        raise ExportError(f"format {format!r}: choose one of {', '.join(FORMATS)}")
+    formats = FORMATS[format]
     out = Path(out).absolute()
     _check_target(out)
     config, clip_config, params = run.config, run.clip_config, run.params
@@ -391,8 +498,18 @@ def write_export(run: Run, out, *, check: bool = True, atol: float = 1e-4, workd
             )
         )
         write_manifest(tmp)
+        diffs = onnx_diffs = onnx_spec = reference = None
+        if check:
+            images = check_images(clip_config)
+            reference = jax_predictions(params, clip_config, head, images, VERIFY_TASKS, modes)
+            diffs = verify(tmp, params, clip_config, head, atol, modes, reference=reference)
+        if "onnx" in formats:
+            onnx_spec = _write_onnx(tmp, formats)
+            if check:
+                onnx_diffs = verify(
+                    tmp, params, clip_config, head, atol, modes, "onnx", reference=reference
+                )
         files_lib.open_permissions(tmp)
-        diffs = verify(tmp, params, clip_config, head, atol, modes) if check else None
         _replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -401,7 +518,33 @@ def write_export(run: Run, out, *, check: bool = True, atol: float = 1e-4, workd
         str(p.relative_to(out)): p.stat().st_size for p in sorted(out.rglob("*")) if p.is_file()
     }
     step = None if step is None else int(step)
-    return {"folder": str(out), "step": step, "files": files, "max_abs_diff": diffs}
+    summary = {"folder": str(out), "step": step, "files": files, "max_abs_diff": diffs}
+    if "onnx" in formats:
+        summary.update(
+            formats=list(formats),
+            onnx_max_abs_diff=onnx_diffs,
+            onnx_exporter={k: onnx_spec[k]["exporter"] for k in ("image", "text")},
+        )
+    return summary
+
+
+def _write_onnx(tmp: Path, formats: tuple[str, ...]) -> dict:
+    """The ONNX graphs from the torch predictor of the folder `tmp`, then its manifest again
+    (without the torch files when `formats` has no torch). Returns onnx.json's content."""
+    from slapjax.export import export_onnx
+
+    predictor = tp.SlapPredictor.from_export(tmp, verify_checksums=False)
+    spec = export_onnx.export_graphs(predictor, tmp / export_folder.ONNX_DIR)
+    del predictor
+    if "torch" not in formats:  # nothing stored twice: the graphs hold every weight
+        shutil.rmtree(tmp / tp.CLIP_DIR)
+        (tmp / tp.HEAD_WEIGHTS).unlink()
+        readme = tmp / tp.README
+        readme.write_text(readme.read_text().split("\n", 1)[0] + "\n" + README_ONNX_ONLY)
+    else:
+        (tmp / tp.README).write_text((tmp / tp.README).read_text() + README_ONNX)
+    write_manifest(tmp, formats)
+    return spec
 
 
 def _replace(tmp: Path, out: Path) -> None:
