@@ -316,7 +316,8 @@ def test_lazy_tables_and_literal_finder_calls_are_edges(tree_copy):
 _DATA_SIDE = ("jax", "flax", "grain", "tensorflow_datasets")
 # module -> top-level packages importing it must not load: `prepare --jobs` workers and the
 # Ego-Exo4D reader (numpy, PyAV), the stream a live adapter is fed from, the builder (TFDS
-# but no grain), the torch predictor and the service (torch, no JAX).
+# but no grain), the torch predictor and the service (torch, no JAX), the ONNX predictor (no
+# torch either) and the folder checks both predictors share (numpy and PIL).
 CLOSURE = {
     "data_pipeline.prepare": _DATA_SIDE,
     "data_pipeline.egoexo": _DATA_SIDE,
@@ -324,6 +325,9 @@ CLOSURE = {
     "data_pipeline.stream": _DATA_SIDE,
     "data_pipeline.builder": ("jax", "flax", "grain"),
     "slapjax.export.torch_predictor": ("jax",),
+    # The robot's predictor: onnxruntime and numpy, nothing of torch, transformers or JAX.
+    "slapjax.export.onnx_predictor": ("jax", "torch", "transformers"),
+    "slapjax.export.export_folder": ("jax", "torch", "transformers", "onnxruntime"),
     "slapjax.export.serving": ("jax",),  # the service's modules (a package: all of them)
 }
 

@@ -142,8 +142,7 @@ def check_export(folder, verify_checksums: bool = True, backend: str = "torch") 
                  "onnx": "--backend onnxruntime (slapjax.export.onnx_predictor)"}  # fmt: skip
         raise ExportError(
             f"{source}: this export holds the {' and '.join(formats)} format only, not "
-            f"{backend}; read it with {other[formats[0]]}, or export again with --format "
-            f"{'both' if formats else backend}"
+            f"{backend}; read it with {other[formats[0]]}, or export it again with --format both"
         )
     files = field(manifest, "files", dict, source)
     for name in BACKEND_FILES[backend]:

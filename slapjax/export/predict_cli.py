@@ -3,10 +3,12 @@
     python -m slapjax predict --export runs/smoke/export --image kitchen.jpg \\
         --task "turn on the stove" --task "wash the dishes" [--out plot.png] [--json a.json]
 
-Runs the torch predictor (no JAX), prints each task's region in the viewer's egocentric
-frame (x forward, y left, z up; metres) and writes a top-down plot around the viewer: the
-image as the model saw it (centre crop) beside the floor map with each task's mean and its
-1-sigma and 2-sigma circles. `--json FILE` also writes the answer as the service gives it:
+Runs the torch predictor (no JAX; `--backend onnxruntime`: the export's ONNX graphs in
+onnxruntime, no torch either, for a folder exported with --format onnx or both), prints
+each task's region in the viewer's egocentric frame (x forward, y left, z up; metres) and
+writes a top-down plot around the viewer: the image as the model saw it (centre crop) beside
+the floor map with each task's mean and its 1-sigma and 2-sigma circles. `--json FILE` also
+writes the answer as the service gives it:
 {"image", "export", "frame", "regions": [{"task", "mean": [x, y, z], "sigma"}, ...]}.
 
 A mixture export (head.json "modes": K > 1) has K weighted regions per task: each task's
@@ -45,6 +47,9 @@ from slapjax import files
 
 # Pixels, the shorter side: the service's default --min-image-side (serving.inputs.Limits).
 MIN_IMAGE_SIDE = 16
+
+
+BACKENDS = ("torch", "onnxruntime")
 
 
 class InputError(Exception):
@@ -168,6 +173,12 @@ def main(argv=None) -> int:
         "--json", default=None, help="also write the answer as JSON (the service's regions)"
     )
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cuda")
+    parser.add_argument(
+        "--backend",
+        default="torch",
+        choices=BACKENDS,
+        help="torch (the default) or onnxruntime (the export's onnx/ graphs)",
+    )
     args = parser.parse_args(argv)
     try:
         return predict(args)
@@ -177,10 +188,10 @@ def main(argv=None) -> int:
 
 
 def check_tasks(tasks: list[str]) -> None:
-    from slapjax.export import torch_predictor as tp
+    from slapjax.export import export_folder
 
     for i, task in enumerate(tasks, 1):
-        if not tp.clean_text(task):  # nothing left for the tokenizer: "", spaces, "&nbsp;"
+        if not export_folder.clean_text(task):  # no text left: "", spaces, "&nbsp;"
             raise InputError(
                 f"--task {i} of {len(tasks)}: empty or only whitespace ({task!r}); "
                 "give the task as text"
@@ -261,25 +272,15 @@ def predict(args) -> int:
         check_writable(Path(args.json), "--json")
     array = read_image(args.image)
 
-    import transformers
+    from slapjax.export import export_folder
 
-    from slapjax.export import torch_predictor as tp
-
-    try:
-        device = tp.resolve_device(args.device)
-    except ValueError as e:  # "device 'cuda': cuda is not available on this machine ..."
-        raise InputError(str(e)) from None
-    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar, in this CLI
-    try:
-        predictor = tp.SlapPredictor.from_export(args.export, device=device)
-    except (tp.ExportError, OSError) as e:  # OSError: also the tokenizer's BPE file missing
-        raise InputError(str(e)) from None
+    predictor = load_predictor(args.export, args.backend, args.device)
     try:
         if predictor.modes == 1:
-            output = tuple(t[0].cpu().numpy() for t in predictor.predict(array, args.task))
+            output = tuple(_numpy(t[0]) for t in predictor.predict(array, args.task))
         else:
-            output = tuple(t[0].cpu().numpy() for t in predictor.predict_modes(array, args.task))
-    except tp.NonFiniteError as e:  # nothing printed, nothing plotted
+            output = tuple(_numpy(t[0]) for t in predictor.predict_modes(array, args.task))
+    except export_folder.NonFiniteError as e:  # nothing printed, nothing plotted
         raise InputError(f"{args.image}: {e}") from None
     from slapjax.export.serving import answers
 
@@ -323,3 +324,36 @@ def predict(args) -> int:
             raise InputError(f"--json {args.json}: cannot write it ({e})") from None
         print(f"json: {args.json}")
     return 0
+
+
+def load_predictor(export: str, backend: str, device: str):
+    """The export's predictor for `backend`: torch's `SlapPredictor` or `OnnxPredictor`."""
+    from slapjax.export import export_folder
+
+    if backend == "onnxruntime":
+        from slapjax.export import onnx_predictor
+
+        try:
+            return onnx_predictor.OnnxPredictor.from_export(export, device=device)
+        except ValueError as e:  # ExportError, and a --device onnxruntime cannot run on
+            raise InputError(str(e)) from None
+        except OSError as e:  # the tokenizer's BPE file missing
+            raise InputError(str(e)) from None
+    import transformers
+
+    from slapjax.export import torch_predictor as tp
+
+    try:
+        device = tp.resolve_device(device)
+    except ValueError as e:  # "device 'cuda': cuda is not available on this machine ..."
+        raise InputError(str(e)) from None
+    transformers.utils.logging.disable_progress_bar()  # the weight-loading bar, in this CLI
+    try:
+        return tp.SlapPredictor.from_export(export, device=device)
+    except (export_folder.ExportError, OSError) as e:  # OSError: the tokenizer's BPE file
+        raise InputError(str(e)) from None
+
+
+def _numpy(value) -> np.ndarray:
+    """A torch tensor (any device) or a numpy array, as numpy."""
+    return value.cpu().numpy() if hasattr(value, "cpu") else np.asarray(value)

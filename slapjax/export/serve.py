@@ -2,6 +2,7 @@
 
     python -m slapjax.export.serve --export runs/synthetic/export \\
         [--host 127.0.0.1 --port 8080 --device cpu|cuda --max-batch 32 --max-wait-ms 5]
+        [--backend torch|onnxruntime]
     make serve EXPORT=runs/synthetic/export
 
     curl -s localhost:8080/v1/predict -H 'content-type: application/json' \\
@@ -59,8 +60,15 @@ number of tasks through one text cache, and drain on SIGTERM under its own rules
 FastAPI and uvicorn (the stack LitServe itself builds on) that is one small batcher
 (`serving/batcher.py`), with nothing hidden in a framework's worker processes.
 
-Needs torch, transformers, fastapi, uvicorn, python-multipart and prometheus-client
-(`pip install -e '.[torch,serve]'`); JAX is never imported (tests/test_serve.py checks it).
+Backends: `--backend torch` (the default) runs `torch_predictor.SlapPredictor`;
+`--backend onnxruntime` runs `onnx_predictor.OnnxPredictor` on an export made with `--format
+onnx` or `both` (no torch, no transformers imported). The routes, the answers (within 1e-4),
+the batching and the errors are the same; `/healthz` and `/metrics` (`slap_backend_info`)
+name the backend.
+
+Needs fastapi, uvicorn, python-multipart and prometheus-client, and torch and transformers
+(`pip install -e '.[torch,serve]'`) or onnxruntime (`'.[onnx,serve]'`); JAX is never
+imported (tests/test_serve.py checks it).
 """
 
 from __future__ import annotations
@@ -74,7 +82,7 @@ from pathlib import Path
 
 import uvicorn
 
-from slapjax.export.serving.app import Options, Service, create_app
+from slapjax.export.serving.app import BACKENDS, Options, Service, create_app
 from slapjax.export.serving.inputs import Limits
 
 log = logging.getLogger("slapjax.serve")
@@ -118,12 +126,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--export", required=True, help="export folder (python -m slapjax export)")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080, help="0: any free port (logged)")
+    parser.add_argument(
+        "--backend",
+        default="torch",
+        choices=BACKENDS,
+        help="torch (the default) or onnxruntime (an export made with --format onnx or both)",
+    )
     parser.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:1, ...")
     parser.add_argument("--max-batch", type=int, default=32, help="images per forward pass")
     parser.add_argument("--max-wait-ms", type=float, default=5.0, help="longest wait for a batch")
     parser.add_argument("--max-queue", type=int, default=1024, help="jobs waiting, then 503")
     parser.add_argument("--text-cache", type=int, default=4096, help="task embeddings kept")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    parser.add_argument(
+        "--threads", type=int, default=0, help="torch (onnxruntime) CPU threads (0: default)"
+    )
     parser.add_argument("--graceful-timeout-s", type=int, default=30)
     parser.add_argument("--log-level", default="info")
     parser.add_argument("--access-log", action="store_true", help="log every request")
@@ -137,6 +153,7 @@ def options_from_args(args: argparse.Namespace) -> Options:
     limits = Limits(**{f.name: getattr(args, f.name) for f in dataclasses.fields(Limits)})
     return Options(
         export=args.export,
+        backend=args.backend,
         device=args.device,
         max_batch=args.max_batch,
         max_wait_ms=args.max_wait_ms,

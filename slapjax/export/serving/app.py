@@ -3,8 +3,9 @@
     asgi_app, service = create_app(Options(export="runs/synthetic/export"))
 
 The app answers from the moment it listens: the model loads on a background thread (torch
-and transformers are imported there, not when this module is), and until it has loaded and
-run a warm-up batch `/healthz` and both prediction routes answer 503. Every request-borne
+and transformers, or onnxruntime with `Options.backend` "onnxruntime", are imported there,
+not when this module is), and until it has loaded and run a warm-up batch `/healthz` and
+both prediction routes answer 503. Every request-borne
 problem is a `RequestError` answered with its 4xx; anything else a request triggers is a 500
 naming the error (uvicorn logs its traceback), and the process goes on.
 
@@ -58,14 +59,18 @@ class Options:
     """Everything `python -m slapjax.export.serve` sets (its flags have the same names)."""
 
     export: str
+    backend: str = "torch"  # or "onnxruntime": the export's ONNX graphs (BACKENDS)
     device: str = "cpu"
     max_batch: int = 32
     max_wait_ms: float = 5.0
     max_queue: int = 1024
     text_cache: int = 4096
-    threads: int = 0  # torch intra-op threads; 0: torch's default
+    threads: int = 0  # torch's (or onnxruntime's) intra-op threads; 0: its default
     verify_checksums: bool = True
     limits: Limits = dataclasses.field(default_factory=Limits)
+
+
+BACKENDS = ("torch", "onnxruntime")
 
 
 class _NotYet(Exception):
@@ -97,24 +102,13 @@ class Service:
         """Loads the export and runs the warm-up (on its own thread); then `ready`."""
         try:
             start = time.perf_counter()
-            import torch
-            import transformers
+            from slapjax.export import export_folder
 
-            from slapjax.export import torch_predictor
-
-            transformers.utils.logging.disable_progress_bar()  # the weight-loading bar
-            if self.options.threads:
-                torch.set_num_threads(self.options.threads)
-            predictor = torch_predictor.SlapPredictor.from_export(
-                self.options.export,
-                device=self.options.device,
-                verify_checksums=self.options.verify_checksums,
-                text_cache=self.cache,
-            )
+            predictor = self._load_predictor()
             self.modes = predictor.modes  # head.json's "modes"; 1 without it
-            self.predictor, self.crop = predictor, torch_predictor.square_crop
-            self.check_tasks = torch_predictor.check_tasks
-            self.non_finite = torch_predictor.NonFiniteError
+            self.predictor, self.crop = predictor, export_folder.square_crop
+            self.check_tasks = export_folder.check_tasks
+            self.non_finite = export_folder.NonFiniteError
             loaded = time.perf_counter()
             # Warm-up: the first forward passes at the two batch sizes that matter (not
             # counted in the metrics; the cache is emptied after).
@@ -125,9 +119,9 @@ class Service:
             self.cache.reset()
             self.warmup_s = time.perf_counter() - loaded
             log.info(
-                "loaded %s in %.1f s (warm-up %.2f s), image size %d, %d mode(s), device %s",
-                self.options.export, loaded - start, self.warmup_s, size, self.modes,
-                self.options.device,
+                "loaded %s in %.1f s (warm-up %.2f s), image size %d, %d mode(s), backend %s, "
+                "device %s", self.options.export, loaded - start, self.warmup_s, size,
+                self.modes, self.options.backend, self.options.device,
             )  # fmt: skip
             if self.state == "loading":
                 self.state = "ready"
@@ -136,6 +130,37 @@ class Service:
             self.state, self.error = "failed", f"{type(e).__name__}: {e}"
             log.error("cannot serve %s: %s", self.options.export, self.error)
             self.on_failure()
+
+    def _load_predictor(self):
+        """The export's predictor for `options.backend` (torch or onnxruntime, imported here
+        on the loading thread), with the service's bounded text cache."""
+        options = self.options
+        if options.backend == "onnxruntime":
+            from slapjax.export import onnx_predictor
+
+            return onnx_predictor.OnnxPredictor.from_export(
+                options.export,
+                device=options.device,
+                verify_checksums=options.verify_checksums,
+                text_cache=self.cache,
+                threads=options.threads,
+            )
+        if options.backend != "torch":
+            raise ValueError(f"backend {options.backend!r}: choose one of {', '.join(BACKENDS)}")
+        import torch
+        import transformers
+
+        from slapjax.export import torch_predictor
+
+        transformers.utils.logging.disable_progress_bar()  # the weight-loading bar
+        if options.threads:
+            torch.set_num_threads(options.threads)
+        return torch_predictor.SlapPredictor.from_export(
+            options.export,
+            device=options.device,
+            verify_checksums=options.verify_checksums,
+            text_cache=self.cache,
+        )
 
     def drain(self) -> None:
         """SIGTERM: no longer ready (load balancers stop sending), in-flight work finishes."""
@@ -159,10 +184,7 @@ class Service:
         self.metrics.cache_hits.inc(self.cache.hits - hits)
         self.metrics.cache_misses.inc(self.cache.misses - misses)
         self.metrics.cache_entries.set(len(self.cache))
-        return [
-            out if isinstance(out, Exception) else tuple(t.float().cpu().numpy() for t in out)
-            for out in outputs
-        ]
+        return [out if isinstance(out, Exception) else tuple(map(_numpy, out)) for out in outputs]
 
     def _alone(self, image: np.ndarray, tasks: list[str]):
         try:
@@ -217,9 +239,17 @@ class Service:
         return self.crop(decode_image(data, self.options.limits), self.predictor.image_size)
 
 
+def _numpy(value) -> np.ndarray:
+    """A torch tensor (any device) or onnxruntime's numpy array, as float32 numpy."""
+    if hasattr(value, "cpu"):
+        return value.float().cpu().numpy()
+    return np.asarray(value, np.float32)
+
+
 def create_app(options: Options) -> tuple[MetricsMiddleware, Service]:
     """The ASGI app to serve (FastAPI inside the metrics middleware) and its Service."""
     metrics = Metrics()
+    metrics.backend.info({"backend": options.backend, "device": str(options.device)})
     service = Service(options, metrics)
 
     @contextlib.asynccontextmanager
@@ -257,6 +287,7 @@ def create_app(options: Options) -> tuple[MetricsMiddleware, Service]:
         if service.state == "ready":
             body.update(
                 export=options.export,
+                backend=options.backend,
                 device=options.device,
                 image_size=service.predictor.image_size,
                 modes=service.modes,

@@ -11,6 +11,7 @@ process do not share counts):
     slap_queue_depth                        jobs waiting for a batch
     slap_text_cache_hits_total, slap_text_cache_misses_total, slap_text_cache_entries
     slap_ready                              1 once the model is loaded and warmed up
+    slap_backend_info{backend, device}      1: the predictor's backend (torch, onnxruntime)
 
 `MetricsMiddleware` measures every HTTP request (the endpoint label is the route, or
 "other", so a client cannot grow the label set) and counts the predictions accepted and
@@ -27,6 +28,7 @@ from prometheus_client import (
     Counter,
     Gauge,
     Histogram,
+    Info,
     generate_latest,
 )
 
@@ -75,6 +77,9 @@ class Metrics:
         )
         self.ready = Gauge(
             "slap_ready", "1 once the model is loaded and warmed up", registry=registry
+        )
+        self.backend = Info(
+            "slap_backend", "the predictor's backend (torch or onnxruntime)", registry=registry
         )
 
     def render(self) -> tuple[bytes, str]:
