@@ -6,6 +6,9 @@
   `python -m slapjax export --exp smoke` (verified against JAX on the way);
   `smoke_predictor`: its export loaded by the torch predictor.
 - `k3_run`: the same with `model.modes=3`, exported with `--workdir/--out`.
+- `smoke_onnx`: `smoke_run`'s checkpoint exported again with `--format both` (the torch folder
+  and its ONNX graphs, each checked against JAX on the way); `k3_onnx`: `k3_run`'s with
+  `--format onnx` (the graphs alone).
 - `tiny_run`: the tiny recipe of tests/run_fixture.py trained for its 5 steps (checkpoints at
   2, 4 and 5), for the checkpoint tests.
 - `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine
@@ -165,6 +168,30 @@ def k3_run(tmp_path_factory, tfds_dir) -> dict:
     argv = ["--workdir", "runs/smoke", "--out", "export"]
     root = shared_folder(tmp_path_factory, "k3_run", lambda f: _one_step_run(f, config, argv))
     return dict(root=root, workdir=root / "runs" / "smoke", export=root / "export")
+
+
+def _onnx_export(folder, workdir, format):
+    cwd = os.getcwd()
+    os.chdir(folder)
+    try:
+        argv = ["--workdir", str(workdir), "--out", "export", "--format", format]
+        assert export_cli.main(argv) == 0
+    finally:
+        os.chdir(cwd)
+
+
+@pytest.fixture(scope="session")
+def smoke_onnx(tmp_path_factory, smoke_run) -> pathlib.Path:
+    """`smoke_run` exported with `--format both` (torch and ONNX): the export folder."""
+    build = lambda f: _onnx_export(f, smoke_run["workdir"], "both")
+    return shared_folder(tmp_path_factory, "smoke_onnx", build) / "export"
+
+
+@pytest.fixture(scope="session")
+def k3_onnx(tmp_path_factory, k3_run) -> pathlib.Path:
+    """`k3_run` exported with `--format onnx` (the ONNX graphs alone): the export folder."""
+    build = lambda f: _onnx_export(f, k3_run["workdir"], "onnx")
+    return shared_folder(tmp_path_factory, "k3_onnx", build) / "export"
 
 
 @pytest.fixture(scope="session")
