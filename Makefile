@@ -27,7 +27,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml Makefile
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[$(ACCEL_EXTRA)torch,serve,dev]'
+	$(BIN)/pip install --quiet -e '.[$(ACCEL_EXTRA)torch,onnx,serve,dev]'
 	$(BIN)/pip install --quiet --no-deps $(OPEN_CLIP)
 	touch $(STAMP)
 

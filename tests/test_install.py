@@ -23,8 +23,9 @@ def _install_commands(*args) -> subprocess.CompletedProcess:
 
 @pytest.mark.parametrize(
     "accel, extras",
-    [(None, "torch,serve,dev"), ("cpu", "torch,serve,dev"), ("cuda", "cuda,torch,serve,dev"),
-     ("tpu", "tpu,torch,serve,dev")],
+    [(None, "torch,onnx,serve,dev"), ("cpu", "torch,onnx,serve,dev"),
+     ("cuda", "cuda,torch,onnx,serve,dev"),
+     ("tpu", "tpu,torch,onnx,serve,dev")],
 )  # fmt: skip
 def test_each_accelerator_installs_its_extra(accel, extras):
     done = _install_commands(*([f"ACCEL={accel}"] if accel else []))
