@@ -161,6 +161,14 @@ REGISTRY = {
         in_make_bench=False,
         needs=("export",),
     ),
+    "backends": Benchmark(
+        "backends",
+        "On a robot: torch against onnxruntime, the predictor and the service",
+        {},
+        dict(calls=3, concurrency=[1, 2], requests=4, seconds=2.0, rounds=1, images=2),
+        in_make_bench=False,
+        needs=("export",),  # made with --format both
+    ),
 }
 
 

@@ -17,6 +17,9 @@ next, until `--requests` are answered or `--seconds` pass. Load on this shared m
 in bursts that only add time, so each setting keeps its best round (the highest throughput;
 for the direct call, the lowest mean time). Last, SIGTERM to both.
 
+`python -m benchmarks.backends` runs the same clients against the torch and the onnxruntime
+backends of the service in one run (`ServerProcess(..., backend=)`).
+
 Throughput is answered requests per second of wall time; latency is per request, as the
 client sees it. The servers and this client share the machine's cores (a robot's clients
 would not), so the figures to compare are the ratios measured in one run. Prints a table and
@@ -105,13 +108,21 @@ def direct_predictor(export: str, image: bytes, tasks: list[str], threads: int):
 class ServerProcess:
     """`python -m slapjax.export.serve` on a free 127.0.0.1 port, stopped with SIGTERM."""
 
-    def __init__(self, export: str, max_batch: int, max_wait_ms: float, threads: int, log_dir):
-        self.log_path = pathlib.Path(log_dir) / f"serve_max_batch_{max_batch}.log"
+    def __init__(
+        self,
+        export: str,
+        max_batch: int,
+        max_wait_ms: float,
+        threads: int,
+        log_dir,
+        backend: str = "torch",
+    ):
+        self.log_path = pathlib.Path(log_dir) / f"serve_{backend}_max_batch_{max_batch}.log"
         self.log = open(self.log_path, "w")
         command = [
             sys.executable, "-m", "slapjax.export.serve", "--export", export, "--port", "0",
             "--max-batch", str(max_batch), "--max-wait-ms", str(max_wait_ms),
-            "--threads", str(threads),
+            "--threads", str(threads), "--backend", backend,
         ]  # fmt: skip
         self.process = subprocess.Popen(
             command, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, env=os.environ.copy()

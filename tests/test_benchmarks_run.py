@@ -23,7 +23,7 @@ from slapjax.export import cli as export_cli
 
 @pytest.fixture(scope="module")
 def export(tmp_path_factory):
-    """A one-step smoke run's export: what `serve_load` loads."""
+    """A one-step smoke run's export with both formats: what `serve_load` and `backends` load."""
     root = tmp_path_factory.mktemp("bench_export")
     fake_scenes.write_scenes(root / "prepared")
     builder.build(root / "prepared", root / "tfds")
@@ -32,7 +32,8 @@ def export(tmp_path_factory):
     )
     workdir = root / "runs" / "smoke"
     train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
-    assert export_cli.main(["--workdir", str(workdir), "--out", str(root / "export")]) == 0
+    argv = ["--workdir", str(workdir), "--out", str(root / "export"), "--format", "both"]
+    assert export_cli.main(argv) == 0
     return root / "export"
 
 
