@@ -2,6 +2,11 @@
 every bad request gets its 4xx and the server goes on, /healthz waits for the warm-up,
 SIGTERM during a burst loses no accepted request, and JAX is never imported.
 
+The server tests run for both backends (`server` is parametrised): `--backend torch` on the
+smoke run's export and `--backend onnxruntime` on its `--format both` export (conftest's
+`smoke_onnx`), whose answers equal the torch predictor's within 1e-4 and which imports
+neither torch nor transformers.
+
 The server runs as `python -m slapjax.export.serve` would, in a subprocess on a free
 127.0.0.1 port, behind a prelude that refuses (and reports) any import of JAX.
 """
@@ -42,6 +47,8 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # same float32 rows go through GEMMs of other shapes, which MKL rounds differently (measured
 # up to 1.1e-6 m on this model, ~25 ulp after the head's LayerNorms): held to 1e-5 m.
 ALONE, BATCHED = 1e-6, 1e-5
+# onnxruntime's answers against the torch predictor's: two float32 programs (the issue: 1e-4).
+ONNX_VS_TORCH = 1e-4
 TASKS = ["turn on the stove", "Wash   the DISHES!!", "café’s knife &amp; fork", "open fridge"]
 # Small limits, so each is cheap to cross.
 LIMITS = ["--max-body-bytes", "300000", "--max-tasks", "8", "--max-task-chars", "100",
@@ -51,6 +58,8 @@ LIMITS = ["--max-body-bytes", "300000", "--max-tasks", "8", "--max-task-chars", 
 NO_JAX = """
 import atexit, sys
 BANNED = ("jax", "jaxlib", "flax", "optax", "orbax")
+if "onnxruntime" in sys.argv:  # --backend onnxruntime: no torch either
+    BANNED += ("torch", "transformers")
 class NoJax:  # every import of JAX is reported, then refused
     def find_spec(self, name, path=None, target=None):
         if name.split(".")[0] in BANNED:
@@ -133,11 +142,17 @@ class ServerProcess:
             self.http.close()
 
 
-@pytest.fixture(scope="module")
-def server(export, tmp_path_factory):
+@pytest.fixture(scope="module", params=["torch", "onnxruntime"])
+def server(request, export, tmp_path_factory):
+    backend = request.param
+    folder = export if backend == "torch" else request.getfixturevalue("smoke_onnx")
     # A long --max-wait-ms so that concurrent requests surely meet in one batch.
     log_path = tmp_path_factory.mktemp("server") / "serve.log"
-    proc = ServerProcess(export, log_path, "--max-batch", "32", "--max-wait-ms", "200", *LIMITS)
+    flags = ["--max-batch", "32", "--max-wait-ms", "200", "--backend", backend, *LIMITS]
+    proc = ServerProcess(folder, log_path, *flags)
+    proc.backend = backend
+    # Its answers against the torch predictor's: the same program, or onnxruntime's.
+    proc.atol = ALONE if backend == "torch" else ONNX_VS_TORCH
     proc.ready = proc.wait_ready()
     yield proc
     proc.stop()
@@ -206,6 +221,9 @@ def test_healthz_is_not_ready_before_the_warm_up(server):
     # Ready means loaded and warmed up; the log says so in that order.
     assert server.ready["status"] == "ready" and server.ready["warmup_seconds"] > 0
     assert server.ready["image_size"] == 32 and server.ready["modes"] == 1
+    assert server.ready["backend"] == server.backend
+    backend = f'slap_backend_info{{backend="{server.backend}",device="cpu"}}'
+    assert metric(server, re.escape(backend)) == 1
     log = server.text()
     assert log.index("serving on") < log.index("warm-up")
 
@@ -233,9 +251,10 @@ def test_predict_equals_the_predictor(server, predictor):
             assert [r["task"] for r in body["regions"]] == tasks
             assert all("modes" not in r for r in body["regions"])  # a one-mode export
             got_mean, got_sigma = regions_array(body)
-            np.testing.assert_allclose(got_mean, mean[0].numpy(), rtol=0, atol=ALONE)
-            np.testing.assert_allclose(got_sigma, sigma[0].numpy(), rtol=0, atol=ALONE)
-            np.testing.assert_array_equal(got_mean, mean[0].numpy())  # in fact, bit for bit
+            np.testing.assert_allclose(got_mean, mean[0].numpy(), rtol=0, atol=server.atol)
+            np.testing.assert_allclose(got_sigma, sigma[0].numpy(), rtol=0, atol=server.atol)
+            if server.backend == "torch":  # in fact, bit for bit
+                np.testing.assert_array_equal(got_mean, mean[0].numpy())
 
 
 def test_task_obstacle_is_algorithm_1(server, predictor):
@@ -247,8 +266,10 @@ def test_task_obstacle_is_algorithm_1(server, predictor):
         body = reply.json()
         expected = obstacles.task_obstacle(mean[0].numpy(), sigma[0].numpy(), sigma_bound=bound)
         assert body["sigma_bound"] == bound and body["frame"] == answers.FRAME
-        np.testing.assert_allclose(np.array(body["polygon"]), expected.hull, rtol=0, atol=ALONE)
-        assert body["area"] == pytest.approx(expected.area, abs=1e-6)
+        polygon = np.array(body["polygon"])
+        np.testing.assert_allclose(polygon, expected.hull, rtol=0, atol=server.atol)
+        # The area moves by about the hull's perimeter (a few metres) times the error.
+        assert body["area"] == pytest.approx(expected.area, abs=1e-6 + 10 * server.atol)
         assert [r["task"] for r in body["regions"]] == tasks
     form = dict(data={"tasks": json.dumps(tasks), "sigma_bound": "1.5"}, timeout=60)
     reply = server.http.post("/v1/task-obstacle", files={"image": ("k.png", data)}, **form)
@@ -293,9 +314,20 @@ def test_batched_answers_equal_unbatched_ones(server):
 # =============================================================================
 
 
+class Chunks:
+    """A body sent in chunks (no content-length); iterable again, since every backend's server
+    is sent the same request (a generator would be spent after the first)."""
+
+    def __init__(self, size):
+        self.size = size
+
+    def __iter__(self):
+        for _ in range(self.size // 65536 + 1):
+            yield b"x" * 65536
+
+
 def chunks(size):
-    for _ in range(size // 65536 + 1):
-        yield b"x" * 65536
+    return Chunks(size)
 
 
 JSON = {"content-type": "application/json"}
@@ -640,10 +672,11 @@ def test_sigterm_during_a_burst_loses_no_accepted_request(server, predictor):
 
     ok = [o[1] for o in outcomes if o[0] == 200]
     assert {o[0] for o in outcomes} <= {200, "closed"}, [o for o in outcomes if o[0] != 200][:3]
+    atol = max(BATCHED, server.atol)
     for answer in ok:
         got_mean, got_sigma = regions_array(answer)
-        np.testing.assert_allclose(got_mean, mean[0].numpy(), rtol=0, atol=BATCHED)
-        np.testing.assert_allclose(got_sigma, sigma[0].numpy(), rtol=0, atol=BATCHED)
+        np.testing.assert_allclose(got_mean, mean[0].numpy(), rtol=0, atol=atol)
+        np.testing.assert_allclose(got_sigma, sigma[0].numpy(), rtol=0, atol=atol)
     log = server.text()
     found = re.search(r"stopped: (\d+) prediction request\(s\) accepted, (\d+) answered "
                       r"\((\d+) in flight at the signal\)", log)  # fmt: skip
