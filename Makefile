@@ -52,7 +52,7 @@ sweep: install
 	$(BIN)/python -m slapjax sweep --sweep $(SWEEP)
 
 export: install
-	$(BIN)/python -m slapjax export --exp $(EXP) $(if $(STEP),--step $(STEP))
+	$(BIN)/python -m slapjax export --exp $(EXP) $(if $(STEP),--step $(STEP)) $(if $(FORMAT),--format $(FORMAT))
 
 # `make navigate EXP=...`: the table (seen/unseen tasks x station/free starts, 1 and 4 views);
 # with MIX=RUN, a mixture run compared with EXP's on one setting (unseen tasks, station starts).
@@ -61,7 +61,7 @@ navigate: install
 
 serve: install
 	@test -n "$(EXPORT)" || { echo "usage: make serve EXPORT=<folder of make export>"; exit 2; }
-	$(BIN)/python -m slapjax.export.serve --export $(EXPORT)
+	$(BIN)/python -m slapjax.export.serve --export $(EXPORT) $(if $(BACKEND),--backend $(BACKEND))
 
 # Each benchmark in BENCH_PROCESSES fresh processes: its figures as median (min-max) over them.
 BENCH_PROCESSES ?= 3

@@ -24,7 +24,7 @@ COMMANDS = {
     ),
     "export": ("slapjax.export.cli", "export a run for the PyTorch service"),
     "predict": ("slapjax.export.predict_cli", "predict a task region from an image with an export"),
-    "serve": ("slapjax.export.serve", "serve an export over HTTP (PyTorch only, no JAX)"),
+    "serve": ("slapjax.export.serve", "serve an export over HTTP (PyTorch or onnxruntime, no JAX)"),
     "navigate": (
         "slapjax.navigation.cli",
         "task-directed navigation episodes in the synthetic kitchens",

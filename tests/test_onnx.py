@@ -315,3 +315,35 @@ def test_predict_command_on_onnxruntime_answers_as_on_torch(k3, tmp_path, capsys
     capsys.readouterr()
     assert predict_cli.main([*torch_argv, "--backend", "onnxruntime"]) == 2
     assert "holds the torch format only, not onnx" in capsys.readouterr().err
+
+
+def test_the_torchscript_exporter_is_the_fallback(k1, tmp_path, monkeypatch):
+    import torch
+
+    from slapjax.export import export_onnx
+
+    folder = tmp_path / "fallback"
+    shutil.copytree(k1["export"], folder)
+    real = torch.onnx.export
+
+    def no_dynamo(*args, **kwargs):
+        if kwargs.get("dynamo", True):
+            raise RuntimeError("this model does not export with torch.export\n(detail)")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch.onnx, "export", no_dynamo)
+    spec = export_onnx.export_graphs(k1["torch"], folder / "onnx")
+    for name in ("image", "text"):
+        assert spec[name]["exporter"] == "torch.onnx.export(dynamo=False) (TorchScript)"
+        assert spec[name]["why_not_dynamo"] == (
+            "RuntimeError: this model does not export with torch.export"
+        )
+    assert json.loads((folder / "onnx" / "onnx.json").read_text()) == spec
+    writer.write_manifest(folder, ("torch", "onnx"))
+    fallback = OnnxPredictor.from_export(folder)
+    photos = images(fallback.image_size, 3, seed=16, shape=(40, 50))
+    lists = [TASKS[:1], TASKS, TASKS[1:3]]  # dynamic batch and task axes
+    for got, ref in zip(fallback.predict_each(photos, lists),
+                        k1["torch"].predict_each(photos, lists), strict=True):  # fmt: skip
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_allclose(a, b.numpy(), rtol=0, atol=PARITY)
