@@ -8,6 +8,7 @@ The exports are conftest's `smoke_onnx` (`--format both` of the one-step smoke r
 before it was renamed into place; here it is checked again, on other images and tasks.
 """
 
+import base64
 import json
 import os
 import shutil
@@ -347,3 +348,41 @@ def test_the_torchscript_exporter_is_the_fallback(k1, tmp_path, monkeypatch):
                         k1["torch"].predict_each(photos, lists), strict=True):  # fmt: skip
         for a, b in zip(got, ref, strict=True):
             np.testing.assert_allclose(a, b.numpy(), rtol=0, atol=PARITY)
+
+
+def test_the_onnxruntime_service_answers_every_mode_as_torch(k3):
+    import io
+    import time
+
+    from starlette.testclient import TestClient
+
+    from slapjax.export.serving.app import Options, create_app
+
+    array = images(32, 1, seed=17, shape=(40, 40))[0]
+    buffer = io.BytesIO()
+    Image.fromarray(array).save(buffer, format="PNG")
+    asgi_app, service = create_app(Options(export=str(k3["export"]), backend="onnxruntime"))
+    with TestClient(asgi_app) as client:
+        deadline = time.monotonic() + 120
+        while client.get("/healthz").status_code != 200:
+            assert service.state == "loading" and time.monotonic() < deadline, service.error
+            time.sleep(0.05)
+        health = client.get("/healthz").json()
+        assert health["backend"] == "onnxruntime" and health["modes"] == 3
+        assert 'slap_backend_info{backend="onnxruntime",device="cpu"} 1.0' in (
+            client.get("/metrics").text
+        )
+        body = {"image": base64.b64encode(buffer.getvalue()).decode(), "tasks": TASKS}
+        reply = client.post("/v1/predict", json=body)
+        assert reply.status_code == 200, reply.text
+        expected = k3["torch"].predict_mixture(array, TASKS)[0]
+        mean, sigma = k3["torch"].predict(array, TASKS)
+        for t, region in enumerate(reply.json()["regions"]):
+            assert region["task"] == TASKS[t]
+            np.testing.assert_allclose(region["mean"], mean[0, t].numpy(), rtol=0, atol=PARITY)
+            assert abs(region["sigma"] - float(sigma[0, t])) <= PARITY
+            for mode, (w, m, s) in zip(region["modes"], expected[t], strict=True):
+                assert abs(mode["weight"] - w) <= PARITY and abs(mode["sigma"] - s) <= PARITY
+                np.testing.assert_allclose(mode["mean"], m, rtol=0, atol=PARITY)
+        reply = client.post("/v1/predict", json={**body, "tasks": ["a", "&nbsp;"]})
+        assert reply.status_code == 422 and reply.json()["error"].startswith("tasks[1]: empty")
