@@ -2,7 +2,7 @@
 
     python -m benchmarks.serve_load --export runs/synthetic/export
         [--concurrency 1 8 32] [--requests 1000] [--seconds 10] [--rounds 3] [--tasks 4]
-        [--threads 1] [--out runs/serve_load]
+        [--threads 1] [--backend torch|onnxruntime] [--out runs/serve_load]
 
 Needs an export. The synthetic one: `make demo` (trains the synthetic recipe into
 runs/synthetic), then `make export EXP=synthetic` (writes runs/synthetic/export).
@@ -80,15 +80,23 @@ def make_images(size: int, count: int, seed: int = 0) -> list[bytes]:
 # =============================================================================
 
 
-def direct_predictor(export: str, image: bytes, tasks: list[str], threads: int):
-    """A function timing `repeats` direct `SlapPredictor.predict(image, tasks)` calls."""
-    import torch
+def direct_predictor(
+    export: str, image: bytes, tasks: list[str], threads: int, backend: str = "torch"
+):
+    """A function timing `repeats` direct `predict(image, tasks)` calls of the backend's
+    predictor (`SlapPredictor`, or `OnnxPredictor` for onnxruntime)."""
+    if backend == "onnxruntime":
+        from slapjax.export.onnx_predictor import OnnxPredictor
 
-    from slapjax.export.torch_predictor import SlapPredictor
+        predictor = OnnxPredictor.from_export(export, threads=threads)
+    else:
+        import torch
 
-    if threads:
-        torch.set_num_threads(threads)
-    predictor = SlapPredictor.from_export(export)
+        from slapjax.export.torch_predictor import SlapPredictor
+
+        if threads:
+            torch.set_num_threads(threads)
+        predictor = SlapPredictor.from_export(export)
     with Image.open(io.BytesIO(image)) as decoded:
         array = np.asarray(decoded.convert("RGB"))
     for _ in range(10):  # warm-up
@@ -272,7 +280,7 @@ def markdown(result: dict) -> str:
     lines = [
         f"Export `{result['export']}` ({result['image_size']} px, {result['tasks_per_request']} "
         f"tasks a request), {m['cores']} CPU cores ({m['cpu']}), "
-        f"torch threads {result['threads']}, "
+        f"{result.get('backend', 'torch')} threads {result['threads']}, "
         f"--max-wait-ms {result['max_wait_ms']:g}; best of {result['rounds']} rounds; "
         f"load average before, after: {load}.",
         "",
@@ -288,7 +296,7 @@ def markdown(result: dict) -> str:
         )
     direct = result["direct"]
     lines += [
-        f"| direct `SlapPredictor.predict` | - | {direct['calls']} | - | "
+        f"| direct `predict` ({result.get('backend', 'torch')}) | - | {direct['calls']} | - | "
         f"{direct['p50_ms']:.2f} | {direct['p99_ms']:.2f} | 1 |",
         "",
     ]
@@ -305,7 +313,7 @@ def markdown(result: dict) -> str:
 # What `main` takes by default: the settings of the figures in BENCHMARKS.md.
 DEFAULTS = dict(
     concurrency=[1, 8, 32], requests=1000, seconds=10.0, rounds=3, tasks=4, images=16,
-    threads=1, max_wait_ms=5.0, direct_calls=200,
+    threads=1, max_wait_ms=5.0, direct_calls=200, backend="torch",
 )  # fmt: skip
 
 
@@ -321,7 +329,11 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=d["rounds"], help="runs of each; best kept")
     parser.add_argument("--tasks", type=int, default=d["tasks"], help="task strings per request")
     parser.add_argument("--images", type=int, default=d["images"], help="distinct images sent")
-    parser.add_argument("--threads", type=int, default=d["threads"], help="torch threads")
+    parser.add_argument("--threads", type=int, default=d["threads"], help="intra-op threads")
+    parser.add_argument(
+        "--backend", default=d["backend"], choices=("torch", "onnxruntime"),
+        help="the servers' and the direct call's backend (onnxruntime: --format onnx|both)",
+    )  # fmt: skip
     parser.add_argument("--max-wait-ms", type=float, default=d["max_wait_ms"])
     parser.add_argument("--direct-calls", type=int, default=d["direct_calls"], help="per round")
     common.add_output_args(parser, out="runs/serve_load")
@@ -359,7 +371,9 @@ def run(export: str, **options) -> dict:
         for img, tasks in zip(images, task_lists, strict=True)
     ]
     load_before = common.loadavg()
-    direct_timed = direct_predictor(str(export), images[0], task_lists[0], args.threads)
+    direct_timed = direct_predictor(
+        str(export), images[0], task_lists[0], args.threads, args.backend
+    )
 
     # Both servers run for the whole test (an idle one costs nothing); every round times the
     # direct call and each setting once, so bursts of load on the shared machine hit all of
@@ -370,7 +384,7 @@ def run(export: str, **options) -> dict:
         try:
             for batching, max_batch in BATCHING.items():
                 servers[batching] = ServerProcess(
-                    str(export), max_batch, args.max_wait_ms, args.threads, logs
+                    str(export), max_batch, args.max_wait_ms, args.threads, logs, args.backend
                 )
                 check_answer(servers[batching].url, bodies[0], task_lists[0])
             for round_ in range(args.rounds):
@@ -411,6 +425,7 @@ def run(export: str, **options) -> dict:
         "image_size": size,
         "tasks_per_request": args.tasks,
         "threads": args.threads,
+        "backend": args.backend,
         "max_wait_ms": args.max_wait_ms,
         "rounds": args.rounds,
         "machine": common.machine(),
