@@ -539,8 +539,11 @@ def _write_onnx(tmp: Path, formats: tuple[str, ...]) -> dict:
     if "torch" not in formats:  # nothing stored twice: the graphs hold every weight
         shutil.rmtree(tmp / tp.CLIP_DIR)
         (tmp / tp.HEAD_WEIGHTS).unlink()
+        # The title and "From <workdir> at step N.", then the ONNX folder's own text.
         readme = tmp / tp.README
-        readme.write_text(readme.read_text().split("\n", 1)[0] + "\n" + README_ONNX_ONLY)
+        title, blank, source = readme.read_text().split("\n")[:3]
+        source = source.split(" Load it with PyTorch")[0]
+        readme.write_text("\n".join([title, blank, source]) + "\n" + README_ONNX_ONLY)
     else:
         (tmp / tp.README).write_text((tmp / tp.README).read_text() + README_ONNX)
     write_manifest(tmp, formats)
