@@ -74,7 +74,7 @@ BACKENDS = ("torch", "onnxruntime")
 
 
 class _NotYet(Exception):
-    """Stands for torch_predictor.NonFiniteError until the loading thread imports it."""
+    """Stands for export_folder.NonFiniteError until the loading thread imports it."""
 
 
 class Service:
@@ -86,9 +86,9 @@ class Service:
         self.state = "loading"
         self.error: str | None = None
         self.predictor = None
-        self.crop = None  # torch_predictor.square_crop, once imported
-        self.check_tasks = None  # torch_predictor.check_tasks, once imported
-        self.non_finite: type[Exception] = _NotYet  # then torch_predictor.NonFiniteError
+        self.crop = None  # export_folder.square_crop, once imported
+        self.check_tasks = None  # export_folder.check_tasks, once imported
+        self.non_finite: type[Exception] = _NotYet  # then export_folder.NonFiniteError
         self.modes = 1
         self.warmup_s: float | None = None
         self.cache = TextCache(options.text_cache)
