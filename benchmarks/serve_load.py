@@ -2,7 +2,7 @@
 
     python -m benchmarks.serve_load --export runs/synthetic/export
         [--concurrency 1 8 32] [--requests 1000] [--seconds 10] [--rounds 3] [--tasks 4]
-        [--threads 1] [--out runs/serve_load]
+        [--threads 1] [--backend torch|onnxruntime] [--out runs/serve_load]
 
 Needs an export. The synthetic one: `make demo` (trains the synthetic recipe into
 runs/synthetic), then `make export EXP=synthetic` (writes runs/synthetic/export).
@@ -16,6 +16,9 @@ keep-alive connections from this process, each waiting for its answer before sen
 next, until `--requests` are answered or `--seconds` pass. Load on this shared machine comes
 in bursts that only add time, so each setting keeps its best round (the highest throughput;
 for the direct call, the lowest mean time). Last, SIGTERM to both.
+
+`python -m benchmarks.backends` runs the same clients against the torch and the onnxruntime
+backends of the service in one run (`ServerProcess(..., backend=)`).
 
 Throughput is answered requests per second of wall time; latency is per request, as the
 client sees it. The servers and this client share the machine's cores (a robot's clients
@@ -77,15 +80,23 @@ def make_images(size: int, count: int, seed: int = 0) -> list[bytes]:
 # =============================================================================
 
 
-def direct_predictor(export: str, image: bytes, tasks: list[str], threads: int):
-    """A function timing `repeats` direct `SlapPredictor.predict(image, tasks)` calls."""
-    import torch
+def direct_predictor(
+    export: str, image: bytes, tasks: list[str], threads: int, backend: str = "torch"
+):
+    """A function timing `repeats` direct `predict(image, tasks)` calls of the backend's
+    predictor (`SlapPredictor`, or `OnnxPredictor` for onnxruntime)."""
+    if backend == "onnxruntime":
+        from slapjax.export.onnx_predictor import OnnxPredictor
 
-    from slapjax.export.torch_predictor import SlapPredictor
+        predictor = OnnxPredictor.from_export(export, threads=threads)
+    else:
+        import torch
 
-    if threads:
-        torch.set_num_threads(threads)
-    predictor = SlapPredictor.from_export(export)
+        from slapjax.export.torch_predictor import SlapPredictor
+
+        if threads:
+            torch.set_num_threads(threads)
+        predictor = SlapPredictor.from_export(export)
     with Image.open(io.BytesIO(image)) as decoded:
         array = np.asarray(decoded.convert("RGB"))
     for _ in range(10):  # warm-up
@@ -105,13 +116,21 @@ def direct_predictor(export: str, image: bytes, tasks: list[str], threads: int):
 class ServerProcess:
     """`python -m slapjax.export.serve` on a free 127.0.0.1 port, stopped with SIGTERM."""
 
-    def __init__(self, export: str, max_batch: int, max_wait_ms: float, threads: int, log_dir):
-        self.log_path = pathlib.Path(log_dir) / f"serve_max_batch_{max_batch}.log"
+    def __init__(
+        self,
+        export: str,
+        max_batch: int,
+        max_wait_ms: float,
+        threads: int,
+        log_dir,
+        backend: str = "torch",
+    ):
+        self.log_path = pathlib.Path(log_dir) / f"serve_{backend}_max_batch_{max_batch}.log"
         self.log = open(self.log_path, "w")
         command = [
             sys.executable, "-m", "slapjax.export.serve", "--export", export, "--port", "0",
             "--max-batch", str(max_batch), "--max-wait-ms", str(max_wait_ms),
-            "--threads", str(threads),
+            "--threads", str(threads), "--backend", backend,
         ]  # fmt: skip
         self.process = subprocess.Popen(
             command, cwd=REPO, stdout=self.log, stderr=subprocess.STDOUT, env=os.environ.copy()
@@ -261,7 +280,7 @@ def markdown(result: dict) -> str:
     lines = [
         f"Export `{result['export']}` ({result['image_size']} px, {result['tasks_per_request']} "
         f"tasks a request), {m['cores']} CPU cores ({m['cpu']}), "
-        f"torch threads {result['threads']}, "
+        f"{result.get('backend', 'torch')} threads {result['threads']}, "
         f"--max-wait-ms {result['max_wait_ms']:g}; best of {result['rounds']} rounds; "
         f"load average before, after: {load}.",
         "",
@@ -277,7 +296,7 @@ def markdown(result: dict) -> str:
         )
     direct = result["direct"]
     lines += [
-        f"| direct `SlapPredictor.predict` | - | {direct['calls']} | - | "
+        f"| direct `predict` ({result.get('backend', 'torch')}) | - | {direct['calls']} | - | "
         f"{direct['p50_ms']:.2f} | {direct['p99_ms']:.2f} | 1 |",
         "",
     ]
@@ -294,7 +313,7 @@ def markdown(result: dict) -> str:
 # What `main` takes by default: the settings of the figures in BENCHMARKS.md.
 DEFAULTS = dict(
     concurrency=[1, 8, 32], requests=1000, seconds=10.0, rounds=3, tasks=4, images=16,
-    threads=1, max_wait_ms=5.0, direct_calls=200,
+    threads=1, max_wait_ms=5.0, direct_calls=200, backend="torch",
 )  # fmt: skip
 
 
@@ -310,7 +329,11 @@ def main(argv=None) -> int:
     parser.add_argument("--rounds", type=int, default=d["rounds"], help="runs of each; best kept")
     parser.add_argument("--tasks", type=int, default=d["tasks"], help="task strings per request")
     parser.add_argument("--images", type=int, default=d["images"], help="distinct images sent")
-    parser.add_argument("--threads", type=int, default=d["threads"], help="torch threads")
+    parser.add_argument("--threads", type=int, default=d["threads"], help="intra-op threads")
+    parser.add_argument(
+        "--backend", default=d["backend"], choices=("torch", "onnxruntime"),
+        help="the servers' and the direct call's backend (onnxruntime: --format onnx|both)",
+    )  # fmt: skip
     parser.add_argument("--max-wait-ms", type=float, default=d["max_wait_ms"])
     parser.add_argument("--direct-calls", type=int, default=d["direct_calls"], help="per round")
     common.add_output_args(parser, out="runs/serve_load")
@@ -348,7 +371,9 @@ def run(export: str, **options) -> dict:
         for img, tasks in zip(images, task_lists, strict=True)
     ]
     load_before = common.loadavg()
-    direct_timed = direct_predictor(str(export), images[0], task_lists[0], args.threads)
+    direct_timed = direct_predictor(
+        str(export), images[0], task_lists[0], args.threads, args.backend
+    )
 
     # Both servers run for the whole test (an idle one costs nothing); every round times the
     # direct call and each setting once, so bursts of load on the shared machine hit all of
@@ -359,7 +384,7 @@ def run(export: str, **options) -> dict:
         try:
             for batching, max_batch in BATCHING.items():
                 servers[batching] = ServerProcess(
-                    str(export), max_batch, args.max_wait_ms, args.threads, logs
+                    str(export), max_batch, args.max_wait_ms, args.threads, logs, args.backend
                 )
                 check_answer(servers[batching].url, bodies[0], task_lists[0])
             for round_ in range(args.rounds):
@@ -400,6 +425,7 @@ def run(export: str, **options) -> dict:
         "image_size": size,
         "tasks_per_request": args.tasks,
         "threads": args.threads,
+        "backend": args.backend,
         "max_wait_ms": args.max_wait_ms,
         "rounds": args.rounds,
         "machine": common.machine(),
