@@ -447,6 +447,9 @@ def test_a_bad_sigma_bound_gets_a_422(server, value):
 
 
 def test_other_routes_and_methods_answer_in_json(server):
+    counted = r'slap_requests_total\{endpoint="/v1/predict",status="422"\}'
+    before = metric(server, counted)
+    assert post_json(server.http, GOOD_IMAGE, ["&nbsp;"]).status_code == 422
     form = dict(
         files={"image": ("k.png", png(32, 32))}, data={"tasks": '["a"]', "sigma_bound": "x"}
     )
@@ -455,7 +458,7 @@ def test_other_routes_and_methods_answer_in_json(server):
     assert server.http.get("/v1/predict").status_code == 405
     assert server.http.get("/nowhere").json() == {"error": "Not Found"}
     assert server.http.get("/healthz").status_code == 200
-    assert metric(server, r'slap_requests_total\{endpoint="/v1/predict",status="422"\}') >= 10
+    assert metric(server, counted) == before + 1  # the 422 above, counted under its status
 
 
 def test_a_16_bit_png_is_answered_as_its_8_bit_copy(server, predictor):
