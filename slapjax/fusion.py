@@ -30,6 +30,25 @@ The fusion:
     views' order, view-major (`merge`). M = N K.
   * One view is the identity: its regions moved into the reference frame, nothing else.
 
+Which views to trust (`rule`, `RULES`). The product trusts every view by its sigma, and a
+model trained with the Fréchet loss has no reason to make sigma say how sure it is: the
+loss's best sigma is the region's own width whatever the error of the mean, so the demo's
+run answers about 1 cm from every view, including views that face away from the task
+(README, "Views from anywhere"). Two rules do not rely on sigma:
+
+  * "product" (the default): every view, as above.
+  * "in_view": only the views whose own prediction lies in their field of view (in front of
+    the camera within `half_fov` of its heading on the ground plane, or within `near` of the
+    viewer: the place it stands on) are fused; when no view's does, every view is. A view
+    that does not see the task's place answers a guess; a view whose answer is a place it
+    looks at has recognised the place. For mixtures a mode is kept or dropped by its own
+    mean, and the merged weights are renormalised over the kept modes.
+  * "consensus": only the views whose prediction agrees with the most other views (within
+    `agree` m on the ground plane) are fused; when no two views agree, every view is. For
+    mixtures a mode's support is the weight of the other views' modes within `agree`.
+
+The rules decide which views enter; the kept views are then fused as above.
+
 NumPy only (float64 inside, float32 out), so the PyTorch predictor (which must not load JAX)
 uses it as `slapjax.run.Run` does: both have `predict_fused(images, poses, tasks)`.
 """
@@ -39,6 +58,11 @@ from __future__ import annotations
 import numpy as np
 
 from slapjax import geometry
+
+RULES = ("product", "in_view", "consensus")
+HALF_FOV = np.pi / 4  # rad: half the synthetic camera's 90-degree field of view
+NEAR = 0.5  # m: a prediction this close to the viewer counts as in view (where it stands)
+AGREE = 0.5  # m: two views agree when their predictions are this close
 
 
 def ego_poses(poses) -> tuple[np.ndarray, np.ndarray]:
@@ -73,23 +97,68 @@ def to_reference(mean, origin, yaw) -> np.ndarray:
     return geometry.ego_to_world(mean, origin, yaw)
 
 
-def product(mean, sigma) -> tuple[np.ndarray, np.ndarray]:
+def product(mean, sigma, keep=None) -> tuple[np.ndarray, np.ndarray]:
     """The normalised product of N isotropic ground-plane Gaussians, per region.
 
     mean [N, ..., 3] and sigma [N, ...] in one frame -> (mean [..., 3], sigma [...]).
+    keep [N, ...] bool: the views that enter each region's product (None: all); a region
+    with none kept takes every view.
     """
     mean = np.asarray(mean, np.float64)
     sigma = np.asarray(sigma, np.float64)
     precision = 1.0 / np.square(sigma)
+    if keep is not None:
+        keep = _or_all(keep)
+        precision = np.where(keep, precision, 0.0)
     total = precision.sum(axis=0)
     fused = np.einsum("n...,n...c->...c", precision, mean) / total[..., None]
     return fused, 1.0 / np.sqrt(total)
 
 
-def merge(weight, mean, sigma) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _or_all(keep) -> np.ndarray:
+    """keep [N, ...] bool with every view kept where none is (the rules' fallback)."""
+    keep = np.asarray(keep, bool)
+    return keep | ~keep.any(axis=0, keepdims=True)
+
+
+def in_view(mean, half_fov: float = HALF_FOV, near: float = NEAR) -> np.ndarray:
+    """[N, ...] bool: whether each egocentric mean [N, ..., 3] (x forward, y left) lies in its
+    view's field of view on the ground plane: within `half_fov` of the heading and in front,
+    or within `near` of the viewer."""
+    mean = np.asarray(mean, np.float64)
+    x, y = mean[..., 0], mean[..., 1]
+    ahead = (x > 0) & (np.abs(np.arctan2(y, x)) <= half_fov)
+    return ahead | (np.hypot(x, y) <= near)
+
+
+def consensus(ref, weight, agree: float = AGREE) -> np.ndarray:
+    """keep [N, T, K] bool: the modes with the most support from the other views.
+
+    ref [N, T, K, 3] reference-frame means, weight [N, T, K]. A mode's support is the summed
+    weight of the other views' modes within `agree` m of it on the ground plane (K = 1: the
+    number of other views that agree); per task the modes of the highest support are kept,
+    none when no two views agree (then `_or_all` keeps every view).
+    """
+    ref = np.asarray(ref, np.float64)[..., :2]
+    w = np.asarray(weight, np.float64)
+    n = ref.shape[0]
+    # d[i, j, t, k, l]: mode k of view i to mode l of view j.
+    d = np.linalg.norm(ref[:, None, :, :, None] - ref[None, :, :, None, :], axis=-1)
+    close = (d <= agree) & ~np.eye(n, dtype=bool)[:, :, None, None, None]
+    support = np.einsum("ijtkl,jtl->itk", close.astype(np.float64), w)
+    best = support.max(axis=(0, 2), keepdims=True)
+    return (support > 0) & np.isclose(support, best)
+
+
+def merge(weight, mean, sigma, keep=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mixtures of N views as one: weight [N, ..., K] -> [..., N K] (renormalised),
-    mean [N, ..., K, 3] -> [..., N K, 3], sigma [N, ..., K] -> [..., N K]; view-major."""
+    mean [N, ..., K, 3] -> [..., N K, 3], sigma [N, ..., K] -> [..., N K]; view-major.
+    keep [N, ..., K] bool: the modes kept (the others get weight 0; None: all)."""
     weight = np.asarray(weight, np.float64)
+    if keep is not None:
+        keep = np.asarray(keep, bool)
+        none = ~keep.any(axis=(0, -1), keepdims=True)
+        weight = np.where(keep | none, weight, 0.0)
     mean = np.asarray(mean, np.float64)
     sigma = np.asarray(sigma, np.float64)
     w = np.moveaxis(weight, 0, -2)  # [..., N, K]
@@ -101,14 +170,28 @@ def merge(weight, mean, sigma) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return w, m, s.reshape(s.shape[:-2] + (-1,))
 
 
-def fuse(weight, mean, sigma, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fuse(
+    weight,
+    mean,
+    sigma,
+    poses,
+    *,
+    rule: str = "product",
+    half_fov: float = HALF_FOV,
+    near: float = NEAR,
+    agree: float = AGREE,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The regions of N views fused in the reference frame (module docstring).
 
     weight [N, T, K], mean [N, T, K, 3] (each view's egocentric frame), sigma [N, T, K]:
     `predict_modes`' answers for the N images; poses [N, 4, 4] T_ref_cam. Returns weight
     [T, M], mean [T, M, 3] (reference frame), sigma [T, M], float32; M = 1 for K = 1 (the
-    product), N K for K > 1 (the merged modes), K for N = 1.
+    product), N K for K > 1 (the merged modes), K for N = 1. `rule` (RULES) picks the views
+    that enter: "product" every view; "in_view" those whose prediction is in their field of
+    view (`half_fov`, `near`); "consensus" those that agree with the most others (`agree`).
     """
+    if rule not in RULES:
+        raise ValueError(f"fusion rule must be one of {', '.join(RULES)}, got {rule!r}")
     weight = np.asarray(weight)
     mean = np.asarray(mean)
     sigma = np.asarray(sigma)
@@ -125,13 +208,18 @@ def fuse(weight, mean, sigma, poses) -> tuple[np.ndarray, np.ndarray, np.ndarray
         raise ValueError("every sigma must be > 0 and every mean finite")
     ref = to_reference(mean, origin, yaw)  # [N, T, K, 3]
     n, k = mean.shape[0], mean.shape[2]
+    keep = None
+    if rule == "in_view":
+        keep = in_view(mean, half_fov, near)
+    elif rule == "consensus":
+        keep = consensus(ref, weight, agree)
     if n == 1:
         w, m, s = weight[0], ref[0], sigma[0]
     elif k == 1:
-        m, s = product(ref[:, :, 0], sigma[:, :, 0])
+        m, s = product(ref[:, :, 0], sigma[:, :, 0], None if keep is None else keep[:, :, 0])
         w, m, s = np.ones(s.shape + (1,)), m[:, None], s[:, None]
     else:
-        w, m, s = merge(weight, ref, sigma)
+        w, m, s = merge(weight, ref, sigma, keep)
     return tuple(np.asarray(x, np.float32) for x in (w, m, s))
 
 

@@ -133,6 +133,94 @@ def test_turning_on_the_spot_keeps_the_centre_and_spreads_the_headings():
     np.testing.assert_allclose(poses[:, 2, 2], POSES[0][2, 2], atol=1e-12)
 
 
+def _facing(xy, target, height=1.6):
+    """A camera at xy looking straight at target (ground plane)."""
+    yaw = np.arctan2(target[1] - xy[1], target[0] - xy[0])
+    return camera([xy[0], xy[1], height], yaw)
+
+
+# Four views from one spot a quarter turn apart; the task's place is 2 m ahead of view 0.
+SPOT = np.array([1.0, 1.0])
+TASK = np.array([[[3.0, 1.0, 0.0]]])  # [T = 1, K = 1, 3] reference frame
+TURN = fusion.turn_poses(_facing(SPOT, TASK[0, 0]), 4)
+
+
+def test_in_view_fuses_only_the_views_that_see_their_answer():
+    """View 0 sees the task and answers it; the other three face away and answer places
+    in front of them (in their field of view), two of them far off, and one behind it."""
+    mean = seen_from(TURN, TASK)
+    sigma = np.full((4, 1, 1), 0.01)
+    # View 1 (facing +y) answers 1.5 m to its right, out of its field of view; views 2 and 3
+    # answer places ahead of themselves, 2 m off the truth.
+    mean[1, 0, 0] = [0.0, -1.5, 0.0]
+    mean[2, 0, 0] = [1.0, 0.2, 0.0]
+    mean[3, 0, 0] = [-2.0, 0.0, 0.0]  # behind view 3
+    assert fusion.in_view(mean)[:, 0, 0].tolist() == [True, False, True, False]
+    _, m_all, _ = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN)
+    _, m_in, s_in = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN, rule="in_view")
+    # Only views 0 and 2 enter: their product (equal sigmas: the mean of the two).
+    origin, yaw = geometry.ego_frame(TURN)
+    ref = np.stack([geometry.ego_to_world(mean[i, 0, 0], origin[i], yaw[i]) for i in range(4)])
+    np.testing.assert_allclose(m_in[0, 0], (ref[0] + ref[2]) / 2, atol=F32)
+    np.testing.assert_allclose(m_all[0, 0], ref.mean(0), atol=F32)
+    np.testing.assert_allclose(s_in[0, 0], 0.01 / np.sqrt(2), rtol=F32)
+
+
+def test_a_prediction_at_the_viewer_counts_as_in_view():
+    mean = np.array([[[[0.3, 0.3, 0.0]]], [[[-0.6, 0.0, 0.0]]]])  # beside / behind the viewer
+    keep = fusion.in_view(mean)[:, 0, 0]
+    assert keep.tolist() == [True, False]
+    assert fusion.in_view(mean, near=0.7)[:, 0, 0].tolist() == [True, True]
+
+
+def test_rules_fall_back_to_every_view_when_none_qualifies():
+    mean = seen_from(TURN, TASK)
+    mean[:, 0, 0] = [-1.0, 0.0, 0.0]  # every view answers 1 m behind itself: none in view
+    sigma = np.array([[[0.1]], [[0.2]], [[0.3]], [[0.4]]])
+    product = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN)
+    for rule in ("in_view", "consensus"):  # the four answers are 1.4-2 m apart: none agree
+        got = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN, rule=rule)
+        for a, b in zip(got, product, strict=True):
+            np.testing.assert_array_equal(a, b)  # the same program: exact
+
+
+def test_consensus_keeps_the_views_that_agree():
+    mean = seen_from(TURN, TASK)
+    rng = np.random.default_rng(1)
+    mean[:3, 0, 0, :2] += rng.uniform(-0.1, 0.1, (3, 2))  # three views agree within 0.3 m
+    mean[3, 0, 0] = [0.5, 0.0, 0.0]  # the fourth is 2.5 m off, sure of itself
+    sigma = np.array([[[0.2]], [[0.2]], [[0.2]], [[0.01]]])
+    keep = fusion.consensus(fusion.to_reference(mean, *fusion.ego_poses(TURN)), np.ones((4, 1, 1)))
+    assert keep[:, 0, 0].tolist() == [True, True, True, False]
+    _, m, _ = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN, rule="consensus")
+    assert np.linalg.norm(m[0, 0, :2] - TASK[0, 0, :2]) < 0.1
+    _, m_all, _ = fusion.fuse(np.ones((4, 1, 1)), mean, sigma, TURN)
+    assert np.linalg.norm(m_all[0, 0, :2] - TASK[0, 0, :2]) > 2.0  # the product trusts it
+
+
+def test_in_view_drops_a_mixtures_modes_out_of_view_and_renormalises():
+    stations = np.array([[[3.0, 1.0, 0.0], [1.0, -2.0, 0.0]]])  # ahead of view 0; of view 3
+    mean = seen_from(TURN[[0, 3]], stations)
+    weight = np.array([[[0.6, 0.4]], [[0.5, 0.5]]])
+    sigma = np.full((2, 1, 2), 0.1)
+    keep = fusion.in_view(mean)[:, 0]
+    assert keep.tolist() == [[True, False], [False, True]]
+    w, m, _ = fusion.fuse(weight, mean, sigma, TURN[[0, 3]], rule="in_view")
+    np.testing.assert_allclose(w[0], [0.6 / 1.1, 0.0, 0.0, 0.5 / 1.1], rtol=1e-6)
+    np.testing.assert_allclose(m[0], np.concatenate([stations[0], stations[0]]), atol=F32)
+
+
+def test_the_default_rule_is_the_product_and_unknown_rules_are_named():
+    mean = seen_from(POSES, np.array([[[2.5, 1.0, 0.05]]]))
+    sigma = np.array([[[0.1]], [[0.2]], [[0.3]]])
+    a = fusion.fuse(np.ones((3, 1, 1)), mean, sigma, POSES)
+    b = fusion.fuse(np.ones((3, 1, 1)), mean, sigma, POSES, rule="product")
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match="fusion rule must be one of product, in_view"):
+        fusion.fuse(np.ones((3, 1, 1)), mean, sigma, POSES, rule="best")
+
+
 @pytest.mark.parametrize(
     "poses, message",
     [

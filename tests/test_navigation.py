@@ -295,6 +295,54 @@ def test_looking_around_turns_on_the_spot_and_fuses_the_views(kitchen):
     assert "look_around" not in one[0].summary()  # one view: today's rows
 
 
+class SightOracle(ViewOracle):
+    """Sees the truth only where the task's place is in view (within 45 degrees of the
+    heading); from the other views it answers, sure of itself, a place 1.5 m behind it."""
+
+    def predict(self, images, texts):
+        mu, sigma = super().predict(images, texts)
+        ahead = np.abs(np.arctan2(mu[..., 1], mu[..., 0])) <= np.pi / 4
+        mu = np.where(ahead[..., None], mu, np.array([-1.5, 0.0, 0.0], np.float32))
+        return mu, np.where(ahead, 0.5, 0.01).astype(np.float32)
+
+
+def test_the_fusion_rule_reaches_the_episodes(kitchen):
+    """With --fusion in_view only the views that see the task enter: every episode reaches
+    it; the product, which trusts the confident views facing away, mostly does not."""
+    tasks = station_tasks(kitchen)
+    model = SightOracle({t["description"]: t["mean"] for t in tasks})
+
+    def episodes(rule):
+        return navigation.run_episodes(
+            model,
+            {kitchen.key: kitchen},
+            {kitchen.key: 1.6},
+            tasks,
+            episodes=5,
+            seed=0,
+            image_size=8,
+            render=model.render,
+            progress=False,
+            start_mode="free",
+            look_around=4,
+            fusion_rule=rule,
+        )
+
+    gated = episodes("in_view")
+    product = episodes("product")
+    for e in gated:
+        np.testing.assert_allclose(e.pred_mean, e.true_mean[:2], atol=1e-4)
+        assert e.success and e.summary()["fusion"] == "in_view"
+    assert sum(e.success for e in product) < len(product)
+    assert "fusion" not in product[0].summary()
+
+
+def test_a_bad_fusion_rule_is_named(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--workdir", str(tmp_path), "--fusion", "best"])
+    assert "invalid choice: 'best'" in capsys.readouterr().err
+
+
 def test_the_same_seed_gives_the_same_episodes(kitchen):
     tasks = station_tasks(kitchen)
     model = ViewOracle({t["description"]: t["mean"] for t in tasks})

@@ -3,8 +3,8 @@
     make navigate EXP=synthetic             # the table below, for 1 and 4 views
     python -m slapjax navigate --exp synthetic [--workdir runs/synthetic] [--episodes 100] \
         [--seed 0] [--out runs/synthetic/navigation] [--tasks unseen|seen|multi_station|all] \
-        [--start station|free] [--look-around N]
-    python -m slapjax navigate --exp synthetic --table [--look-around 1,4]
+        [--start station|free] [--look-around N] [--fusion product|in_view|consensus]
+    python -m slapjax navigate --exp synthetic --table [--look-around 1,4] [--fusion RULE]
 
 An episode: a robot stands where a person could work (by default another
 station's standing spot, facing it, like the demonstrations' still frames;
@@ -18,6 +18,9 @@ to it on an occupancy grid. With `--look-around N` it first turns on the spot
 and takes N views at equal headings (the first its start heading), and fuses
 their predictions in the world frame (`slapjax.fusion`: the product of the
 Gaussians; a mixture run merges every view's modes) before choosing the goal.
+`--fusion` picks which of the N views enter (`fusion.RULES`): every view (product, the
+default), those whose prediction lies in their own field of view (in_view), or those
+that agree with the most others (consensus).
 
 `--table` (what `make navigate` runs) navigates the four cells a robot meets,
 seen and unseen tasks x station and free starts, `--episodes` each with the
@@ -71,7 +74,7 @@ import os
 
 import numpy as np
 
-from slapjax import input_pipeline
+from slapjax import fusion, input_pipeline
 from slapjax.navigation import modes
 from slapjax.navigation.episodes import (
     CAMERA_HEIGHT,
@@ -180,6 +183,7 @@ def _command(
     mixture=None,
     tasks="unseen",
     look_around=1,
+    fusion_rule="product",
 ) -> str:
     """The command line that runs what a `navigate(...)` call ran (for the report)."""
     flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
@@ -188,6 +192,7 @@ def _command(
     flags += [f"--mixture-workdir {mixture}"] if mixture else []
     flags += [f"--tasks {tasks}"] if tasks != "unseen" else []
     flags += [f"--look-around {look_around}"] if look_around != 1 else []
+    flags += [f"--fusion {fusion_rule}"] if fusion_rule != "product" else []
     return "python -m slapjax navigate " + " ".join(flags)
 
 
@@ -262,13 +267,17 @@ def _load(workdir: str, root: str | None):
     return run, truth, table, held_in
 
 
-def _check(episodes: int, tasks: str, look_around: int) -> None:
+def _check(episodes: int, tasks: str, look_around: int, fusion_rule: str = "product") -> None:
     if episodes < 1:
         raise NavigationError(f"--episodes must be >= 1, got {episodes}")
     if tasks not in TASK_SETS:
         raise NavigationError(f"--tasks must be one of {', '.join(TASK_SETS)}, got {tasks!r}")
     if look_around < 1:
         raise NavigationError(f"--look-around must be >= 1, got {look_around}")
+    if fusion_rule not in fusion.RULES:
+        raise NavigationError(
+            f"--fusion must be one of {', '.join(fusion.RULES)}, got {fusion_rule!r}"
+        )
 
 
 def navigate(
@@ -286,6 +295,7 @@ def navigate(
     mixture: str | None = None,
     tasks: str = "unseen",
     look_around: int = 1,
+    fusion_rule: str = "product",
 ) -> tuple[list[Episode], dict]:
     """Navigation episodes of the trained run in `workdir`: (episodes, summary).
 
@@ -307,9 +317,10 @@ def navigate(
     mixture from one region, few of which are unseen) or "all" (every task of theirs).
 
     `look_around`: views per episode, at equal headings from the start, fused before
-    planning (`run_episode`); 1 (the default) is one view, as before.
+    planning (`run_episode`); 1 (the default) is one view, as before. `fusion_rule`: which
+    of them enter the fusion (`slapjax.fusion.RULES`; "product", the default: all).
     """
-    _check(episodes, tasks, look_around)
+    _check(episodes, tasks, look_around, fusion_rule)
     run, truth, table, held_in = _load(workdir, root)
     mix_run = None
     if mixture is not None:
@@ -326,7 +337,18 @@ def navigate(
             )
     if command is None:
         command = _command(
-            workdir, episodes, seed, out, root, plots, radius, start, mixture, tasks, look_around
+            workdir,
+            episodes,
+            seed,
+            out,
+            root,
+            plots,
+            radius,
+            start,
+            mixture,
+            tasks,
+            look_around,
+            fusion_rule,
         )
     return _navigate(
         run,
@@ -346,6 +368,7 @@ def navigate(
         mixture=mixture,
         task_set=tasks,
         look_around=look_around,
+        fusion_rule=fusion_rule,
         views=_Views() if mix_run is not None else None,
     )
 
@@ -371,6 +394,7 @@ def _navigate(
     look_around,
     views,
     obstacle: bool = True,
+    fusion_rule: str = "product",
 ) -> tuple[list[Episode], dict]:
     """`navigate` on a loaded run: one setting (task set, start, views); see `navigate`.
 
@@ -409,6 +433,7 @@ def _navigate(
             start_mode=start,
             true_modes=true_modes,
             look_around=look_around,
+            fusion_rule=fusion_rule,
         )
 
     result = episodes_of(run)
@@ -469,6 +494,7 @@ def _navigate(
         "tasks": task_set,
         "start": start,
         "look_around": look_around,
+        "fusion": fusion_rule,
         "kitchens": held_in,
         "robot_radius": radius,
         "camera_pitch": CAMERA_PITCH,
@@ -511,6 +537,7 @@ def navigate_table(
     look_around=TABLE_LOOK_AROUND,
     command: str | None = None,
     progress: bool = True,
+    fusion_rule: str = "product",
 ) -> dict:
     """The table of what a robot meets: seen and unseen tasks (TABLE_TASKS) x station and
     free starts (START_MODES), for each number of views in `look_around`, `episodes`
@@ -521,12 +548,13 @@ def navigate_table(
     out/look_around_N/TASKS_START/ (the first cell with the task-obstacle figure); `out`
     gets navigation.json and navigation.md with the table. Views are rendered once and
     shared between the cells (the first of N views is the one-view episode's view).
+    `fusion_rule`: which of the N views enter the fusion (`slapjax.fusion.RULES`).
     """
     look_around = tuple(int(n) for n in look_around)
     if not look_around:
         raise NavigationError("--look-around: give at least one number of views")
     for n in look_around:
-        _check(episodes, "unseen", n)
+        _check(episodes, "unseen", n, fusion_rule)
     run, truth, table, held_in = _load(workdir, root)
     views = _Views()
     setup = {
@@ -534,12 +562,14 @@ def navigate_table(
         or "python -m slapjax navigate --table "
         + f"--workdir {workdir} --episodes {episodes} --seed {seed} "
         + f"--look-around {','.join(map(str, look_around))}"
+        + (f" --fusion {fusion_rule}" if fusion_rule != "product" else "")
         + (f" --out {out}" if out else ""),
         "workdir": workdir,
         "step": run.step,
         "seed": seed,
         "episodes": episodes,
         "look_around": list(look_around),
+        "fusion": fusion_rule,
         "kitchens": held_in,
         "robot_radius": radius,
         "camera_pitch": CAMERA_PITCH,
@@ -554,6 +584,7 @@ def navigate_table(
         sub = os.path.join(f"look_around_{n}", name)
         cell_out = None if out is None else os.path.join(out, sub)
         flags = (workdir, episodes, seed, cell_out, root, plots, radius, start, None, tasks, n)
+        flags += (fusion_rule,)
         cmd = _command(*flags)
         if progress:
             print(f"navigation: {tasks} tasks, {start} starts, {n} view(s)", flush=True)
@@ -577,6 +608,7 @@ def navigate_table(
             look_around=n,
             views=views,
             obstacle=k == 0,
+            fusion_rule=fusion_rule,
         )
         cells[n][name] = (eps, summary, None if out is None else sub)
         if out is not None and k + 1 < len(todo):  # the table so far, rewritten after each cell

@@ -7,7 +7,7 @@ import json
 import os
 import sys
 
-from slapjax import checkpoints, navigation, train
+from slapjax import checkpoints, fusion, navigation, train
 from slapjax import config as config_lib
 
 
@@ -86,6 +86,14 @@ def main(argv=None) -> int:
         "comma list, one table per N (default 1,4)",
     )
     parser.add_argument(
+        "--fusion",
+        choices=fusion.RULES,
+        default="product",
+        help="with --look-around N > 1, which views enter the fusion: every view (product, "
+        "the default), those whose own prediction lies in their field of view (in_view), or "
+        "those that agree with the most other views (consensus); slapjax.fusion",
+    )
+    parser.add_argument(
         "--table",
         action="store_true",
         help="navigate the table of what a robot meets (what `make navigate` writes): seen "
@@ -124,6 +132,7 @@ def main(argv=None) -> int:
                 radius=args.radius,
                 look_around=views,
                 command=command,
+                fusion_rule=args.fusion,
             )
             print(json.dumps(table["tables"], indent=1))
             print(f"report: {os.path.join(out, 'navigation.md')}")
@@ -141,6 +150,7 @@ def main(argv=None) -> int:
             mixture=args.mixture_workdir,
             tasks=args.tasks or "unseen",
             look_around=views[0],
+            fusion_rule=args.fusion,
         )
     except (
         navigation.NavigationError,

@@ -74,6 +74,7 @@ class Episode:
     true_stations: tuple | None = None
     true_modes: np.ndarray | None = None
     look_around: int = 1  # views fused before planning (1: the start's view alone)
+    fusion_rule: str = "product"  # which views entered the fusion (`fusion.RULES`)
 
     def pred_error(self) -> float:
         """Distance from the predicted mean navigated to, to the (nearest) true centre."""
@@ -119,6 +120,8 @@ class Episode:
             row["goal_mode"] = self.goal_mode
         if self.look_around > 1:
             row["look_around"] = self.look_around
+            if self.fusion_rule != "product":
+                row["fusion"] = self.fusion_rule
         if self.true_modes is not None:
             row["true_stations"] = list(self.true_stations)
             row["true_modes"] = np.round(self.true_modes, 3).tolist()
@@ -154,6 +157,7 @@ def run_episode(
     true_modes=None,
     min_weight: float = modes.MIN_WEIGHT,
     look_around: int = 1,
+    fusion_rule: str = "product",
 ) -> Episode:
     """One episode: view(s) -> predicted region(s) -> goal -> path -> checks.
 
@@ -164,6 +168,7 @@ def run_episode(
     equal headings from the start (`look_around_cameras`; the first is the start's), their
     predictions fused in the world frame (`slapjax.fusion`: K = 1 the product of the
     Gaussians, K > 1 every view's modes merged); 1 is one view, exactly as before.
+    fusion_rule: which of the N views enter the fusion (`fusion.RULES`; "product": all).
     """
     render = render_view if render is None else render
     if look_around < 1:
@@ -181,7 +186,9 @@ def run_episode(
         poses = look_around_cameras(start_xy, start_yaw, look_around, camera_height)
         views = np.stack([render(kitchen, T, image_size) for T in poses])
         image = views[0]
-        weights, mu, sigma = fusion.fuse(*modes.predicted_views(model, views, [task]), poses)
+        weights, mu, sigma = fusion.fuse(
+            *modes.predicted_views(model, views, [task]), poses, rule=fusion_rule
+        )
         means = np.asarray(mu[0, :, :2], np.float64)
     true_mean = np.asarray(true_mean, np.float64)[:2]
 
@@ -246,6 +253,7 @@ def run_episode(
         pred_modes=None if modes.num_modes(model) == 1 else (weights[0], means, sigma[0]),
         goal_mode=None if modes.num_modes(model) == 1 else k_goal,
         look_around=int(look_around),
+        fusion_rule=fusion_rule if look_around > 1 else "product",
         true_stations=None if true_modes is None else tuple(n for n, _ in true_modes),
         true_modes=None if true_modes is None else np.stack([t[0] for t in targets]),
     )
@@ -333,6 +341,7 @@ def run_episodes(
     true_modes: dict | None = None,
     min_weight: float = modes.MIN_WEIGHT,
     look_around: int = 1,
+    fusion_rule: str = "product",
 ) -> list[Episode]:
     """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
 
@@ -340,7 +349,7 @@ def run_episodes(
     (`sample_station_start`), "free" anywhere on the free floor with any heading.
     true_modes: {task index: [(station, centre [2])]} (`modes.true_stations`); a task with
     two or more is a multi-station task (its starts keep away from all of its stations).
-    look_around: views per episode (`run_episode`).
+    look_around: views per episode and fusion_rule the views they fuse (`run_episode`).
     The episodes (tasks, starts) depend on the seed and the tasks only, not on the model
     nor on look_around: the same seed gives the same episodes.
     """
@@ -396,6 +405,7 @@ def run_episodes(
                 true_modes=stations,
                 min_weight=min_weight,
                 look_around=look_around,
+                fusion_rule=fusion_rule,
             )
         )
         bar.update(1)

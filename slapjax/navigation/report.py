@@ -92,7 +92,13 @@ def write_report(
         "",
         f"Run: `{setup['workdir']}` (step {setup['step']}); {s['episodes']} episodes in "
         f"{len(setup['kitchens'])} held-in kitchens, tasks: {tasks}, "
-        f"starts: {setup['start']}, {_views(setup.get('look_around', 1))}, seed {setup['seed']}; "
+        f"starts: {setup['start']}, {_views(setup.get('look_around', 1))}"
+        + (
+            f" (fusion {setup['fusion']})"
+            if setup.get("fusion", "product") != "product" and setup.get("look_around", 1) > 1
+            else ""
+        )
+        + f", seed {setup['seed']}; "
         f"robot radius {setup['robot_radius']} m, camera {setup['camera_pitch']} rad down at head "
         f"height, {setup['image_size']} px views.",
         "",
@@ -197,7 +203,12 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
         "tasks. Starts: another station's standing spot facing it (station), or anywhere on "
         "the free floor with any heading (free). N: views at equal headings from the start, "
         "fused before planning (the product of the views' Gaussians; a mixture run merges "
-        "their modes).",
+        "their modes)"
+        + (
+            f"; fusion rule {setup['fusion']} (`slapjax.fusion`: which views enter)."
+            if setup.get("fusion", "product") != "product"
+            else "."
+        ),
         "",
         f"Success: the path ends within max(σ_true, {SUCCESS_RADIUS} m) of the true region's "
         "mean (for a task done at several stations, of any of them); SPL: success weighted "
