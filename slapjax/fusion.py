@@ -46,6 +46,11 @@ run answers about 1 cm from every view, including views that face away from the 
   * "consensus": only the views whose prediction agrees with the most other views (within
     `agree` m on the ground plane) are fused; when no two views agree, every view is. For
     mixtures a mode's support is the weight of the other views' modes within `agree`.
+  * "familiar": only the view(s) most like the images the model was trained on are fused:
+    `confidence` [N] is the caller's score per view (navigation's: the largest cosine
+    similarity of the view's E_V embedding to the run's training images, `familiarity`),
+    and the views within `margin` of the best are kept. The model is right where its
+    training saw views like this one, and far off elsewhere (README).
 
 The rules decide which views enter; the kept views are then fused as above.
 
@@ -59,10 +64,11 @@ import numpy as np
 
 from slapjax import geometry
 
-RULES = ("product", "in_view", "consensus")
+RULES = ("product", "in_view", "consensus", "familiar")
 HALF_FOV = np.pi / 4  # rad: half the synthetic camera's 90-degree field of view
 NEAR = 0.5  # m: a prediction this close to the viewer counts as in view (where it stands)
 AGREE = 0.5  # m: two views agree when their predictions are this close
+MARGIN = 0.0  # "familiar": the views within this of the most familiar one's confidence
 
 
 def ego_poses(poses) -> tuple[np.ndarray, np.ndarray]:
@@ -150,6 +156,19 @@ def consensus(ref, weight, agree: float = AGREE) -> np.ndarray:
     return (support > 0) & np.isclose(support, best)
 
 
+def familiarity(embeddings, reference) -> np.ndarray:
+    """[N] the largest cosine similarity of each embedding [N, D] to the reference [M, D]
+    (both L2-normalised, e.g. E_V of N views and of the training images), in chunks."""
+    e = np.asarray(embeddings, np.float32)
+    ref = np.asarray(reference, np.float32)
+    if e.ndim != 2 or ref.ndim != 2 or e.shape[1] != ref.shape[1] or not len(ref):
+        raise ValueError(f"embeddings {e.shape} and reference {ref.shape} must be [N, D], [M, D]")
+    out = np.full(len(e), -np.inf, np.float32)
+    for i in range(0, len(ref), 4096):
+        out = np.maximum(out, (e @ ref[i : i + 4096].T).max(axis=1))
+    return out
+
+
 def merge(weight, mean, sigma, keep=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mixtures of N views as one: weight [N, ..., K] -> [..., N K] (renormalised),
     mean [N, ..., K, 3] -> [..., N K, 3], sigma [N, ..., K] -> [..., N K]; view-major.
@@ -180,6 +199,8 @@ def fuse(
     half_fov: float = HALF_FOV,
     near: float = NEAR,
     agree: float = AGREE,
+    confidence=None,
+    margin: float = MARGIN,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The regions of N views fused in the reference frame (module docstring).
 
@@ -188,7 +209,8 @@ def fuse(
     [T, M], mean [T, M, 3] (reference frame), sigma [T, M], float32; M = 1 for K = 1 (the
     product), N K for K > 1 (the merged modes), K for N = 1. `rule` (RULES) picks the views
     that enter: "product" every view; "in_view" those whose prediction is in their field of
-    view (`half_fov`, `near`); "consensus" those that agree with the most others (`agree`).
+    view (`half_fov`, `near`); "consensus" those that agree with the most others (`agree`);
+    "familiar" those within `margin` of the highest `confidence` [N] (required for it).
     """
     if rule not in RULES:
         raise ValueError(f"fusion rule must be one of {', '.join(RULES)}, got {rule!r}")
@@ -213,6 +235,13 @@ def fuse(
         keep = in_view(mean, half_fov, near)
     elif rule == "consensus":
         keep = consensus(ref, weight, agree)
+    elif rule == "familiar":
+        if confidence is None:
+            raise ValueError('fusion rule "familiar" needs a confidence per view')
+        c = np.asarray(confidence, np.float64).reshape(-1)
+        if len(c) != n or not np.all(np.isfinite(c)):
+            raise ValueError(f"confidence must be {n} finite numbers, one per view, got {c}")
+        keep = np.broadcast_to((c >= c.max() - margin)[:, None, None], mean.shape[:-1])
     if n == 1:
         w, m, s = weight[0], ref[0], sigma[0]
     elif k == 1:

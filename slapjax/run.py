@@ -139,7 +139,7 @@ class Run:
         return tuple(np.asarray(x, np.float32) for x in out)
 
     def predict_fused(
-        self, images_uint8, poses, texts, *, rule: str = "product"
+        self, images_uint8, poses, texts, *, rule: str = "product", confidence=None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """N views of one place fused: weights [T, M], mu [T, M, 3], sigma [T, M].
 
@@ -148,9 +148,12 @@ class Run:
         "Fusing views"); the answer is in that frame. K = 1: the product of the views'
         Gaussians (M = 1); K > 1: every view's modes, weights renormalised (M = N K).
         `rule`: which views enter (`fusion.RULES`: "product" all of them, "in_view" those whose
-        prediction lies in their field of view, "consensus" those that agree most).
+        prediction lies in their field of view, "consensus" those that agree most, "familiar"
+        the one of highest `confidence` [N], e.g. `navigation.familiar.Familiarity`'s).
         """
-        return fusion.fuse(*self.predict_modes(images_uint8, texts), poses, rule=rule)
+        return fusion.fuse(
+            *self.predict_modes(images_uint8, texts), poses, rule=rule, confidence=confidence
+        )
 
     def _inputs(self, images_uint8, texts):
         """(images [B, H, W, 3], e_l [T, D]) on the device, checked."""

@@ -210,6 +210,40 @@ def test_in_view_drops_a_mixtures_modes_out_of_view_and_renormalises():
     np.testing.assert_allclose(m[0], np.concatenate([stations[0], stations[0]]), atol=F32)
 
 
+def test_familiar_fuses_the_most_familiar_view_and_needs_a_confidence():
+    mean = seen_from(TURN, TASK)
+    mean[[0, 1, 3], 0, 0] = [[1.0, 1.0, 0.0], [0.5, -1.0, 0.0], [2.0, 0.0, 0.0]]  # all wrong
+    sigma = np.full((4, 1, 1), 0.01)
+    ones = np.ones((4, 1, 1))
+    conf = [0.9, 0.8, 0.95, 0.7]
+    _, m, s = fusion.fuse(ones, mean, sigma, TURN, rule="familiar", confidence=conf)
+    np.testing.assert_allclose(m[0, 0], TASK[0, 0], atol=F32)  # view 2 alone: the truth
+    np.testing.assert_allclose(s[0, 0], 0.01, rtol=F32)
+    # A margin lets the near-best views in too: views 0 and 2, their product.
+    _, m2, _ = fusion.fuse(ones, mean, sigma, TURN, rule="familiar", confidence=conf, margin=0.06)
+    origin, yaw = geometry.ego_frame(TURN)
+    ref = [geometry.ego_to_world(mean[i, 0, 0], origin[i], yaw[i]) for i in (0, 2)]
+    np.testing.assert_allclose(m2[0, 0], (ref[0] + ref[1]) / 2, atol=F32)
+    with pytest.raises(ValueError, match="needs a confidence per view"):
+        fusion.fuse(ones, mean, sigma, TURN, rule="familiar")
+    with pytest.raises(ValueError, match="confidence must be 4 finite numbers"):
+        fusion.fuse(ones, mean, sigma, TURN, rule="familiar", confidence=[1.0, 2.0])
+
+
+def test_familiarity_is_the_best_cosine_to_the_reference():
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(5000, 8))  # more than one chunk
+    ref /= np.linalg.norm(ref, axis=1, keepdims=True)
+    views = np.stack([ref[4321], -ref[17], rng.normal(size=8)])
+    views /= np.linalg.norm(views, axis=1, keepdims=True)
+    got = fusion.familiarity(views, ref)
+    want = (views @ ref.T).max(1)  # one product, not chunked
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert got[0] == pytest.approx(1.0, abs=1e-5)
+    with pytest.raises(ValueError, match=r"must be \[N, D\], \[M, D\]"):
+        fusion.familiarity(views, ref[:, :4])
+
+
 def test_the_default_rule_is_the_product_and_unknown_rules_are_named():
     mean = seen_from(POSES, np.array([[[2.5, 1.0, 0.05]]]))
     sigma = np.array([[[0.1]], [[0.2]], [[0.3]]])

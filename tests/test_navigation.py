@@ -335,6 +335,36 @@ def test_the_fusion_rule_reaches_the_episodes(kitchen):
         assert e.success and e.summary()["fusion"] == "in_view"
     assert sum(e.success for e in product) < len(product)
     assert "fusion" not in product[0].summary()
+    # "familiar" keeps the views of the highest score, here 1 where the view sees the task.
+    with pytest.raises(navigation.NavigationError, match="needs a familiarity score"):
+        episodes("familiar")
+    one = tasks[:1]
+
+    def familiarity(images):
+        ego = [
+            geometry.world_to_ego(np.asarray(one[0]["mean"]), *geometry.ego_frame(T))
+            for T in model.poses[-len(images) :]
+        ]
+        return np.array([abs(np.arctan2(p[1], p[0])) <= np.pi / 4 for p in ego], float)
+
+    familiar = navigation.run_episodes(
+        model,
+        {kitchen.key: kitchen},
+        {kitchen.key: 1.6},
+        one,
+        episodes=3,
+        seed=0,
+        image_size=8,
+        render=model.render,
+        progress=False,
+        start_mode="free",
+        look_around=4,
+        fusion_rule="familiar",
+        familiarity=familiarity,
+    )
+    for e in familiar:
+        np.testing.assert_allclose(e.pred_mean, e.true_mean[:2], atol=1e-4)
+        assert e.summary()["fusion"] == "familiar"
 
 
 def test_a_bad_fusion_rule_is_named(tmp_path, capsys):

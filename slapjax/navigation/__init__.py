@@ -3,7 +3,7 @@
     make navigate EXP=synthetic             # the table below, for 1 and 4 views
     python -m slapjax navigate --exp synthetic [--workdir runs/synthetic] [--episodes 100] \
         [--seed 0] [--out runs/synthetic/navigation] [--tasks unseen|seen|multi_station|all] \
-        [--start station|free] [--look-around N] [--fusion product|in_view|consensus]
+        [--start station|free] [--look-around N] [--fusion product|in_view|consensus|familiar]
     python -m slapjax navigate --exp synthetic --table [--look-around 1,4] [--fusion RULE]
 
 An episode: a robot stands where a person could work (by default another
@@ -19,8 +19,9 @@ and takes N views at equal headings (the first its start heading), and fuses
 their predictions in the world frame (`slapjax.fusion`: the product of the
 Gaussians; a mixture run merges every view's modes) before choosing the goal.
 `--fusion` picks which of the N views enter (`fusion.RULES`): every view (product, the
-default), those whose prediction lies in their own field of view (in_view), or those
-that agree with the most others (consensus).
+default), those whose prediction lies in their own field of view (in_view), those
+that agree with the most others (consensus), or the one most like the run's training
+images (familiar: `familiar.Familiarity`).
 
 `--table` (what `make navigate` runs) navigates the four cells a robot meets,
 seen and unseen tasks x station and free starts, `--episodes` each with the
@@ -75,7 +76,7 @@ import os
 import numpy as np
 
 from slapjax import fusion, input_pipeline
-from slapjax.navigation import modes
+from slapjax.navigation import familiar, modes
 from slapjax.navigation.episodes import (
     CAMERA_HEIGHT,
     CAMERA_PITCH,
@@ -418,6 +419,9 @@ def _navigate(
         os.makedirs(out, exist_ok=True)
 
     def episodes_of(model):
+        familiarity = None
+        if fusion_rule == "familiar" and look_around > 1:
+            familiarity = familiar.Familiarity(model, progress=progress)
         return run_episodes(
             model,
             truth.kitchens,
@@ -434,6 +438,7 @@ def _navigate(
             true_modes=true_modes,
             look_around=look_around,
             fusion_rule=fusion_rule,
+            familiarity=familiarity,
         )
 
     result = episodes_of(run)

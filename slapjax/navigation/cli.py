@@ -90,8 +90,9 @@ def main(argv=None) -> int:
         choices=fusion.RULES,
         default="product",
         help="with --look-around N > 1, which views enter the fusion: every view (product, "
-        "the default), those whose own prediction lies in their field of view (in_view), or "
-        "those that agree with the most other views (consensus); slapjax.fusion",
+        "the default), those whose own prediction lies in their field of view (in_view), "
+        "those that agree with the most other views (consensus), or the one most like the "
+        "run's training images in its own E_V (familiar); slapjax.fusion",
     )
     parser.add_argument(
         "--table",

@@ -158,6 +158,7 @@ def run_episode(
     min_weight: float = modes.MIN_WEIGHT,
     look_around: int = 1,
     fusion_rule: str = "product",
+    familiarity=None,
 ) -> Episode:
     """One episode: view(s) -> predicted region(s) -> goal -> path -> checks.
 
@@ -168,7 +169,8 @@ def run_episode(
     equal headings from the start (`look_around_cameras`; the first is the start's), their
     predictions fused in the world frame (`slapjax.fusion`: K = 1 the product of the
     Gaussians, K > 1 every view's modes merged); 1 is one view, exactly as before.
-    fusion_rule: which of the N views enter the fusion (`fusion.RULES`; "product": all).
+    fusion_rule: which of the N views enter the fusion (`fusion.RULES`; "product": all);
+    "familiar" needs `familiarity(images [N, S, S, 3]) -> [N]` (`familiar.Familiarity`).
     """
     render = render_view if render is None else render
     if look_around < 1:
@@ -186,8 +188,16 @@ def run_episode(
         poses = look_around_cameras(start_xy, start_yaw, look_around, camera_height)
         views = np.stack([render(kitchen, T, image_size) for T in poses])
         image = views[0]
+        confidence = None
+        if fusion_rule == "familiar":
+            if familiarity is None:
+                raise NavigationError("--fusion familiar needs a familiarity score per view")
+            confidence = familiarity(views)
         weights, mu, sigma = fusion.fuse(
-            *modes.predicted_views(model, views, [task]), poses, rule=fusion_rule
+            *modes.predicted_views(model, views, [task]),
+            poses,
+            rule=fusion_rule,
+            confidence=confidence,
         )
         means = np.asarray(mu[0, :, :2], np.float64)
     true_mean = np.asarray(true_mean, np.float64)[:2]
@@ -342,6 +352,7 @@ def run_episodes(
     min_weight: float = modes.MIN_WEIGHT,
     look_around: int = 1,
     fusion_rule: str = "product",
+    familiarity=None,
 ) -> list[Episode]:
     """`episodes` episodes over (kitchen, task) drawn at random from `tasks` (task-table rows).
 
@@ -406,6 +417,7 @@ def run_episodes(
                 min_weight=min_weight,
                 look_around=look_around,
                 fusion_rule=fusion_rule,
+                familiarity=familiarity,
             )
         )
         bar.update(1)
