@@ -396,11 +396,13 @@ def _navigate(
     views,
     obstacle: bool = True,
     fusion_rule: str = "product",
+    familiarity=None,
 ) -> tuple[list[Episode], dict]:
     """`navigate` on a loaded run: one setting (task set, start, views); see `navigate`.
 
     views: the renderer (a `_Views` shares images between runs and settings; None renders
-    afresh); obstacle: whether the report draws the task-obstacle figure.
+    afresh); obstacle: whether the report draws the task-obstacle figure; familiarity: the
+    run's `familiar.Familiarity` for fusion_rule "familiar" (None: made here when needed).
     """
     config = run.config
     tasks = _task_set(task_set, table, held_in, truth)
@@ -419,9 +421,9 @@ def _navigate(
         os.makedirs(out, exist_ok=True)
 
     def episodes_of(model):
-        familiarity = None
-        if fusion_rule == "familiar" and look_around > 1:
-            familiarity = familiar.Familiarity(model, progress=progress)
+        score = familiarity if model is run else None
+        if fusion_rule == "familiar" and look_around > 1 and score is None:
+            score = familiar.Familiarity(model, progress=progress)
         return run_episodes(
             model,
             truth.kitchens,
@@ -438,7 +440,7 @@ def _navigate(
             true_modes=true_modes,
             look_around=look_around,
             fusion_rule=fusion_rule,
-            familiarity=familiarity,
+            familiarity=score,
         )
 
     result = episodes_of(run)
@@ -582,6 +584,10 @@ def navigate_table(
         "success_radius": SUCCESS_RADIUS,
     }
     cells = {n: {} for n in look_around}
+    # The run's training images are embedded once for every cell of the familiar rule.
+    score = None
+    if fusion_rule == "familiar" and any(n > 1 for n in look_around):
+        score = familiar.Familiarity(run, progress=progress)
     todo = [(t, s, n) for t in TABLE_TASKS for s in START_MODES for n in look_around]
     for k, (tasks, start, n) in enumerate(todo):
         # Cell by cell, each N of a cell after the other: a stopped table has whole pairs.
@@ -614,6 +620,7 @@ def navigate_table(
             views=views,
             obstacle=k == 0,
             fusion_rule=fusion_rule,
+            familiarity=score,
         )
         cells[n][name] = (eps, summary, None if out is None else sub)
         if out is not None and k + 1 < len(todo):  # the table so far, rewritten after each cell
