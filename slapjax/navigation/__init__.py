@@ -18,10 +18,11 @@ to it on an occupancy grid. With `--look-around N` it first turns on the spot
 and takes N views at equal headings (the first its start heading), and fuses
 their predictions in the world frame (`slapjax.fusion`: the product of the
 Gaussians; a mixture run merges every view's modes) before choosing the goal.
-`--fusion` picks which of the N views enter (`fusion.RULES`): every view (product, the
-default), those whose prediction lies in their own field of view (in_view), those
-that agree with the most others (consensus), or the one most like the run's training
-images (familiar: `familiar.Familiarity`).
+`--fusion` picks which of the N views enter (`fusion.RULES`): the one most like the run's
+training images (familiar, the default: `familiar.Familiarity`; a model trained on d_F
+answers a confident sigma from every view, so precision alone cannot tell them apart),
+every view (product, the fusion before), those whose prediction lies in their own field of
+view (in_view), or those that agree with the most others (consensus).
 
 `--table` (what `make navigate` runs) navigates the four cells a robot meets,
 seen and unseen tasks x station and free starts, `--episodes` each with the
@@ -124,6 +125,7 @@ __all__ = [
     "ROBOT_RADIUS",
     "START_MODES",
     "SUCCESS_RADIUS",
+    "DEFAULT_FUSION",
     "TABLE_LOOK_AROUND",
     "TABLE_TASKS",
     "TASK_SET",
@@ -162,6 +164,13 @@ __all__ = [
 ]
 
 
+# Which of N > 1 views enter the fusion (`slapjax.fusion.RULES`): the one most like the run's
+# training images. Measured on the demo's run (README, Navigation) it beats the product of
+# every view in all four cells of the table (43 against 15 successes in 400 episodes);
+# `--fusion product` is the fusion before.
+DEFAULT_FUSION = "familiar"
+
+
 def _synthetic_root(config) -> str:
     for field in ("synthetic", "smoke"):
         if field in config and "root" in config[field]:
@@ -184,7 +193,7 @@ def _command(
     mixture=None,
     tasks="unseen",
     look_around=1,
-    fusion_rule="product",
+    fusion_rule=DEFAULT_FUSION,
 ) -> str:
     """The command line that runs what a `navigate(...)` call ran (for the report)."""
     flags = [f"--workdir {workdir}", f"--episodes {episodes}", f"--seed {seed}"]
@@ -193,7 +202,7 @@ def _command(
     flags += [f"--mixture-workdir {mixture}"] if mixture else []
     flags += [f"--tasks {tasks}"] if tasks != "unseen" else []
     flags += [f"--look-around {look_around}"] if look_around != 1 else []
-    flags += [f"--fusion {fusion_rule}"] if fusion_rule != "product" else []
+    flags += [f"--fusion {fusion_rule}"] if fusion_rule != DEFAULT_FUSION else []
     return "python -m slapjax navigate " + " ".join(flags)
 
 
@@ -296,7 +305,7 @@ def navigate(
     mixture: str | None = None,
     tasks: str = "unseen",
     look_around: int = 1,
-    fusion_rule: str = "product",
+    fusion_rule: str = DEFAULT_FUSION,
 ) -> tuple[list[Episode], dict]:
     """Navigation episodes of the trained run in `workdir`: (episodes, summary).
 
@@ -319,7 +328,8 @@ def navigate(
 
     `look_around`: views per episode, at equal headings from the start, fused before
     planning (`run_episode`); 1 (the default) is one view, as before. `fusion_rule`: which
-    of them enter the fusion (`slapjax.fusion.RULES`; "product", the default: all).
+    of them enter the fusion (`slapjax.fusion.RULES`; DEFAULT_FUSION, "familiar": the view
+    most like the run's training images; "product": all of them, the fusion before).
     """
     _check(episodes, tasks, look_around, fusion_rule)
     run, truth, table, held_in = _load(workdir, root)
@@ -395,7 +405,7 @@ def _navigate(
     look_around,
     views,
     obstacle: bool = True,
-    fusion_rule: str = "product",
+    fusion_rule: str = DEFAULT_FUSION,
     familiarity=None,
 ) -> tuple[list[Episode], dict]:
     """`navigate` on a loaded run: one setting (task set, start, views); see `navigate`.
@@ -544,7 +554,7 @@ def navigate_table(
     look_around=TABLE_LOOK_AROUND,
     command: str | None = None,
     progress: bool = True,
-    fusion_rule: str = "product",
+    fusion_rule: str = DEFAULT_FUSION,
 ) -> dict:
     """The table of what a robot meets: seen and unseen tasks (TABLE_TASKS) x station and
     free starts (START_MODES), for each number of views in `look_around`, `episodes`
@@ -569,7 +579,7 @@ def navigate_table(
         or "python -m slapjax navigate --table "
         + f"--workdir {workdir} --episodes {episodes} --seed {seed} "
         + f"--look-around {','.join(map(str, look_around))}"
-        + (f" --fusion {fusion_rule}" if fusion_rule != "product" else "")
+        + (f" --fusion {fusion_rule}" if fusion_rule != DEFAULT_FUSION else "")
         + (f" --out {out}" if out else ""),
         "workdir": workdir,
         "step": run.step,

@@ -88,11 +88,12 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--fusion",
         choices=fusion.RULES,
-        default="product",
-        help="with --look-around N > 1, which views enter the fusion: every view (product, "
-        "the default), those whose own prediction lies in their field of view (in_view), "
-        "those that agree with the most other views (consensus), or the one most like the "
-        "run's training images in its own E_V (familiar); slapjax.fusion",
+        default=navigation.DEFAULT_FUSION,
+        help="with --look-around N > 1, which views enter the fusion: the one most like the "
+        "run's training images in its own E_V (familiar, the default), every view (product, "
+        "the fusion before), those whose own prediction lies in their field of view "
+        "(in_view), or those that agree with the most other views (consensus); "
+        "slapjax.fusion",
     )
     parser.add_argument(
         "--table",

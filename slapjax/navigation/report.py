@@ -205,7 +205,7 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
         "fused before planning (the product of the views' Gaussians; a mixture run merges "
         "their modes)"
         + (
-            f"; fusion rule {setup['fusion']} (`slapjax.fusion`: which views enter)."
+            f" of the views the fusion rule {setup['fusion']} keeps (`slapjax.fusion`)."
             if setup.get("fusion", "product") != "product"
             else "."
         ),
