@@ -101,16 +101,13 @@ def pitch_of(T) -> float:
     return float(-np.arcsin(np.clip(T[2, 2], -1, 1)))
 
 
-def view_poses(records, truth, views) -> np.ndarray:
-    """T_world_rgb [V, 4, 4] of the rendered views, in `views`' order (from their cache)."""
-    out = []
-    for key in views.kitchens:
-        kv = novel_views.kitchen_views(records, truth, key, cache_dir=views_cache)
-        out.append(kv.T_world_rgb)
-    return np.concatenate(out)
-
-
-views_cache = None  # set by main
+def view_poses(records, truth, views, cache_dir) -> np.ndarray:
+    """T_world_rgb [V, 4, 4] of the rendered views, in `views`' order (read from the cache)."""
+    parts = [
+        novel_views.kitchen_views(records, truth, key, cache_dir=cache_dir).T_world_rgb
+        for key in views.kitchens
+    ]
+    return np.concatenate(parts)
 
 
 def heldout_frames(slap, emb, records, test_rows):
@@ -138,7 +135,6 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True)
     p.add_argument("--cache", default=None, help="robot-view cache folder (default OUT/views)")
     args = p.parse_args(argv)
-    global views_cache
     views_cache = args.cache or os.path.join(args.out, "views")
     os.makedirs(views_cache, exist_ok=True)
 
@@ -150,7 +146,7 @@ def main(argv=None) -> int:
     emb = Embeddings(records, progress=False)
     test_rows = records.selected(Selection.from_config(config))
     views = novel_views.rendered_views(records, test_rows, truth, cache_dir=views_cache)
-    T = view_poses(records, truth, views)
+    T = view_poses(records, truth, views, views_cache)
     clip_nn = ClipNN(args.clip or config.clip.init)
     mu_s, sg_s = novel_views.predict(slap, views, emb, records)
     mu_c, sg_c = novel_views.predict(clip_nn, views, emb, records)
