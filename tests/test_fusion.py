@@ -311,3 +311,30 @@ def test_run_and_torch_predictor_fuse_alike(run):
     want_m, want_s = fusion.product(ref, sigma)
     np.testing.assert_allclose(m[:, 0], want_m, atol=F32)
     np.testing.assert_allclose(s[:, 0], want_s, rtol=F32)
+
+
+def test_familiarity_of_a_run_scores_its_training_images_highest(run):
+    """navigation.familiar.Familiarity embeds the run's training images (its kitchens, outside
+    the held-out blocks): a training image scores 1 (it is in the reference), noise less."""
+    from slapjax import input_pipeline
+    from slapjax.evaluators.records import Records
+    from slapjax.navigation.familiar import Familiarity
+    from slapjax.run import Run
+    from slapjax.selection import Selection
+
+    jax_run = Run.from_workdir(str(run["workdir"]))
+    score = Familiarity(jax_run)
+    records = Records.load(jax_run.config.data.dir)
+    train = records.selected(Selection.from_config(jax_run.config))
+    train &= ~np.asarray(records.meta["heldout"], bool)
+    assert score.reference.shape == (int(train.sum()), jax_run.clip_config.projection_dim)
+    loader = input_pipeline.make_eval_loader(jax_run.config.data.dir, batch_size=8, heldout=False)
+    batch = next(iter(loader))
+    rows = np.asarray(batch["example_index"])
+    ok = np.asarray(batch["valid"], bool) & train[rows]
+    assert ok.any()
+    images = np.asarray(batch["image"])[ok][:2]
+    noise = random_images(run, 2, seed=3)
+    got = score(np.concatenate([images, noise]))
+    np.testing.assert_allclose(got[:2], 1.0, atol=1e-4)  # float32 cosine of unit vectors
+    assert np.all(got[2:] < got[:2].min())
