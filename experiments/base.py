@@ -78,6 +78,10 @@ def get_config(arg=None):
         # K Gaussians per task region (a mixture, trained with the mixture Wasserstein loss);
         # 1 = the paper's single region. May not change on resume (the head's shape).
         modes=1,
+        # K > 1: the weight of the assignment term beside MW2 (slapjax.train_step
+        # .mode_assignment): every true mode gets its own component, pulled to it whatever
+        # its weight, so that components cannot die (issue 26); 0 = MW2 alone.
+        mode_assignment=1.0,
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

@@ -238,6 +238,9 @@ NUMBERS = {
         _count(1)[0],
         "an int >= 1 (mixture components per task region; 1 = the paper's single Gaussian)",
     ),
+    "model.mode_assignment": _real(
+        lambda v: v >= 0, "a number >= 0 (the assignment term's weight beside MW2; 0: MW2 alone)"
+    ),
     "data.worker_count": _count(0),
     "train.accum_steps": _count(1),
     "mesh.data": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),

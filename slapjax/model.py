@@ -104,6 +104,13 @@ def config_modes(config) -> int:
     return int(config.model.get("modes", 1))
 
 
+def config_mode_assignment(config) -> float:
+    """`config.model.mode_assignment`: the weight of the assignment term beside MW2 in a
+    mixture head's loss (`train_step.mode_assignment`); run folders written before the field
+    existed trained on MW2 alone (0)."""
+    return float(config.model.get("mode_assignment", 0.0))
+
+
 def head_from_config(config) -> AffordanceHead:
     return AffordanceHead(
         width=config.model.head_width,

@@ -369,6 +369,7 @@ def compile_update(
             cached_images=cached_images,
             accum_steps=accum,
             augment=augment,
+            mode_assignment=model.config_mode_assignment(config),
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),

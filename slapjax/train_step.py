@@ -20,6 +20,8 @@ built from `slapjax.text_cache`) and gathered by task index.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import re
 from typing import Any
 
@@ -278,18 +280,81 @@ def pair_distances(outputs, batch, modes: int = 1):
     return regions.mixture_wasserstein(weights, mu, sigma, *target_mixture(batch))
 
 
-def pair_loss(outputs, batch, modes: int = 1):
-    """Mean distance (`pair_distances`) over the valid pairs, and the number of pairs."""
+@functools.cache
+def _assignments(k_pred: int, k_true: int) -> np.ndarray:
+    """Every map of the k_true target slots to the k_pred components, one-hot:
+    [maps, k_true, k_pred] float32 (k_pred ** k_true maps; 27 for three and three)."""
+    maps = itertools.product(range(k_pred), repeat=k_true)
+    return np.stack([np.eye(k_pred, dtype=np.float32)[list(m)] for m in maps])
+
+
+def mode_assignment(outputs, batch, modes: int):
+    """The assignment term [B, T] beside MW2 for K > 1 (issue 26): every true mode is given
+    its own predicted component, which is pulled to it whatever its weight, and the weights
+    learn the true modes' shares by a cross-entropy whose gradient does not vanish.
+
+    MW2 alone moves a component's mean and sigma in proportion to the transport mass it
+    carries, and its logit by softmax's w (1 - w): once a component's weight is near 0 it
+    gets no gradient and never comes back (docs/conventions.md, "Mixture regions"). Here the
+    real target modes j (weights v_j) are mapped to components a(j) using as many distinct
+    components as there are real modes (or K, if fewer), the map of least
+    sum_j v_j d_F(a(j), j)^2 (the squared Fréchet cost MW2 transports under; all K^K_max
+    maps are enumerated). The term is sum_j v_j d_F(a(j), j) + KL(q || w), with
+    q_k = sum_{a(j) = k} v_j the weights the assignment asks for and w the predicted ones.
+    It is 0 exactly where the predicted mixture is the target (where MW2 is 0 too), so it
+    moves no optimum MW2 has at the target; a one-mode target asks one component for weight
+    1 and the others for 0 (no spurious second mode).
+    """
+    logits, mu, sigma = outputs
+    log_w = jax.nn.log_softmax(jnp.asarray(logits, jnp.float32), axis=-1)
+    v, mu_t, sigma_t = target_mixture(batch)
+    k_true = v.shape[-1]
+    cost = jnp.sum((mu[..., :, None, :] - mu_t[..., None, :, :]) ** 2, axis=-1)
+    cost = cost + 2.0 * (sigma[..., :, None] - sigma_t[..., None, :]) ** 2  # [.., K, K_max]
+    onehot = jnp.asarray(_assignments(modes, k_true))  # [M, K_max, K]
+    real = (v > 0).astype(jnp.float32)
+    # Components a map gives the real modes; it must use min(K, real modes) distinct ones.
+    hits = jnp.einsum("mjk,...j->...mk", onehot, real) > 0
+    used = jnp.sum(hits.astype(jnp.float32), axis=-1)
+    wanted = jnp.minimum(jnp.sum(real, axis=-1, keepdims=True), float(modes))
+    total = jnp.einsum("mjk,...kj,...j->...m", onehot, cost, v)
+    best = jnp.argmin(jnp.where(used == wanted, total, jnp.inf), axis=-1)
+    chosen = onehot[best]  # [.., K_max, K]
+    matched = jnp.einsum("...jk,...kj->...j", chosen, cost)
+    # The safe square root of `regions.frechet_distance` (0 with a zero gradient at 0).
+    positive = ~(matched <= 1e-18)
+    distance = jnp.where(positive, jnp.sqrt(jnp.where(positive, matched, 1.0)), 0.0)
+    q = jnp.einsum("...jk,...j->...k", chosen, v)
+    kl = jnp.sum(jnp.where(q > 0, q * (jnp.log(jnp.where(q > 0, q, 1.0)) - log_w), 0.0), -1)
+    return jnp.sum(v * distance, axis=-1) + kl
+
+
+def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0):
+    """What training minimises per pair [B, T]: `pair_distances`, plus `assignment` x
+    `mode_assignment` for K > 1 when `assignment` > 0 (`model.mode_assignment`). K = 1 and
+    `assignment` = 0 are `pair_distances` itself, the same program."""
     d = pair_distances(outputs, batch, modes)
+    if modes > 1 and assignment > 0:
+        d = d + assignment * mode_assignment(outputs, batch, modes)
+    return d
+
+
+def pair_loss(outputs, batch, modes: int = 1, assignment: float = 0.0):
+    """Mean objective (`pair_objective`: the distance `pair_distances`, and for K > 1 the
+    `assignment` term) over the valid pairs, and the number of pairs."""
+    d = pair_objective(outputs, batch, modes, assignment)
     m = batch["pair_mask"].astype(jnp.float32)
     count = jnp.sum(m)
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
 
 
-def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
+def make_loss(
+    clip_config, head, *, rephrase: bool, cached_images: bool, mode_assignment: float = 0.0
+):
     """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
 
-    d_F is MW2 when `head.modes` > 1 (`pair_distances`).
+    d_F is MW2 when `head.modes` > 1 (`pair_distances`), plus `mode_assignment` x the
+    assignment term (`pair_objective`).
     """
 
     def loss_fn(train_params, state: TrainState, batch, rng):
@@ -300,12 +365,12 @@ def make_loss(clip_config, head, *, rephrase: bool, cached_images: bool):
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
         outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        return pair_loss(outputs, batch, head.modes)
+        return pair_loss(outputs, batch, head.modes, mode_assignment)
 
     return loss_fn
 
 
-def make_sum_loss(clip_config, head, *, cached_images: bool):
+def make_sum_loss(clip_config, head, *, cached_images: bool, mode_assignment: float = 0.0):
     """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
     pairs, pair count): one micro-batch's share of an accumulated step."""
 
@@ -317,7 +382,7 @@ def make_sum_loss(clip_config, head, *, cached_images: bool):
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
         outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        d = pair_distances(outputs, batch, head.modes)
+        d = pair_objective(outputs, batch, head.modes, mode_assignment)
         m = batch["pair_mask"].astype(jnp.float32)
         return jnp.sum(d * m), jnp.sum(m)
 
@@ -358,15 +423,26 @@ def make_update(
     cached_images: bool,
     accum_steps: int = 1,
     augment=None,
+    mode_assignment: float = 0.0,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
     micro-batches whose gradients are summed (`accumulated_grads`) before one update.
 
     `augment` (`slapjax.augment.Augment`, or None for none) transforms the batch first, with
     its own stream of the step's rng, so the rest of the step draws what it drew without it.
+    `mode_assignment` (`model.mode_assignment`) weighs the assignment term of a mixture
+    head's loss (`pair_objective`); it does nothing for K = 1.
     """
-    loss_fn = make_loss(clip_config, head, rephrase=rephrase, cached_images=cached_images)
-    sum_loss = make_sum_loss(clip_config, head, cached_images=cached_images)
+    loss_fn = make_loss(
+        clip_config,
+        head,
+        rephrase=rephrase,
+        cached_images=cached_images,
+        mode_assignment=mode_assignment,
+    )
+    sum_loss = make_sum_loss(
+        clip_config, head, cached_images=cached_images, mode_assignment=mode_assignment
+    )
 
     def update(state: TrainState, batch, rng):
         rng = jax.random.fold_in(rng, state.step)
