@@ -147,6 +147,7 @@ class Adapter:
                 optimizer,
                 rephrase=rephrase,
                 cached_images=not config.train_vision,
+                mode_assignment=model_lib.config_mode_assignment(run.config),
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
