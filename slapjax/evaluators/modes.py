@@ -26,14 +26,17 @@ for the evaluated run ("slap") and the mixture run given as `--modes`
   6 cm off dead, and both models measured 100%; DEAD_FLOOR is navigation's
   success radius (about a robot's radius). `dead_far_2sigma` keeps the rule
   without the floor.
+* modes used: how many predicted modes carry weight >= MIN_WEIGHT, a histogram per cell
+  (`modes_used`: {"1": pairs, "2": pairs, ...} up to the run's K) and the share of pairs
+  whose second-heaviest mode does (`second_mode_share`), so that a mixture collapsed to one
+  Gaussian shows (issue 26: all of the demo's K = 3 predictions once had exactly one).
 
-K = 3 against K = 1: a paired two-sided t-test over tasks (each task's MW2
-and dead-mean rates averaged over its multi-mode pairs in the three cells;
-scipy.stats.ttest_rel). On the single-mode pairs the section repeats the
-cells of Table I (d_F of the one predicted region) for both runs, the
-relative change and Table I's paired t-test over unseen tasks, to show what
-the mixture costs there (the check: the mean d_F of the first cell no more
-than 5% above K = 1's).
+K = 3 against K = 1: a paired two-sided t-test over tasks (each task's MW2 and dead-mean
+rates averaged over its multi-mode pairs in the three cells; scipy.stats.ttest_rel), and
+the same test within each cell (`cell_tests`). On the single-mode pairs the section
+repeats the cells of Table I (d_F of the one predicted region) for both runs, the
+relative change and Table I's paired t-test over unseen tasks, to show what the mixture
+costs there (the check: the mean d_F of the first cell no more than 5% above K = 1's).
 """
 
 from __future__ import annotations
@@ -147,6 +150,8 @@ def pair_metrics(pred: Prediction, records: Records, ri, ti, obstacles=None) -> 
         "dead": far | obstacle,
         "dead_moments": far_m | obstacle_m,
         "checked": checked,
+        "modes_used": np.sum(pw >= MIN_WEIGHT, axis=-1),
+        "modes": np.full(len(ri), pw.shape[-1]),
     }
 
 
@@ -155,12 +160,23 @@ def rate(flags) -> float:
     return float(np.mean(flags)) if len(flags) else float("nan")
 
 
+def modes_used(counts, k: int) -> dict:
+    """{"0": pairs, "1": pairs, ..., "k": pairs}: how many pairs have each number of predicted
+    modes of weight >= MIN_WEIGHT ("0" only where K > 1 / MIN_WEIGHT allows none)."""
+    counts = np.asarray(counts, np.int64)
+    low = 0 if k * MIN_WEIGHT > 1 or np.any(counts == 0) else 1
+    return {str(n): int(np.sum(counts == n)) for n in range(low, k + 1)}
+
+
 def summarise(m: dict, keep) -> dict:
     """The report's numbers over the pairs `keep` [P] bool of `pair_metrics` output."""
     cov = m["coverage"][keep]
     cov = cov[np.isfinite(cov)]
     checked = m["checked"][keep]
+    used = m["modes_used"][keep]
     return {
+        "modes_used": modes_used(used, int(m["modes"][0]) if len(m["modes"]) else 1),
+        "second_mode_share": rate(used >= 2),
         "pairs": int(keep.sum()),
         "mw2": common.summary(m["mw2"][keep]),
         "coverage": common.summary(cov),
@@ -218,12 +234,17 @@ def compare(records: Records, preds: dict, test_rows, obstacles=None) -> dict:
     multi = {"pairs": int(len(ri)), "tasks": int(len(np.unique(tasks)))}
     if len(ri):
         multi.update(cells={}, all={}, per_task={}, tests={})
+        cell_tasks = {}
         for name in names:
             m = pair_metrics(preds[name], records, ri, ti, obstacles)
             every = np.ones(len(ri), bool)
             multi["all"][name] = summarise(m, every)
             for cell, mask in cells.items():
                 multi["cells"].setdefault(cell, {})[name] = summarise(m, mask[ri, ti])
+                keep = mask[ri, ti]
+                cell_tasks.setdefault(cell, {})[name] = {
+                    key: per_task(m[field][keep], tasks[keep])[1] for key, field in PER_TASK.items()
+                }
             ids = per_task(m["mw2"], tasks)[0]
             multi["per_task"][name] = {"tasks": ids.tolist()} | {
                 key: per_task(m[field], tasks)[1].tolist() for key, field in PER_TASK.items()
@@ -231,6 +252,14 @@ def compare(records: Records, preds: dict, test_rows, obstacles=None) -> dict:
         if len(names) == 2:
             a, b = (multi["per_task"][k] for k in names)
             multi["tests"] = {key: common.paired_test(a[key], b[key]) for key in PER_TASK}
+            # Within each cell: the tasks with multi-mode pairs there, the same pairs for both.
+            multi["cell_tests"] = {
+                cell: {
+                    key: common.paired_test(per[names[0]][key], per[names[1]][key])
+                    for key in PER_TASK
+                }
+                for cell, per in cell_tasks.items()
+            }
     out["multi_mode"] = multi
 
     # --- single-mode pairs: Table I's cells ---------------------------------------------
@@ -404,6 +433,15 @@ def headline(entry: dict) -> str:
     return "modes: " + ("; ".join(parts) or "nothing to compare")
 
 
+def _modes_used_text(s: dict) -> str:
+    """'1: 210, 2: 6, 3: 0 (3%)' from a summary's `modes_used` and `second_mode_share`
+    ('—' for no pairs, and for summaries written before issue 26, which have neither)."""
+    if "modes_used" not in s or not s["pairs"]:
+        return "—"
+    counts = ", ".join(f"{n}: {c}" for n, c in s["modes_used"].items())
+    return f"{counts} ({_fmt(s['second_mode_share'], '.0%')})"
+
+
 def _p(p) -> str:
     """'= 0.328' or '< 0.001': a p-value after its 'p'."""
     text = common.fmt_p(p)
@@ -475,6 +513,16 @@ def markdown(r: dict) -> list[str]:
         out += ["Per cell (MW2 in m, dead-mean rate):", ""]
         out += [common.markdown_table(["cell", *(runs[k]["label"] for k in names), "pairs"], rows)]
         out += [""]
+        out += [
+            f"Predicted modes of weight ≥ {MIN_WEIGHT} per pair (pairs with 1, 2, ...; the "
+            "share with a second such mode), per cell:",
+            "",
+        ]
+        rows = [
+            [CELL_TITLES[cell]] + [_modes_used_text(per[k]) for k in names]
+            for cell, per in multi["cells"].items()
+        ]
+        out += [common.markdown_table(["cell", *(runs[k]["label"] for k in names)], rows), ""]
         if multi["tests"]:
             out += [
                 f"Paired t-test over the {multi['tasks']} tasks ({runs[names[0]]['label']} vs "
