@@ -241,6 +241,9 @@ NUMBERS = {
     "model.mode_assignment": _real(
         lambda v: v >= 0, "a number >= 0 (the assignment term's weight beside MW2; 0: MW2 alone)"
     ),
+    "model.mode_assignment_single": _real(
+        lambda v: v >= 0, "a number >= 0 (the assignment term's share on one-mode pairs)"
+    ),
     "data.worker_count": _count(0),
     "train.accum_steps": _count(1),
     "mesh.data": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),

@@ -111,6 +111,12 @@ def config_mode_assignment(config) -> float:
     return float(config.model.get("mode_assignment", 0.0))
 
 
+def config_mode_assignment_single(config) -> float:
+    """`config.model.mode_assignment_single`: the assignment term's share on pairs whose
+    target has one mode (1: the same as on the others; 0: MW2 alone there)."""
+    return float(config.model.get("mode_assignment_single", 1.0))
+
+
 def head_from_config(config) -> AffordanceHead:
     return AffordanceHead(
         width=config.model.head_width,

@@ -370,6 +370,7 @@ def compile_update(
             accum_steps=accum,
             augment=augment,
             mode_assignment=model.config_mode_assignment(config),
+            mode_assignment_single=model.config_mode_assignment_single(config),
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),

@@ -329,27 +329,40 @@ def mode_assignment(outputs, batch, modes: int):
     return jnp.sum(v * distance, axis=-1) + kl
 
 
-def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0):
+def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
     """What training minimises per pair [B, T]: `pair_distances`, plus `assignment` x
-    `mode_assignment` for K > 1 when `assignment` > 0 (`model.mode_assignment`). K = 1 and
-    `assignment` = 0 are `pair_distances` itself, the same program."""
+    `mode_assignment` for K > 1 when `assignment` > 0 (`model.mode_assignment`), times
+    `single` on the pairs whose target has one mode (`model.mode_assignment_single`: on an
+    uncertain one-mode target the term spreads the components over the uncertainty, as
+    winner-takes-all does, where MW2 alone keeps one point). K = 1 and `assignment` = 0 are
+    `pair_distances` itself, the same program."""
     d = pair_distances(outputs, batch, modes)
     if modes > 1 and assignment > 0:
-        d = d + assignment * mode_assignment(outputs, batch, modes)
+        term = mode_assignment(outputs, batch, modes)
+        if single != 1.0:
+            several = jnp.sum((target_mixture(batch)[0] > 0).astype(jnp.float32), -1) > 1
+            term = jnp.where(several, term, single * term)
+        d = d + assignment * term
     return d
 
 
-def pair_loss(outputs, batch, modes: int = 1, assignment: float = 0.0):
+def pair_loss(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
     """Mean objective (`pair_objective`: the distance `pair_distances`, and for K > 1 the
     `assignment` term) over the valid pairs, and the number of pairs."""
-    d = pair_objective(outputs, batch, modes, assignment)
+    d = pair_objective(outputs, batch, modes, assignment, single)
     m = batch["pair_mask"].astype(jnp.float32)
     count = jnp.sum(m)
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
 
 
 def make_loss(
-    clip_config, head, *, rephrase: bool, cached_images: bool, mode_assignment: float = 0.0
+    clip_config,
+    head,
+    *,
+    rephrase: bool,
+    cached_images: bool,
+    mode_assignment: float = 0.0,
+    mode_assignment_single: float = 1.0,
 ):
     """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
 
@@ -365,12 +378,19 @@ def make_loss(
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
         outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        return pair_loss(outputs, batch, head.modes, mode_assignment)
+        return pair_loss(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
 
     return loss_fn
 
 
-def make_sum_loss(clip_config, head, *, cached_images: bool, mode_assignment: float = 0.0):
+def make_sum_loss(
+    clip_config,
+    head,
+    *,
+    cached_images: bool,
+    mode_assignment: float = 0.0,
+    mode_assignment_single: float = 1.0,
+):
     """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
     pairs, pair count): one micro-batch's share of an accumulated step."""
 
@@ -382,7 +402,7 @@ def make_sum_loss(clip_config, head, *, cached_images: bool, mode_assignment: fl
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
         outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        d = pair_objective(outputs, batch, head.modes, mode_assignment)
+        d = pair_objective(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
         m = batch["pair_mask"].astype(jnp.float32)
         return jnp.sum(d * m), jnp.sum(m)
 
@@ -424,6 +444,7 @@ def make_update(
     accum_steps: int = 1,
     augment=None,
     mode_assignment: float = 0.0,
+    mode_assignment_single: float = 1.0,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
     micro-batches whose gradients are summed (`accumulated_grads`) before one update.
@@ -431,7 +452,8 @@ def make_update(
     `augment` (`slapjax.augment.Augment`, or None for none) transforms the batch first, with
     its own stream of the step's rng, so the rest of the step draws what it drew without it.
     `mode_assignment` (`model.mode_assignment`) weighs the assignment term of a mixture
-    head's loss (`pair_objective`); it does nothing for K = 1.
+    head's loss (`pair_objective`), `mode_assignment_single` its share on one-mode pairs
+    (`model.mode_assignment_single`); they do nothing for K = 1.
     """
     loss_fn = make_loss(
         clip_config,
@@ -439,9 +461,14 @@ def make_update(
         rephrase=rephrase,
         cached_images=cached_images,
         mode_assignment=mode_assignment,
+        mode_assignment_single=mode_assignment_single,
     )
     sum_loss = make_sum_loss(
-        clip_config, head, cached_images=cached_images, mode_assignment=mode_assignment
+        clip_config,
+        head,
+        cached_images=cached_images,
+        mode_assignment=mode_assignment,
+        mode_assignment_single=mode_assignment_single,
     )
 
     def update(state: TrainState, batch, rng):

@@ -148,6 +148,7 @@ class Adapter:
                 rephrase=rephrase,
                 cached_images=not config.train_vision,
                 mode_assignment=model_lib.config_mode_assignment(run.config),
+                mode_assignment_single=model_lib.config_mode_assignment_single(run.config),
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
