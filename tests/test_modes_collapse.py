@@ -228,18 +228,38 @@ def test_one_mode_loss_and_gradients_are_the_papers_bit_for_bit():
     head = model.AffordanceHead(width=32, depth=3, modes=1)
     params = head.init(jax.random.PRNGKey(1), e_v, e_l)["params"]
 
-    def new(p, assignment):
-        return train_step.pair_loss(head.apply({"params": p}, e_v, e_l), batch, 1, assignment)[0]
+    def new(p, assignment, single=1.0):
+        outputs = head.apply({"params": p}, e_v, e_l)
+        return train_step.pair_loss(outputs, batch, 1, assignment, single)[0]
 
     def old(p):
         return reference_pair_loss(head.apply({"params": p}, e_v, e_l), batch)
 
     want, want_grad = jax.jit(jax.value_and_grad(old))(params)
-    for assignment in (0.0, 1.0):
-        got, got_grad = jax.jit(jax.value_and_grad(new), static_argnums=1)(params, assignment)
+    for assignment, single in ((0.0, 1.0), (1.0, 1.0), (1.0, 0.0)):
+        got, got_grad = jax.jit(jax.value_and_grad(new), static_argnums=(1, 2))(
+            params, assignment, single
+        )
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         jax.tree.map(
             lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
             got_grad,
             want_grad,
         )
+
+
+def test_the_terms_share_on_one_mode_pairs():
+    """`single` (model.mode_assignment_single) scales the term on one-mode pairs only: 0
+    leaves them MW2 alone and the two-mode pairs as they were."""
+    rng = np.random.default_rng(5)
+    _, _, batch, _ = task_batch(rng, images=3, tasks=4, two_mode=(1, 3))
+    logits = jnp.asarray(rng.normal(size=(3, 4, K)), jnp.float32)
+    mu = jnp.asarray(rng.normal(size=(3, 4, K, 3)), jnp.float32)
+    outputs = (logits, mu, jnp.full((3, 4, K), SIGMA, jnp.float32))
+    mw2 = np.asarray(train_step.pair_distances(outputs, batch, K))
+    term = np.asarray(train_step.mode_assignment(outputs, batch, K))
+    for single in (0.0, 0.5, 1.0):
+        got = np.asarray(train_step.pair_objective(outputs, batch, K, 2.0, single))
+        np.testing.assert_array_equal(got[:, [1, 3]], (mw2 + 2.0 * term)[:, [1, 3]])
+        want = mw2 + 2.0 * single * term
+        np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], rtol=1e-6)
