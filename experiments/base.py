@@ -82,9 +82,10 @@ def get_config(arg=None):
         # .mode_assignment): every true mode gets its own component, pulled to it whatever
         # its weight, so that components cannot die (issue 26); 0 = MW2 alone.
         mode_assignment=1.0,
-        # its share on pairs whose target has one mode (0: MW2 alone there, which keeps one
-        # point where the term spreads the components over an uncertain target)
-        mode_assignment_single=1.0,
+        # its share on pairs whose target has one mode: 0 = MW2 alone there, which keeps one
+        # point where the term spreads the components over an uncertain target (measured on
+        # the kitchens: second modes on 21% of one-mode pairs instead of 94%)
+        mode_assignment_single=0.0,
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

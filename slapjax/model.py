@@ -113,7 +113,8 @@ def config_mode_assignment(config) -> float:
 
 def config_mode_assignment_single(config) -> float:
     """`config.model.mode_assignment_single`: the assignment term's share on pairs whose
-    target has one mode (1: the same as on the others; 0: MW2 alone there)."""
+    target has one mode (1: the same as on the others; 0, the recipes' default: MW2 alone
+    there); run folders written before the field existed had it everywhere (1)."""
     return float(config.model.get("mode_assignment_single", 1.0))
 
 
