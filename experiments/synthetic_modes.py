@@ -5,7 +5,10 @@
 
 Everything is `synthetic` (the same kitchens, CLIP, seeds, schedule and switches) except
 `model.modes` = 3: the head answers three weighted modes per task and is trained with the
-mixture Wasserstein distance MW2 to each task's target mixture (`slapjax.regions`). Its run
+mixture Wasserstein distance MW2 to each task's target mixture (`slapjax.regions`), plus
+base's assignment term on the pairs whose target has two or more modes (issue 26:
+`model.mode_assignment`, `model.mode_assignment_single`; without it the mixture collapses
+to one Gaussian). Its run
 folder (runs/synthetic_modes) sits beside the unimodal run's for the report to compare.
 """
 
