@@ -13,6 +13,7 @@ import jax
 import numpy as np
 import pytest
 import scene_fixture
+from modes_fixture import two_mode_records
 from run_fixture import write_run
 
 from data_pipeline import builder
@@ -66,30 +67,6 @@ def test_in_obstacle_reads_the_free_grid_and_the_room():
     free[1, 2] = False  # the cell [1.0, 1.5) x [0.5, 1.0)
     points = np.array([[1.2, 0.7, 1.5], [0.2, 0.2, 1.5], [3.1, 1.0, 1.5], [1.0, -0.1, 1.5]])
     assert mm.in_obstacle(points, free, 0.5).tolist() == [True, False, True, True]
-
-
-def two_mode_records():
-    """3 images x 1 task slot whose true mixture has two modes at x = -1 and x = +1 (ego)."""
-    n = 3
-    modes = np.zeros((n, 1, 3, 5))
-    modes[:, 0, 0] = [0.5, -1.0, 0.0, 1.5, 0.1]
-    modes[:, 0, 1] = [0.5, 1.0, 0.0, 1.5, 0.1]
-    modes[:, 0, 2] = [0.0, 0.0, 0.0, 1.5, 1.0]  # padding: the moment-matched target
-    meta = {
-        "kitchen": np.array(["k/1"] * n),
-        "take_name": np.array(["t"] * n),
-        "position": np.zeros((n, 3)),
-        "yaw": np.zeros(n),
-        "heldout": np.array([True, True, False]),
-        "task_seen": np.zeros((n, 1), bool),
-        "task_mask": np.ones((n, 1), bool),
-        "task_index": np.zeros((n, 1), np.int64),
-        "target_mean": np.tile([0.0, 0.0, 1.5], (n, 1, 1)),
-        "target_sigma": np.full((n, 1), np.sqrt(0.01 + 0.5)),
-        "target_modes": modes,
-        "target_mode_mask": np.array([[[True, True, False]]] * n),
-    }
-    return Records("unused", meta, {"tasks": [{"description": "x"}], "takes": []})
 
 
 def test_pair_metrics_of_the_truth_and_of_the_mean_between():

@@ -3,7 +3,7 @@ histogram per cell of the number of modes of weight >= MIN_WEIGHT, and `second_m
 so that a mixture collapsed to one Gaussian cannot hide behind a lower MW2."""
 
 import numpy as np
-from test_modes_eval import two_mode_records
+from modes_fixture import two_mode_records
 
 from slapjax.evaluators import modes as mm
 from slapjax.evaluators.methods import Prediction
