@@ -311,6 +311,14 @@ def test_run_and_torch_predictor_fuse_alike(run):
     want_m, want_s = fusion.product(ref, sigma)
     np.testing.assert_allclose(m[:, 0], want_m, atol=F32)
     np.testing.assert_allclose(s[:, 0], want_s, rtol=F32)
+    # Every rule picks the same views on both sides (familiar: by the caller's confidence).
+    confidence = np.array([0.2, 0.9, 0.5])
+    for rule in fusion.RULES:
+        w, m, s = jax_run.predict_fused(images, POSES, tasks, rule=rule, confidence=confidence)
+        tw, tm, ts = predictor.predict_fused(images, POSES, tasks, rule=rule, confidence=confidence)
+        np.testing.assert_allclose(tm.numpy(), m, atol=PARITY, err_msg=rule)
+        np.testing.assert_allclose(ts.numpy(), s, atol=PARITY, err_msg=rule)
+        np.testing.assert_array_equal(tw.numpy(), w, err_msg=rule)
 
 
 def test_familiarity_of_a_run_scores_its_training_images_highest(run):

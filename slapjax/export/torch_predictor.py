@@ -433,7 +433,7 @@ class SlapPredictor:
         ]
 
     def predict_fused(
-        self, images, poses, tasks
+        self, images, poses, tasks, *, rule: str = "product", confidence=None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """N views of one place fused in the poses' frame: weight [T, M], mean [T, M, 3],
         sigma [T, M] (float32, on the CPU).
@@ -445,12 +445,14 @@ class SlapPredictor:
         same fusion as `slapjax.run.Run.predict_fused` (`slapjax/fusion.py`, NumPy only: it is
         imported here, so a service that vendors this file and calls this method vendors
         fusion.py and geometry.py too). `tasks` and the errors as for `predict`; ValueError
-        for poses of the wrong shape or count.
+        for poses of the wrong shape or count. `rule` and `confidence` pick the views that
+        enter, as in `Run.predict_fused` (`fusion.RULES`).
         """
         from slapjax import fusion
 
         out = (t.cpu().numpy() for t in self.predict_modes(images, tasks))
-        return tuple(torch.from_numpy(x) for x in fusion.fuse(*out, poses))
+        fused = fusion.fuse(*out, poses, rule=rule, confidence=confidence)
+        return tuple(torch.from_numpy(x) for x in fused)
 
     @torch.inference_mode()
     def predict_each(
