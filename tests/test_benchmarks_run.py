@@ -15,26 +15,13 @@ import math
 import pytest
 
 from benchmarks import run_all
-from data_pipeline import builder, fake_scenes
-from slapjax import config as config_lib
-from slapjax import train
-from slapjax.export import cli as export_cli
 
 
 @pytest.fixture(scope="module")
-def export(tmp_path_factory):
-    """A one-step smoke run's export with both formats: what `serve_load` and `backends` load."""
-    root = tmp_path_factory.mktemp("bench_export")
-    fake_scenes.write_scenes(root / "prepared")
-    builder.build(root / "prepared", root / "tfds")
-    config = config_lib.load_experiment(
-        "smoke", None, [f"data.dir={root / 'tfds'}", "train.epochs=1", "train.batch_size=8"]
-    )
-    workdir = root / "runs" / "smoke"
-    train.train_and_evaluate(config, str(workdir), stop_after=1, progress=False)
-    argv = ["--workdir", str(workdir), "--out", str(root / "export"), "--format", "both"]
-    assert export_cli.main(argv) == 0
-    return root / "export"
+def export(smoke_onnx):
+    """The session's one-step smoke export with both formats (tests/conftest.py): what
+    `serve_load` and `backends` load."""
+    return smoke_onnx
 
 
 @pytest.mark.slow
