@@ -365,7 +365,9 @@ def test_the_onnxruntime_service_answers_every_mode_as_torch(k3):
     with TestClient(asgi_app) as client:
         deadline = time.monotonic() + 120
         while client.get("/healthz").status_code != 200:
-            assert service.state == "loading" and time.monotonic() < deadline, service.error
+            # it may turn ready between the /healthz answer and this look
+            assert service.state in ("loading", "ready"), service.error
+            assert time.monotonic() < deadline
             time.sleep(0.05)
         health = client.get("/healthz").json()
         assert health["backend"] == "onnxruntime" and health["modes"] == 3

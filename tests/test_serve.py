@@ -654,7 +654,7 @@ def strict(export):
     server.url = f"http://{host}:{port}"
     server.http = httpx.Client(base_url=server.url, timeout=60)
     while server.http.get("/healthz").status_code != 200:
-        assert server.service.state == "loading" and time.monotonic() < deadline
+        assert server.service.state in ("loading", "ready") and time.monotonic() < deadline
         time.sleep(0.05)
     yield server
     server.http.close()
@@ -912,7 +912,9 @@ def test_a_non_finite_region_is_a_500_naming_the_task_and_the_service_goes_on(ex
     with TestClient(asgi_app) as client:
         deadline = time.monotonic() + 120
         while client.get("/healthz").status_code != 200:
-            assert service.state == "loading" and time.monotonic() < deadline, service.error
+            # it may turn ready between the /healthz answer and this look
+            assert service.state in ("loading", "ready"), service.error
+            assert time.monotonic() < deadline
             time.sleep(0.05)
         # A model that is NaN for one image only (the head, on that image's embedding).
         e_poison = service.predictor.image_embeddings(poison)[0]
