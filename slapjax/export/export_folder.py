@@ -57,6 +57,18 @@ ONNX_IMAGE = f"{ONNX_DIR}/image.onnx"
 ONNX_TEXT = f"{ONNX_DIR}/text.onnx"
 ONNX_JSON = f"{ONNX_DIR}/onnx.json"
 ONNX_FILES = (ONNX_IMAGE, ONNX_TEXT, ONNX_JSON, HEAD_JSON, PREPROCESS_JSON)
+# The graphs' input and output names, written by export_onnx and read by onnx_predictor.
+IMAGE_INPUTS = ("pixel_values", "task_embeddings")
+TEXT_INPUTS = ("input_ids",)
+TEXT_OUTPUTS = ("text_embeddings",)
+
+
+def image_outputs(modes: int) -> tuple[str, ...]:
+    """image.onnx's outputs: the image embedding, then the head's regions (K > 1: modes)."""
+    regions = ("mean", "sigma") if modes == 1 else ("weight", "mean", "sigma")
+    return ("image_embeddings", *regions)
+
+
 # The backends a folder can hold, and the files each one reads.
 BACKEND_FILES = {"torch": REQUIRED_FILES, "onnx": ONNX_FILES}
 

@@ -37,16 +37,7 @@ from pathlib import Path
 import torch
 
 from slapjax.export import export_folder as ef
-
-IMAGE_INPUTS = ("pixel_values", "task_embeddings")
-TEXT_INPUTS = ("input_ids",)
-TEXT_OUTPUTS = ("text_embeddings",)
-
-
-def image_outputs(modes: int) -> tuple[str, ...]:
-    """image.onnx's outputs: the image embedding, then the head's regions (K > 1: modes)."""
-    regions = ("mean", "sigma") if modes == 1 else ("weight", "mean", "sigma")
-    return ("image_embeddings", *regions)
+from slapjax.export.export_folder import IMAGE_INPUTS, TEXT_INPUTS, TEXT_OUTPUTS, image_outputs
 
 
 class ImageGraph(torch.nn.Module):

@@ -44,16 +44,6 @@ from slapjax.clip import tokenizer as clip_tokenizer
 from slapjax.export import export_folder as ef
 from slapjax.export.export_folder import ExportError, NonFiniteError  # noqa: F401
 
-IMAGE_INPUTS = ("pixel_values", "task_embeddings")
-TEXT_INPUTS = ("input_ids",)
-TEXT_OUTPUTS = ("text_embeddings",)
-
-
-def image_outputs(modes: int) -> tuple[str, ...]:
-    """image.onnx's outputs (`export_onnx.image_outputs`, restated: no torch here)."""
-    regions = ("mean", "sigma") if modes == 1 else ("weight", "mean", "sigma")
-    return ("image_embeddings", *regions)
-
 
 def providers_for(device: str) -> list:
     """onnxruntime execution providers for `device`; ValueError in one line when missing."""
@@ -126,7 +116,7 @@ class OnnxPredictor:
         self.embedding_dim = int(image_session.get_inputs()[1].shape[-1])
         self._mean = np.asarray(preprocess["mean"], np.float32).reshape(1, 3, 1, 1)
         self._std = np.asarray(preprocess["std"], np.float32).reshape(1, 3, 1, 1)
-        self._outputs = list(image_outputs(self._modes))
+        self._outputs = list(ef.image_outputs(self._modes))
         # Task string -> normalised embedding: a dict kept for life, or the caller's mapping.
         self._text: MutableMapping[str, np.ndarray] = {} if text_cache is None else text_cache
 
@@ -167,9 +157,9 @@ class OnnxPredictor:
         image = _session(folder / ef.ONNX_IMAGE, providers, threads)
         _check_io(image, folder / ef.ONNX_IMAGE,
                   {"pixel_values": [None, 3, size, size], "task_embeddings": [None, None, dim]},
-                  image_outputs(modes))  # fmt: skip
+                  ef.image_outputs(modes))  # fmt: skip
         text = _session(folder / ef.ONNX_TEXT, providers, threads)
-        _check_io(text, folder / ef.ONNX_TEXT, {"input_ids": [None, context]}, TEXT_OUTPUTS)
+        _check_io(text, folder / ef.ONNX_TEXT, {"input_ids": [None, context]}, ef.TEXT_OUTPUTS)
         # The trainer's tokenizer, as the torch predictor uses (FileNotFoundError when the
         # open-clip-torch wheel with the BPE file is not installed).
         tokenizer = clip_tokenizer.default_tokenizer()
@@ -216,7 +206,8 @@ class OnnxPredictor:
         missing = [t for t in dict.fromkeys(texts) if t not in found]
         for i in range(0, len(missing), batch_size):
             chunk = missing[i : i + batch_size]
-            (emb,) = self.text_session.run(list(TEXT_OUTPUTS), {"input_ids": self.token_ids(chunk)})
+            feeds = {"input_ids": self.token_ids(chunk)}
+            (emb,) = self.text_session.run(list(ef.TEXT_OUTPUTS), feeds)
             fresh = dict(zip(chunk, emb, strict=True))
             found.update(fresh)
             self._text.update(fresh)

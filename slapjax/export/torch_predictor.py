@@ -512,42 +512,6 @@ def with_mode_axis(out: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...]:
 
 
 def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None]) -> None:
-    """NonFiniteError naming the first (image, task) pair with a region that is not finite.
-
-    `out`: the head's (mean, sigma) or, for a mixture, (weight, mean, sigma). `rows[b]` are
-    image b's tasks (columns past its length are padding and are not looked at).
-    """
-    sigma = out[-1]
-    shape = tuple(sigma.shape[:2])
-    finite = torch.ones(shape, dtype=torch.bool, device=sigma.device)  # [B, T]
-    for value in out:
-        finite &= torch.isfinite(value).reshape(*shape, -1).all(dim=-1)
-    if bool(finite.all()):
-        return
-    bad = [(b, t) for b, row in enumerate(rows) for t in range(len(row)) if not finite[b, t]]
-    if not bad:
-        return
-    b, t = bad[0]
-    image = f"image {b}" + (f" ({paths[b]})" if paths[b] else "")
-    if len(out) == 2:
-        values = ", ".join(f"{float(v):.3g}" for v in out[0][b, t])
-        region = f"mean [{values}], sigma {float(sigma[b, t]):.3g}"
-    else:
-        region = "; ".join(
-            f"mode {k}: weight {float(w):.3g}, mean [{', '.join(f'{float(v):.3g}' for v in m)}]"
-            f", sigma {float(s):.3g}"
-            for k, (w, m, s) in enumerate(zip(*(o[b, t] for o in out), strict=True))
-        )
-    raise NonFiniteError(
-        f"{image}, task {rows[b][t]!r}: the model gave a non-finite region ({region}); "
-        f"{len(bad)} of {sum(map(len, rows))} "
-        "(image, task) pairs are non-finite, none is returned",
-        image=image,
-        task=rows[b][t],
-    )
-
-
-def _refuse_non_finite(out: tuple, rows: list[list[str]], paths: list[str | None]) -> None:
     """`export_folder.refuse_non_finite` after a check on the device: the outputs come to the
     CPU only when some value is not finite (to name the first bad pair)."""
     sigma = out[-1]
