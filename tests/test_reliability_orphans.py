@@ -15,39 +15,12 @@ import sys
 import time
 from pathlib import Path
 
+from processes import descendants, running
+
 from data_pipeline import prepare
 from data_pipeline.scene import SCENES_DIR
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-def children(pid: int) -> set[int]:
-    out = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out.update(int(c) for c in (task / "children").read_text().split())
-        except OSError:
-            pass
-    return out
-
-
-def descendants(pid: int) -> set[int]:
-    """Every process below `pid`: the fork server's workers are its grandchildren."""
-    seen, todo = set(), [pid]
-    while todo:
-        for child in children(todo.pop()):
-            if child not in seen:
-                seen.add(child)
-                todo.append(child)
-    return seen
-
-
-def running(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except OSError:
-        return False
-    return state != "Z"
 
 
 def test_killing_prepare_jobs_leaves_no_process_alive(egoexo_copy, tmp_path):

@@ -20,6 +20,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from processes import children, running
 from run_fixture import (
     TINY,
     copy_run,
@@ -158,26 +159,6 @@ def test_base_without_data_leaves_no_run_folder(tmp_path, capsys):
 # =============================================================================
 # Data workers die with the trainer
 # =============================================================================
-
-
-def children(pid: int) -> set[int]:
-    out = set()
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            out.update(int(c) for c in (task / "children").read_text().split())
-        except OSError:
-            pass
-    return out
-
-
-def running(pid: int) -> bool:
-    """Alive and not a zombie (an exited orphan may wait for a reaper that never comes)."""
-    try:
-        status = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return False
-    state = next(line for line in status.splitlines() if line.startswith("State:"))
-    return "Z" not in state.split()[1]
 
 
 def serving(pid: int) -> list[int]:
