@@ -37,6 +37,11 @@ moved into that image's egocentric frame (docs/conventions.md, "Pairs"):
                                   y, z, sigma), the mean in this image's ego
                                   frame like target_mean; by decreasing weight
   target_mode_mask  bool [T, K]   real mode (False: padding)
+  target_heading float32 [T, 2]   per task slot: (mean, kappa) of its scene.json
+                                  `heading`, the mean moved into this image's
+                                  ego frame (`slapjax.headings.to_ego`: world
+                                  yaw minus the image's yaw, wrapped)
+  target_mode_heading  float32 [T, K, 2]  the same per mode
 
 T is the largest number of tasks of any take; padded slots have mean 0,
 sigma 1 (a harmless finite value), task_index -1 and both flags False. K is
@@ -45,6 +50,11 @@ and the metadata); a task's modes are its scene.json `modes` (a scene
 without them: its one region, weight 1), and more than K of them is an error
 naming the scene. Padding modes have weight 0 and the slot's target mean and
 sigma (so a padded slot's modes are all weight 0, mean 0, sigma 1). The
+heading features (`dataset_schema.HEADING_FEATURES`) are written when the
+scenes' tasks have headings (prepared since headings exist) and left out when
+none has (older scenes: the dataset is as before); a build mixing the two
+leaves them out, with a warning naming the scenes without. Their padding
+(slots, modes) is (0, 0): mean 0, kappa 0 (no preferred direction). The
 one split, `train`, holds every example; the trainer selects by the flags,
 whose seeded draw `data_pipeline.splits` describes.
 
@@ -57,7 +67,8 @@ would give. A take prepared in two of them is an error naming both; TFDS_DIR
 `tasks.json` (`slapjax.dataset_schema.TASK_TABLE`), written inside the dataset
 folder (so it appears with the dataset, atomically), is the side table of task
 texts (its fields: `data_pipeline.splits`), plus "num_modes" (K) and each
-task's world-frame "modes" ([{weight, mean, sigma}], as in scene.json). The
+task's world-frame "modes" ([{weight, mean, sigma}], as in scene.json), and, in a
+dataset with headings, each task's and mode's world-frame "heading". The
 split parameters are also in the dataset's metadata (metadata.json), with
 "images" ("all" when some scene was prepared with --images all, else "still")
 and "num_still_images".
@@ -99,6 +110,7 @@ from data_pipeline.splits import (
     config_name,
     make_plan,
 )
+from slapjax import headings
 from slapjax import regions_np as regions
 from slapjax.dataset_schema import DATASET_INFO, TASK_TABLE
 
@@ -177,6 +189,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
         # the base constructor, so the plan is made first.
         scenes = load_scenes(scenes_dir)
         _check_num_modes(scenes, max_modes)
+        self._headings = scenes_have_headings(scenes)
         self._plan = make_plan(
             scenes,
             seed=seed,
@@ -222,6 +235,17 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                 "active_target": tfds.features.Scalar(np.int32),
                 "target_modes": tfds.features.Tensor(shape=(T, K, 5), dtype=np.float32),
                 "target_mode_mask": tfds.features.Tensor(shape=(T, K), dtype=np.bool_),
+                # Only from scenes with headings: an older build's features stay as they were.
+                **(
+                    {
+                        "target_heading": tfds.features.Tensor(shape=(T, 2), dtype=np.float32),
+                        "target_mode_heading": tfds.features.Tensor(
+                            shape=(T, K, 2), dtype=np.float32
+                        ),
+                    }
+                    if self._headings
+                    else {}
+                ),
             }
         )
         metadata = tfds.core.MetadataDict(
@@ -252,7 +276,9 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
         # the whole dataset is written, so the table appears with the data.
         path = pathlib.Path(os.fspath(self.data_path)) / TASK_TABLE
         tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(_task_table(self._plan, self._max_modes), indent=1))
+        tmp.write_text(
+            json.dumps(_task_table(self._plan, self._max_modes, self._headings), indent=1)
+        )
         tmp.rename(path)
         return {"train": self._generate_examples()}
 
@@ -267,6 +293,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
             sigmas = np.array([t["sigma"] for t in tasks], np.float64)
             slot = {t["id"]: k for k, t in enumerate(tasks)}
             world_modes = _world_modes(tasks, self._max_modes)
+            world_headings = _world_headings(tasks, self._max_modes) if self._headings else None
             mode_mask = np.zeros((T, self._max_modes), bool)
             mode_mask[:K] = world_modes[3]
             task_index = np.full(T, -1, np.int32)
@@ -289,6 +316,9 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                     # prepare may drop a task (too few still frames) yet keep its label.
                     unknown += 1
                 image = _read_jpeg(scene["_dir"] / frame["file"], plan.image_size)
+                heading = {}
+                if world_headings is not None:
+                    heading = _ego_headings(world_headings, mode_mask, frame["yaw"])
                 yield (
                     f"{scene['take_name']}/{frame['index']:06d}",
                     {
@@ -310,6 +340,7 @@ class SlapScenes(tfds.core.GeneratorBasedBuilder):
                         "active_target": slot.get(active, -1),
                         "target_modes": target_modes,
                         "target_mode_mask": mode_mask,
+                        **heading,
                     },
                 )
         if unknown:
@@ -338,6 +369,52 @@ def _check_num_modes(scenes: list[dict], max_modes: int) -> None:
     ]
     if problems:
         raise SceneError(problems)
+
+
+def scenes_have_headings(scenes: list[dict]) -> bool:
+    """Whether every task of `scenes` has a `heading`. A mix (scenes prepared before and since
+    headings) builds without them, with a warning naming the scenes that lack them."""
+    if not any("heading" in t for s in scenes for t in s["tasks"]):
+        return False
+    without = [s["take_name"] for s in scenes if any("heading" not in t for t in s["tasks"])]
+    if without:
+        logging.warning(
+            "%d of %d scenes have tasks without a heading (prepared before headings: %s); "
+            "the dataset is built without target_heading / target_mode_heading. Prepare "
+            "them again to have headings",
+            len(without),
+            len(scenes),
+            ", ".join(without[:5]) + (", ..." if len(without) > 5 else ""),
+        )
+        return False
+    return True
+
+
+def _world_headings(tasks: list[dict], max_modes: int) -> tuple[np.ndarray, np.ndarray]:
+    """A take's world-frame headings, float64 (mean, kappa) per task [N, 2] and per mode
+    [N, K, 2] (padding modes (0, 0))."""
+    task = np.array([[t["heading"]["mean"], t["heading"]["kappa"]] for t in tasks], np.float64)
+    modes = np.zeros((len(tasks), max_modes, 2), np.float64)
+    for k, t in enumerate(tasks):
+        for j, mode in enumerate(task_modes(t)):
+            modes[k, j] = mode["heading"]["mean"], mode["heading"]["kappa"]
+    return task.reshape(-1, 2), modes
+
+
+def _ego_headings(world, mode_mask: np.ndarray, yaw: float) -> dict[str, np.ndarray]:
+    """One image's `target_heading` [T, 2] and `target_mode_heading` [T, K, 2]: the world
+    means moved into its ego frame (`headings.to_ego`), kappa as is, padding (0, 0)."""
+    task, modes = world
+    n = len(task)
+    T, K = mode_mask.shape
+    out_task = np.zeros((T, 2), np.float32)
+    out_task[:n, 0] = headings.to_ego(task[:, 0], yaw)
+    out_task[:n, 1] = task[:, 1]
+    out_modes = np.zeros((T, K, 2), np.float32)
+    mask = mode_mask[:n]
+    out_modes[:n, :, 0] = np.where(mask, headings.to_ego(modes[..., 0], yaw), 0.0)
+    out_modes[:n, :, 1] = np.where(mask, modes[..., 1], 0.0)
+    return {"target_heading": out_task, "target_mode_heading": out_modes}
 
 
 def _world_modes(tasks: list[dict], max_modes: int):
@@ -376,13 +453,18 @@ def _ego_modes(world, target_mean, target_sigma, frame) -> np.ndarray:
     return out
 
 
-def _task_table(plan, max_modes: int) -> dict:
+def _task_table(plan, max_modes: int, with_headings: bool = False) -> dict:
     """tasks.json: the plan's table with "num_modes" (after num_targets) and every task's
-    world-frame "modes"."""
-    modes = [task_modes(t) for scene in plan.scenes for t in scene["tasks"]]
+    world-frame "modes" (and, `with_headings`, its and their world-frame "heading")."""
+    scene_tasks = [t for scene in plan.scenes for t in scene["tasks"]]
+    keys = ("weight", "mean", "sigma") + (("heading",) if with_headings else ())
     tasks = [
-        dict(entry, modes=[{k: m[k] for k in ("weight", "mean", "sigma")} for m in task])
-        for entry, task in zip(plan.table["tasks"], modes, strict=True)
+        dict(
+            entry,
+            **({"heading": task["heading"]} if with_headings else {}),
+            modes=[{k: m[k] for k in keys} for m in task_modes(task)],
+        )
+        for entry, task in zip(plan.table["tasks"], scene_tasks, strict=True)
     ]
     table = {}
     for key, value in plan.table.items():

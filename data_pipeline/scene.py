@@ -38,6 +38,11 @@ scene.json (every position in the world frame, metres, +z up):
       rephrasings          [str]
       mean                 [x, y, z] region mean
       sigma                float m, region sigma on the ground plane
+      heading              {mean, kappa}: which way the person faces doing the
+                           task, a von Mises fitted to the yaw of the region's
+                           still frames (`slapjax.headings.fit`): mean a world
+                           yaw in (-pi, pi] rad, kappa >= 0 its concentration
+                           (optional: scenes prepared before it lack it)
       frames               [int] video frame `index` values of the kept frames
                            inside the task's segments (a frame may be in
                            several tasks)
@@ -51,6 +56,8 @@ scene.json (every position in the world frame, metres, +z up):
                            (the weights sum to 1)
           mean             [x, y, z] the mode's region mean
           sigma            float m > 0, its ground-plane sigma
+          heading          {mean, kappa} as the task's, fitted to the mode's
+                           still frames (present exactly when the task's is)
           segments         [[start_s, end_s], ...] the task's segments whose
                            still frames formed the mode
   dropped_tasks            [{id, description, reason, num_still_frames}]
@@ -64,8 +71,8 @@ What the builder needs is checked (`check_scene`): the fields take_name,
 take_uid, kitchen, image_size, frames and tasks; per frame index, file (a
 path inside the scene folder), position and yaw (and still, when present, a
 bool); per task id, description,
-mean and sigma (rephrasings and modes optional; modes, when present, as
-above). Every other field is informative.
+mean and sigma (rephrasings, heading and modes optional; modes and
+headings, when present, as above). Every other field is informative.
 """
 
 from __future__ import annotations
@@ -199,8 +206,37 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
             problems.append(
                 f"{path}: {where}.sigma must be a positive finite number, got {t['sigma']!r}"
             )
+        if "heading" in t:
+            problems.extend(check_heading(t["heading"], f"{path}: {where}.heading"))
         if "modes" in t:
             problems.extend(check_modes(t["modes"], f"{path}: {where}.modes"))
+            # A task's modes have headings exactly when it has one (prepare fits both).
+            if isinstance(t["modes"], list):
+                odd = [
+                    k
+                    for k, m in enumerate(t["modes"])
+                    if isinstance(m, dict) and ("heading" in m) != ("heading" in t)
+                ]
+                if odd:
+                    problems.append(
+                        f"{path}: {where}.modes[{odd[0]}].heading: "
+                        + ("missing, but the task has a heading" if "heading" in t
+                           else "present, but the task has no heading")
+                    )  # fmt: skip
+    return problems
+
+
+def check_heading(heading, where: str) -> list[str]:
+    """Problems with one `heading` object ({mean, kappa}), each starting with `where`."""
+    if not isinstance(heading, dict) or set(heading) != {"mean", "kappa"}:
+        return [f"{where} must be an object {{mean, kappa}}, got {heading!r}"]
+    problems = []
+    mean, kappa = heading["mean"], heading["kappa"]
+    # Wrapped to (-pi, pi]; a little slack for a float written by another program.
+    if not (_is_number(mean) and -math.pi - 1e-9 <= mean <= math.pi + 1e-9):
+        problems.append(f"{where}.mean must be a yaw in (-pi, pi] radians, got {mean!r}")
+    if not (_is_number(kappa) and kappa >= 0):
+        problems.append(f"{where}.kappa must be a finite number >= 0, got {kappa!r}")
     return problems
 
 
@@ -211,10 +247,11 @@ def frame_still(frame: dict) -> bool:
 
 def task_modes(task: dict) -> list[dict]:
     """A checked task's modes, [{weight, mean, sigma, ...}]: its `modes`, or (an older scene
-    without them) its one region as the one mode, of weight 1."""
+    without them) its one region (and heading) as the one mode, of weight 1."""
     if "modes" in task:
         return task["modes"]
-    return [{"weight": 1.0, "mean": task["mean"], "sigma": task["sigma"], "segments": []}]
+    mode = {"weight": 1.0, "mean": task["mean"], "sigma": task["sigma"], "segments": []}
+    return [dict(mode, heading=task["heading"]) if "heading" in task else mode]
 
 
 # How far a scene's mode weights may sum from 1.
@@ -253,6 +290,8 @@ def check_modes(modes, where: str) -> list[str]:
             )
         ):
             problems.append(f"{at}.segments must be a list of [start_s, end_s], got {segments!r}")
+        if "heading" in mode:
+            problems.extend(check_heading(mode["heading"], f"{at}.heading"))
     if not problems and abs(total - 1.0) > _WEIGHT_SUM_TOL:
         problems.append(f"{where}: the weights sum to {total!r}, not 1 (within 1e-6)")
     return problems

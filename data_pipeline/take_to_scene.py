@@ -34,7 +34,10 @@ segment with no still frame is no visit); visits whose centres lie within
 `mode_radius` m of each other on the ground plane are one mode, fitted as
 the single region is, weighing its share of the frames; past `max_modes`
 the lightest mode is merged into the nearest. The single region (`mean`,
-`sigma`) is unchanged by this. The description is the
+`sigma`) is unchanged by this. The task's facing (`heading`: a von Mises mean
+yaw and concentration, `slapjax.headings.fit`; docs/conventions.md,
+"Headings") is fitted to the egocentric yaw of the same still frames, and
+each mode's to the yaw of its visits' still frames. The description is the
 keystep name; its rephrasings are the distinct annotator descriptions of its
 segments followed by the rephrasings table's entries for the description
 (a JSON object: description -> list of strings).
@@ -60,7 +63,7 @@ from PIL import Image
 from data_pipeline import egoexo
 from data_pipeline import egoexo_layout as layout
 from data_pipeline.scene import POSE_DEVICE, POSE_RGB, SCENE_FILE, SCENES_DIR, missing_folders
-from slapjax import geometry
+from slapjax import geometry, headings
 from slapjax import regions_np as regions
 
 VIDEOS = ("auto", "full", "448")
@@ -291,10 +294,10 @@ def prepare_take(
                 f"{traj_path}: {int(no_sample.sum())} of {n} frames have no pose (no sample "
                 f"within {traj.max_gap_s() * 1e3:.0f} ms of their time)"
             )
-        still, imaged, position = still[:n], imaged[:n], position[:n]
+        still, imaged, position, yaw = still[:n], imaged[:n], position[:n], yaw[:n]
         kept = np.flatnonzero(imaged & (np.arange(n) % stride == 0))
 
-        tasks, dropped = _tasks(segments, still, kept, fps, position, options, rephrasings)
+        tasks, dropped = _tasks(segments, still, kept, fps, position, yaw, options, rephrasings)
         frame_task = _frame_tasks(tasks, kept, fps)
         frames = [
             {
@@ -359,7 +362,7 @@ def prepare_take(
     return scene
 
 
-def _tasks(segments, still, kept, fps, position, options, rephrasings):
+def _tasks(segments, still, kept, fps, position, yaw, options, rephrasings):
     """(kept task dicts, dropped task dicts), one per step_unique_id, by first start."""
     duration = len(still) / fps
     by_id = segments_by_task(segments)
@@ -396,32 +399,42 @@ def _tasks(segments, still, kept, fps, position, options, rephrasings):
                 "rephrasings": _rephrasings(description, segs, rephrasings),
                 "mean": [float(v) for v in region.mean],
                 "sigma": float(region.sigma),
+                "heading": headings.to_json(*headings.fit(yaw[fit])),
                 "frames": [int(i) for i in kept if inside[i]],
                 "num_still_frames": count,
                 "segments": clipped,
-                "modes": _modes(clipped, times, still, position, options),
+                "modes": _modes(clipped, times, still, position, yaw, options),
             }
         )
     return tasks, dropped
 
 
-def _modes(clipped, times, still, position, options) -> list[dict]:
+def _modes(clipped, times, still, position, yaw, options) -> list[dict]:
     """The task's modes (scene.json `modes`): one visit per segment with a still frame.
 
     A still frame inside several of the segments belongs to the first (they come by start), so
-    the visits share out exactly the frames the single region is fitted to.
+    the visits share out exactly the frames the single region is fitted to. A mode's heading
+    is fitted to the yaw of its visits' frames.
     """
     free = still.copy()
-    visits, visit_segments = [], []
+    visits, visit_yaws, visit_segments = [], [], []
     for s, e in clipped:
         mine = free & (times >= s) & (times <= e)
         free &= ~mine
         if mine.any():
             visits.append(position[mine])
+            visit_yaws.append(yaw[mine])
             visit_segments.append([s, e])
     fitted = regions.fit_modes(visits, radius=options.mode_radius, max_modes=options.max_modes)
     return [
-        dict(mode.to_json(), segments=[visit_segments[v] for v in mode.visits]) for mode in fitted
+        dict(
+            mode.to_json(),
+            heading=headings.to_json(
+                *headings.fit(np.concatenate([visit_yaws[v] for v in mode.visits]))
+            ),
+            segments=[visit_segments[v] for v in mode.visits],
+        )
+        for mode in fitted
     ]
 
 

@@ -59,7 +59,7 @@ from slapjax.selection import Selection
 
 MODES = ("none", "host", "device")
 # What the train step reads (train_step.device_batch) and what the tests join on; plus
-# `input_pipeline.MODE_FEATURES` when the dataset has them (`features`).
+# `input_pipeline.MODE_FEATURES` and `HEADING_FEATURES` when the dataset has them (`features`).
 FEATURES = (
     "image",
     "target_mean",
@@ -73,9 +73,11 @@ FEATURES = (
 
 
 def features(data_dir) -> tuple[str, ...]:
-    """The features cached for the dataset: FEATURES, and the mixture targets if it has them."""
+    """The features cached for the dataset: FEATURES, and the mixture and heading targets if it
+    has them."""
     modes = input_pipeline.MODE_FEATURES if input_pipeline.has_modes(data_dir) else ()
-    return FEATURES + tuple(modes)
+    heading = input_pipeline.HEADING_FEATURES if input_pipeline.has_headings(data_dir) else ()
+    return FEATURES + tuple(modes) + tuple(heading)
 
 
 class CacheBudgetError(ValueError):
@@ -93,9 +95,11 @@ def example_bytes(data_dir) -> int:
     size, slots = int(table["image_size"]), int(table["num_targets"])
     # Datasets with mixture targets record K; older ones have none.
     modes = int(table.get("num_modes", 0)) if input_pipeline.has_modes(data_dir) else 0
+    # Datasets with headings: 2 x f32 per slot and per mode.
+    heading = 8 * (1 + modes) if input_pipeline.has_headings(data_dir) else 0
     # image uint8; per slot: mean 3 x f32, sigma f32, task i32, mask and seen bool, and per
     # mode 5 x f32 and a bool mask; heldout bool and example_index i32.
-    return size * size * 3 + slots * (12 + 4 + 4 + 1 + 1 + modes * 21) + 1 + 4
+    return size * size * 3 + slots * (12 + 4 + 4 + 1 + 1 + modes * 21 + heading) + 1 + 4
 
 
 def placement(mode: str, total: int, budget_gb: float, shards: int) -> str:
@@ -395,9 +399,9 @@ def step_batch(batch: dict, *, use_heldout: bool = False) -> dict:
     """`train_step.device_batch` for either kind of batch; device arrays stay on the device."""
     if not isinstance(batch["image"], jax.Array):
         return train_step.device_batch(batch, use_heldout=use_heldout)
-    optional = input_pipeline.MODE_FEATURES
+    optional = input_pipeline.MODE_FEATURES + input_pipeline.HEADING_FEATURES
     out = {k: batch[k] for k in (*train_step.PAIR_FIELDS, "image") if k not in optional}
-    # The mixture targets travel when the dataset has them (older datasets do not).
+    # The mixture and heading targets travel when the dataset has them (older ones do not).
     out.update({k: batch[k] for k in optional if k in batch})
     out["pair_mask"] = _pair_mask(
         batch["task_mask"], batch["task_seen"], batch["heldout"], use_heldout=bool(use_heldout)

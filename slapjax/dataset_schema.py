@@ -62,12 +62,23 @@ FEATURES = {
     ),
     "target_mode_mask": Feature(np.bool_, ("T", "K"), "real mode (False: padding)"),
     "still": Feature(np.bool_, (), "the frame is still (True for scenes of still frames only)"),
+    "target_heading": Feature(
+        np.float32, ("T", 2), "per slot: heading (ego-frame mean yaw, kappa); padding (0, 0)"
+    ),
+    "target_mode_heading": Feature(
+        np.float32, ("T", "K", 2), "per slot and mode: (ego-frame mean yaw, kappa); padding (0, 0)"
+    ),
 }
 # Text features: left out of batches, so a batch can go to a device as is.
 STRING_FEATURES = tuple(k for k, f in FEATURES.items() if f.dtype is str)
 # The mixture targets: datasets built before mixture regions lack them, and batches have
 # them exactly when the dataset does.
 MODE_FEATURES = ("target_modes", "target_mode_mask")
+# The heading targets (slapjax.headings): datasets from scenes prepared before headings lack
+# them, and batches have them exactly when the dataset does.
+HEADING_FEATURES = ("target_heading", "target_mode_heading")
+# Every feature only some datasets have.
+OPTIONAL_FEATURES = MODE_FEATURES + HEADING_FEATURES
 # Metadata columns that are not batch fields, with their value in datasets built before them:
 # `still` (scenes prepared with `--images still`, or before the flag, hold still frames only).
 METADATA_ONLY = {"still": True}
@@ -76,9 +87,9 @@ METADATA_ONLY = {"still": True}
 BATCH_EXTRAS = {"example_index": np.int32, "valid": np.bool_}
 # `input_pipeline.example_metadata`'s columns: every feature but the image.
 METADATA_COLUMNS = tuple(k for k in FEATURES if k != "image")
-# Those every dataset has (the mixture targets are optional).
+# Those every dataset has (the mixture and heading targets are optional).
 REQUIRED_COLUMNS = tuple(
-    k for k in METADATA_COLUMNS if k not in MODE_FEATURES and k not in METADATA_ONLY
+    k for k in METADATA_COLUMNS if k not in OPTIONAL_FEATURES and k not in METADATA_ONLY
 )
 # The builder's TFDS metadata (METADATA): split parameters, sizes and the table's file name.
 METADATA_KEYS = (

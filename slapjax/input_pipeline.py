@@ -19,7 +19,10 @@ Batches hold every numeric feature of the dataset, with a leading batch dim:
 `task_index` int32 [B, T], `task_seen`, `task_mask` bool [B, T], and, when
 the dataset has them (`has_modes`; datasets built before mixture regions do
 not, and their batches stay as they were), `target_modes` float32
-[B, T, K, 5] and `target_mode_mask` bool [B, T, K] (`MODE_FEATURES`), plus
+[B, T, K, 5] and `target_mode_mask` bool [B, T, K] (`MODE_FEATURES`), and,
+when the dataset has headings (`has_headings`; datasets from scenes prepared
+before them do not), `target_heading` float32 [B, T, 2] and
+`target_mode_heading` float32 [B, T, K, 2] (`HEADING_FEATURES`), plus
 `example_index` int32 [B] (the record's position in the dataset, -1 for
 padding) and `valid` bool [B] (False only for evaluation padding). The
 string features (`kitchen`, `take_name`) are left out, so a batch can go to
@@ -74,9 +77,11 @@ import tensorflow_datasets as tfds
 from slapjax import dataset_schema as schema
 
 # The dataset's file names and features (`slapjax.dataset_schema`, which the builder writes
-# by); `TASK_TABLE`, `MODE_FEATURES`, `dataset_dir` and `load_task_table` are re-exported.
+# by); `TASK_TABLE`, `MODE_FEATURES`, `HEADING_FEATURES`, `dataset_dir` and
+# `load_task_table` are re-exported.
 TASK_TABLE = schema.TASK_TABLE
 MODE_FEATURES = schema.MODE_FEATURES
+HEADING_FEATURES = schema.HEADING_FEATURES
 dataset_dir = schema.dataset_dir
 load_task_table = schema.load_task_table
 _INFO = schema.DATASET_INFO
@@ -87,13 +92,15 @@ _DTYPES = {
     **{
         k: f.dtype
         for k, f in schema.FEATURES.items()
-        if k not in _STRING_FEATURES and k not in MODE_FEATURES and k not in schema.METADATA_ONLY
+        if k not in _STRING_FEATURES
+        and k not in schema.OPTIONAL_FEATURES
+        and k not in schema.METADATA_ONLY
     },
     **schema.BATCH_EXTRAS,
 }
-# Features only some datasets have: the mixture targets, in batches exactly when the dataset
-# has them.
-_OPTIONAL_DTYPES = {k: schema.FEATURES[k].dtype for k in MODE_FEATURES}
+# Features only some datasets have: the mixture and heading targets, in batches exactly when
+# the dataset has them.
+_OPTIONAL_DTYPES = {k: schema.FEATURES[k].dtype for k in schema.OPTIONAL_FEATURES}
 # Metadata columns that are not batch fields, with their value in older datasets.
 _METADATA_DEFAULTS = {k: (schema.FEATURES[k].dtype, v) for k, v in schema.METADATA_ONLY.items()}
 
@@ -107,6 +114,13 @@ def has_modes(data_dir) -> bool:
     """Whether the dataset has the mixture targets `MODE_FEATURES` (built with modes)."""
     builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
     return all(k in builder.info.features for k in MODE_FEATURES)
+
+
+def has_headings(data_dir) -> bool:
+    """Whether the dataset has the heading targets `HEADING_FEATURES` (built from scenes with
+    headings)."""
+    builder = tfds.builder_from_directory(os.fspath(dataset_dir(data_dir)))
+    return all(k in builder.info.features for k in HEADING_FEATURES)
 
 
 def data_source(data_dir, *, decode_images: bool = True):
@@ -443,8 +457,8 @@ def decode_examples(
 ) -> dict[str, np.ndarray]:
     """The records `indices`, decoded, as one array per feature, in the order given.
 
-    `features` (default: every numeric feature of a batch but `valid`, `MODE_FEATURES` when the
-    dataset has them) names the columns kept.
+    `features` (default: every numeric feature of a batch but `valid`, `MODE_FEATURES` and
+    `HEADING_FEATURES` when the dataset has them) names the columns kept.
     The JPEG decode runs in `threads` threads, `chunk` records each (the decoders release the
     GIL); the arrays are allocated once and each thread fills its own rows.
     """

@@ -104,8 +104,12 @@ def test_the_dataset_has_the_schemas_features_and_files(built):
     info = tfds.builder_from_directory(str(path)).info
     sizes = {"S": info.metadata["image_size"], "T": info.metadata["num_targets"]}
     sizes["K"] = info.metadata["num_modes"]
-    assert sorted(info.features) == sorted(dataset_schema.FEATURES)
-    for name, feature in dataset_schema.FEATURES.items():
+    # The fixture's scenes have no headings (tests/test_headings_data.py builds some that do).
+    features = {
+        k: f for k, f in dataset_schema.FEATURES.items() if k not in dataset_schema.HEADING_FEATURES
+    }
+    assert sorted(info.features) == sorted(features)
+    for name, feature in features.items():
         built_feature = info.features[name]
         want = np.dtype(object) if feature.dtype is str else np.dtype(feature.dtype)
         assert np.dtype(built_feature.np_dtype) == want, name
