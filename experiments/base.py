@@ -86,6 +86,11 @@ def get_config(arg=None):
         # point where the term spreads the components over an uncertain target (measured on
         # the kitchens: second modes on 21% of one-mode pairs instead of 94%)
         mode_assignment_single=0.0,
+        # a heading per region (per mode): which way to face, a von Mises over the ego-frame
+        # yaw from a Dense of its own (issue 29); False = the paper's head and outputs exactly.
+        # Needs a dataset with headings (target_heading). May not change on resume.
+        heading=False,
+        heading_weight=0.1,  # the von Mises NLL's weight beside the region loss
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

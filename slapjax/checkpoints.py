@@ -553,6 +553,8 @@ IMPLIED = {
     "data.cache": "none",
     "data.cache_budget_gb": 8.0,
     "model.modes": 1,
+    "model.heading": False,
+    "model.heading_weight": 0.1,  # read only with model.heading (which they lacked)
     **{f"augment.{k}": v for k, v in augment.DEFAULTS.items()},
 }
 # Fields that older configs hold but nothing reads any more (the dataset fixes them).

@@ -244,6 +244,10 @@ NUMBERS = {
     "model.mode_assignment_single": _real(
         lambda v: v >= 0, "a number >= 0 (the assignment term's share on one-mode pairs)"
     ),
+    "model.heading_weight": _real(
+        lambda v: v >= 0, "a number >= 0 (the von Mises NLL weight beside the region loss)"
+    ),
+    "model.heading": (lambda v: isinstance(v, bool), "True or False"),
     "data.worker_count": _count(0),
     "train.accum_steps": _count(1),
     "mesh.data": (lambda v: v == -1 or _count(1)[0](v), "-1 or an int >= 1"),

@@ -12,6 +12,13 @@ answers (logits [.., K], mu [.., K, 3], sigma [.., K]) and the mixture weights a
 softmax(logits); `mixture_outputs` gives (weights, mu, sigma) for every K (K = 1:
 weight 1 on a length-1 mode axis). K = 1 is the paper's head, unchanged.
 
+With `model.heading` the head also answers which way to face in each region (per mode for
+K > 1): a von Mises distribution over the yaw in the image's egocentric frame, as
+(cos, sin) of its mean and a concentration kappa >= 0, from the last hidden layer through a
+Dense of its own ("heading"), so that "out" and the outputs above are what they are without
+it. It is asked for with `with_heading=True` (`AffordanceHead.__call__`), so that the
+callers which read regions alone do not change.
+
 Both embeddings are L2-normalised before the head: CLIP is trained on cosine
 similarities, so the norms carry no meaning and vary between checkpoints.
 
@@ -32,6 +39,7 @@ import functools
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from slapjax import clip as clip_lib
 
@@ -50,21 +58,26 @@ class AffordanceHead(nn.Module):
     `modes` = 1: the last Dense ("out") has 4 outputs (mu xyz, sigma before the softplus).
     `modes` = K > 1: it has K * 5 outputs, read as [.., K, 5] per mode (logit, mu x, y, z,
     sigma before the softplus), and the head returns (logits, mu, sigma).
+    `heading`: a Dense "heading" beside "out" with 3 outputs per region (K * 3 for K > 1):
+    the mean direction (x, y), normalised to (cos, sin), and kappa before the softplus.
     """
 
     width: int = 512
     depth: int = 4
     sigma_min: float = 0.01
     modes: int = 1
+    heading: bool = False
     # The compute dtype; parameters, LayerNorm statistics and the outputs stay float32.
     dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, e_v, e_l):
+    def __call__(self, e_v, e_l, with_heading: bool = False):
         """e_v: [B, Dv] image embeddings; e_l: [B, T, Dl] text embeddings per pair.
 
         Returns mu [B, T, 3] and sigma [B, T]; with `modes` = K > 1, logits [B, T, K],
-        mu [B, T, K, 3] and sigma [B, T, K] (all float32).
+        mu [B, T, K, 3] and sigma [B, T, K] (all float32). `with_heading` (a head built with
+        `heading`): (those outputs, heading), heading [B, T, 3] or [B, T, K, 3] float32 of
+        (cos, sin, kappa) per region.
         """
         if self.depth < 2:
             raise ValueError(f"head depth must be >= 2, got {self.depth}")
@@ -86,17 +99,48 @@ class AffordanceHead(nn.Module):
         for i in range(1, self.depth - 1):
             h = dense(self.width, name=f"dense_{i}")(h)
             h = nn.gelu(norm(name=f"norm_{i}")(h))
+        if with_heading and not self.heading:
+            raise ValueError("with_heading: this head has no heading (model.heading is off)")
         if self.modes == 1:  # the paper's head, exactly
             out = dense(4, name="out")(h).astype(jnp.float32)
             mu = out[..., :3]
             sigma = nn.softplus(out[..., 3]) + self.sigma_min
-            return mu, sigma
-        out = dense(self.modes * 5, name="out")(h).astype(jnp.float32)
-        out = out.reshape(out.shape[:-1] + (self.modes, 5))
-        logits = out[..., 0]
-        mu = out[..., 1:4]
-        sigma = nn.softplus(out[..., 4]) + self.sigma_min
-        return logits, mu, sigma
+            outputs = (mu, sigma)
+        else:
+            out = dense(self.modes * 5, name="out")(h).astype(jnp.float32)
+            out = out.reshape(out.shape[:-1] + (self.modes, 5))
+            logits = out[..., 0]
+            mu = out[..., 1:4]
+            sigma = nn.softplus(out[..., 4]) + self.sigma_min
+            outputs = (logits, mu, sigma)
+        if not self.heading:
+            return outputs
+        # Built whenever the head has it (also when not asked for), so that init makes it.
+        raw = dense(3 * self.modes, name="heading")(h).astype(jnp.float32)
+        heading = heading_outputs(raw.reshape(raw.shape[:-1] + (self.modes, 3)))
+        if self.modes == 1:
+            heading = heading[..., 0, :]
+        return (outputs, heading) if with_heading else outputs
+
+
+# `heading_outputs`: the mean direction's length is at least this before it is normalised, so
+# that a raw (0, 0) has a finite gradient (it never is one in practice).
+HEADING_EPS = 1e-6
+
+
+def heading_outputs(raw):
+    """The heading Dense's raw outputs per region [.., 3] (x, y, k) -> (cos, sin, kappa):
+    (x, y) / |(x, y)| and kappa = softplus(k)."""
+    direction = raw[..., :2]
+    norm = jnp.sqrt(jnp.sum(direction**2, axis=-1, keepdims=True) + HEADING_EPS**2)
+    return jnp.concatenate([direction / norm, nn.softplus(raw[..., 2:])], axis=-1)
+
+
+def heading_angles(heading):
+    """(mean yaw [..] in (-pi, pi], kappa [..]) of the head's heading [.., 3] (cos, sin, kappa);
+    numpy or jax arrays alike (the result is of the input's kind)."""
+    xp = jnp if isinstance(heading, jax.Array) else np
+    return xp.arctan2(heading[..., 1], heading[..., 0]), heading[..., 2]
 
 
 def config_modes(config) -> int:
@@ -118,6 +162,18 @@ def config_mode_assignment_single(config) -> float:
     return float(config.model.get("mode_assignment_single", 1.0))
 
 
+def config_heading(config) -> bool:
+    """`config.model.heading`: whether the head predicts a heading per region; run folders
+    written before the field existed have none."""
+    return bool(config.model.get("heading", False))
+
+
+def config_heading_weight(config) -> float:
+    """`config.model.heading_weight`: the von Mises term's weight beside the region loss
+    (read only with `model.heading`; the recipes' 0.1 when absent)."""
+    return float(config.model.get("heading_weight", 0.1))
+
+
 def head_from_config(config) -> AffordanceHead:
     return AffordanceHead(
         width=config.model.head_width,
@@ -125,6 +181,7 @@ def head_from_config(config) -> AffordanceHead:
         sigma_min=config.model.sigma_min,
         dtype=compute_dtype(config),
         modes=config_modes(config),
+        heading=config_heading(config),
     )
 
 

@@ -64,6 +64,7 @@ from slapjax.checkpoints import merge_params
 from slapjax.clip import CheckpointError
 from slapjax.selection import Selection
 from slapjax.train_step import (
+    HEADING_FIELDS,
     MODE_FIELDS,
     TextTables,
     TrainingError,
@@ -243,7 +244,7 @@ def embed_all_images(clip_params, clip_config, batches) -> dict[str, np.ndarray]
     keep = ("target_mean", "target_sigma", "task_index", "task_mask", "task_seen", "heldout")
     out = {k: [] for k in (*keep, "image_emb")}
     for batch in tqdm(batches, desc="image embeddings (E_V frozen)"):
-        for k in (*keep, *(k for k in MODE_FIELDS if k in batch)):
+        for k in (*keep, *(k for k in (*MODE_FIELDS, *HEADING_FIELDS) if k in batch)):
             out.setdefault(k, []).append(np.asarray(batch[k]))
         out["image_emb"].append(np.asarray(fn(clip_params, batch["image"])))
     return {k: np.concatenate(v) for k, v in out.items()}
@@ -374,6 +375,7 @@ def compile_update(
             augment=augment,
             mode_assignment=model.config_mode_assignment(config),
             mode_assignment_single=model.config_mode_assignment_single(config),
+            heading_weight=model.config_heading_weight(config) if head.heading else 0.0,
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),

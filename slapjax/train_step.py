@@ -88,6 +88,10 @@ PAIR_FIELDS = ("target_mean", "target_sigma", "task_index")
 # The target mixtures, in datasets built with them: target_modes [B, T, K_max, 5] (weight,
 # mean x, y, z, sigma per mode) and target_mode_mask [B, T, K_max]. Read only when K > 1.
 MODE_FIELDS = ("target_modes", "target_mode_mask")
+# The target headings, in datasets built with them: target_heading [B, T, 2] (ego-frame mean
+# yaw, kappa) and target_mode_heading [B, T, K_max, 2] per mode; kappa 0 (the padding): none.
+# Read only by a head with `model.heading`.
+HEADING_FIELDS = ("target_heading", "target_mode_heading")
 
 
 def pair_mask(batch: dict, eval_pairs: str | None = None, use_heldout: bool = False) -> np.ndarray:
@@ -115,7 +119,7 @@ def device_batch(batch: dict, *, eval_pairs: str | None = None, use_heldout: boo
     mask = pair_mask(batch, eval_pairs, use_heldout)
     out = {k: np.asarray(batch[k]) for k in PAIR_FIELDS}
     out["pair_mask"] = mask
-    for key in ("image", "image_emb", *MODE_FIELDS):
+    for key in ("image", "image_emb", *MODE_FIELDS, *HEADING_FIELDS):
         if key in batch:
             out[key] = np.asarray(batch[key])
     return out
@@ -288,6 +292,25 @@ def _assignments(k_pred: int, k_true: int) -> np.ndarray:
     return np.stack([np.eye(k_pred, dtype=np.float32)[list(m)] for m in maps])
 
 
+def match_modes(mu, sigma, batch, modes: int):
+    """The assignment of `mode_assignment`: (v [.., K_max] the target's mode weights,
+    cost [.., K, K_max] the squared Fréchet costs, chosen [.., K_max, K] one-hot: the
+    component each real target mode is given)."""
+    v, mu_t, sigma_t = target_mixture(batch)
+    k_true = v.shape[-1]
+    cost = jnp.sum((mu[..., :, None, :] - mu_t[..., None, :, :]) ** 2, axis=-1)
+    cost = cost + 2.0 * (sigma[..., :, None] - sigma_t[..., None, :]) ** 2  # [.., K, K_max]
+    onehot = jnp.asarray(_assignments(modes, k_true))  # [M, K_max, K]
+    real = (v > 0).astype(jnp.float32)
+    # Components a map gives the real modes; it must use min(K, real modes) distinct ones.
+    hits = jnp.einsum("mjk,...j->...mk", onehot, real) > 0
+    used = jnp.sum(hits.astype(jnp.float32), axis=-1)
+    wanted = jnp.minimum(jnp.sum(real, axis=-1, keepdims=True), float(modes))
+    total = jnp.einsum("mjk,...kj,...j->...m", onehot, cost, v)
+    best = jnp.argmin(jnp.where(used == wanted, total, jnp.inf), axis=-1)
+    return v, cost, onehot[best]
+
+
 def mode_assignment(outputs, batch, modes: int):
     """The assignment term [B, T] beside MW2 for K > 1 (issue 26): every true mode is given
     its own predicted component, which is pulled to it whatever its weight, and the weights
@@ -307,19 +330,7 @@ def mode_assignment(outputs, batch, modes: int):
     """
     logits, mu, sigma = outputs
     log_w = jax.nn.log_softmax(jnp.asarray(logits, jnp.float32), axis=-1)
-    v, mu_t, sigma_t = target_mixture(batch)
-    k_true = v.shape[-1]
-    cost = jnp.sum((mu[..., :, None, :] - mu_t[..., None, :, :]) ** 2, axis=-1)
-    cost = cost + 2.0 * (sigma[..., :, None] - sigma_t[..., None, :]) ** 2  # [.., K, K_max]
-    onehot = jnp.asarray(_assignments(modes, k_true))  # [M, K_max, K]
-    real = (v > 0).astype(jnp.float32)
-    # Components a map gives the real modes; it must use min(K, real modes) distinct ones.
-    hits = jnp.einsum("mjk,...j->...mk", onehot, real) > 0
-    used = jnp.sum(hits.astype(jnp.float32), axis=-1)
-    wanted = jnp.minimum(jnp.sum(real, axis=-1, keepdims=True), float(modes))
-    total = jnp.einsum("mjk,...kj,...j->...m", onehot, cost, v)
-    best = jnp.argmin(jnp.where(used == wanted, total, jnp.inf), axis=-1)
-    chosen = onehot[best]  # [.., K_max, K]
+    v, cost, chosen = match_modes(mu, sigma, batch, modes)
     matched = jnp.einsum("...jk,...kj->...j", chosen, cost)
     # The safe square root of `regions.frechet_distance` (0 with a zero gradient at 0).
     positive = ~(matched <= 1e-18)
@@ -329,13 +340,65 @@ def mode_assignment(outputs, batch, modes: int):
     return jnp.sum(v * distance, axis=-1) + kl
 
 
-def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
+def von_mises_log_density(direction, kappa, theta):
+    """log vM(theta; mean, kappa) = kappa cos(theta - mean) - log(2 pi I0(kappa)), the mean
+    given as its (cos, sin) `direction` [.., 2]; log I0(kappa) = log i0e(kappa) + kappa, which
+    stays finite for any kappa >= 0 (I0 itself overflows float32 past kappa ~ 88)."""
+    c = direction[..., 0] * jnp.cos(theta) + direction[..., 1] * jnp.sin(theta)
+    log_i0 = jnp.log(jax.scipy.special.i0e(kappa)) + kappa
+    return kappa * c - jnp.log(2.0 * jnp.pi) - log_i0
+
+
+def heading_nll(heading, target):
+    """(negative log-likelihood [..] of the target's mean yaw under the predicted von Mises,
+    has [..] bool: whether the target has a heading, kappa > 0) for heading [.., 3]
+    (cos, sin, kappa) and target [.., 2] (mean, kappa)."""
+    nll = -von_mises_log_density(heading[..., :2], heading[..., 2], target[..., 0])
+    return nll, target[..., 1] > 0
+
+
+def heading_term(outputs, heading, batch, modes: int = 1):
+    """The heading loss per pair [B, T] (0 on pairs without a heading): the von Mises NLL of
+    the target heading (`heading_nll`). K > 1: every real target mode is scored under the
+    heading of the component `match_modes` gives it (the components the assignment term
+    pulls to it), weighted by the mode's weight over the modes with a heading.
+    """
+    if "target_heading" not in batch:
+        raise TrainingError(
+            "model.heading: the batch has no target_heading (a dataset built from scenes "
+            "without headings); rebuild it with headings, or train with model.heading=false"
+        )
+    if modes == 1:
+        nll, has = heading_nll(heading, jnp.asarray(batch["target_heading"]))
+        return jnp.where(has, nll, 0.0)
+    _, mu, sigma = outputs
+    v, _, chosen = match_modes(mu, sigma, batch, modes)
+    if "target_modes" in batch:
+        target = jnp.asarray(batch["target_mode_heading"])  # [.., K_max, 2]
+    else:  # the single target as the one mode (`target_mixture`)
+        target = jnp.asarray(batch["target_heading"])[..., None, :]
+    nll, has = heading_nll(jnp.einsum("...jk,...kc->...jc", chosen, heading), target)
+    share = jnp.where(has, v, 0.0)
+    total = jnp.sum(share, axis=-1)
+    return jnp.sum(jnp.where(has, share * nll, 0.0), -1) / jnp.where(total > 0, total, 1.0)
+
+
+def pair_objective(
+    outputs,
+    batch,
+    modes: int = 1,
+    assignment: float = 0.0,
+    single: float = 1.0,
+    heading=None,
+    heading_weight: float = 0.0,
+):
     """What training minimises per pair [B, T]: `pair_distances`, plus `assignment` x
     `mode_assignment` for K > 1 when `assignment` > 0 (`model.mode_assignment`), times
     `single` on the pairs whose target has one mode (`model.mode_assignment_single`: on an
     uncertain one-mode target the term spreads the components over the uncertainty, as
-    winner-takes-all does, where MW2 alone keeps one point). K = 1 and `assignment` = 0 are
-    `pair_distances` itself, the same program."""
+    winner-takes-all does, where MW2 alone keeps one point), plus `heading_weight` x
+    `heading_term` when the head answered a `heading` (`model.heading_weight`). K = 1,
+    `assignment` = 0 and no heading are `pair_distances` itself, the same program."""
     d = pair_distances(outputs, batch, modes)
     if modes > 1 and assignment > 0:
         term = mode_assignment(outputs, batch, modes)
@@ -343,16 +406,34 @@ def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0, sing
             several = jnp.sum((target_mixture(batch)[0] > 0).astype(jnp.float32), -1) > 1
             term = jnp.where(several, term, single * term)
         d = d + assignment * term
+    if heading is not None and heading_weight > 0:
+        d = d + heading_weight * heading_term(outputs, heading, batch, modes)
     return d
 
 
-def pair_loss(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
-    """Mean objective (`pair_objective`: the distance `pair_distances`, and for K > 1 the
-    `assignment` term) over the valid pairs, and the number of pairs."""
-    d = pair_objective(outputs, batch, modes, assignment, single)
+def pair_loss(
+    outputs,
+    batch,
+    modes: int = 1,
+    assignment: float = 0.0,
+    single: float = 1.0,
+    heading=None,
+    heading_weight: float = 0.0,
+):
+    """Mean objective (`pair_objective`: the distance `pair_distances`, for K > 1 the
+    `assignment` term, and the heading term) over the valid pairs, and the number of pairs."""
+    d = pair_objective(outputs, batch, modes, assignment, single, heading, heading_weight)
     m = batch["pair_mask"].astype(jnp.float32)
     count = jnp.sum(m)
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
+
+
+def apply_head(head, head_params, e_v, e_l, heading_weight: float = 0.0):
+    """(the head's outputs, its heading or None): the heading only for a head with one and a
+    loss that weighs it (`heading_weight` > 0), else the call without it, as before."""
+    if head.heading and heading_weight > 0:
+        return head.apply({"params": head_params}, e_v, e_l, with_heading=True)
+    return head.apply({"params": head_params}, e_v, e_l), None
 
 
 def make_loss(
@@ -363,11 +444,12 @@ def make_loss(
     cached_images: bool,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    heading_weight: float = 0.0,
 ):
     """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
 
     d_F is MW2 when `head.modes` > 1 (`pair_distances`), plus `mode_assignment` x the
-    assignment term (`pair_objective`).
+    assignment term and `heading_weight` x the heading term (`pair_objective`).
     """
 
     def loss_fn(train_params, state: TrainState, batch, rng):
@@ -377,8 +459,16 @@ def make_loss(
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
-        outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        return pair_loss(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
+        outputs, heading = apply_head(head, params["head"], e_v, e_l, heading_weight)
+        return pair_loss(
+            outputs,
+            batch,
+            head.modes,
+            mode_assignment,
+            mode_assignment_single,
+            heading,
+            heading_weight,
+        )
 
     return loss_fn
 
@@ -390,6 +480,7 @@ def make_sum_loss(
     cached_images: bool,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    heading_weight: float = 0.0,
 ):
     """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
     pairs, pair count): one micro-batch's share of an accumulated step."""
@@ -401,8 +492,16 @@ def make_sum_loss(
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
-        outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        d = pair_objective(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
+        outputs, heading = apply_head(head, params["head"], e_v, e_l, heading_weight)
+        d = pair_objective(
+            outputs,
+            batch,
+            head.modes,
+            mode_assignment,
+            mode_assignment_single,
+            heading,
+            heading_weight,
+        )
         m = batch["pair_mask"].astype(jnp.float32)
         return jnp.sum(d * m), jnp.sum(m)
 
@@ -445,6 +544,7 @@ def make_update(
     augment=None,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    heading_weight: float = 0.0,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
     micro-batches whose gradients are summed (`accumulated_grads`) before one update.
@@ -453,7 +553,8 @@ def make_update(
     its own stream of the step's rng, so the rest of the step draws what it drew without it.
     `mode_assignment` (`model.mode_assignment`) weighs the assignment term of a mixture
     head's loss (`pair_objective`), `mode_assignment_single` its share on one-mode pairs
-    (`model.mode_assignment_single`); they do nothing for K = 1.
+    (`model.mode_assignment_single`); they do nothing for K = 1. `heading_weight`
+    (`model.heading_weight`) weighs the von Mises term of a head with a heading.
     """
     loss_fn = make_loss(
         clip_config,
@@ -462,6 +563,7 @@ def make_update(
         cached_images=cached_images,
         mode_assignment=mode_assignment,
         mode_assignment_single=mode_assignment_single,
+        heading_weight=heading_weight,
     )
     sum_loss = make_sum_loss(
         clip_config,
@@ -469,6 +571,7 @@ def make_update(
         cached_images=cached_images,
         mode_assignment=mode_assignment,
         mode_assignment_single=mode_assignment_single,
+        heading_weight=heading_weight,
     )
 
     def update(state: TrainState, batch, rng):
