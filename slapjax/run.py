@@ -10,6 +10,13 @@ mixture's moment-matched region) and its modes from `predict_modes`:
     weights, mu, sigma = run.predict_modes(images_uint8, texts)
     # weights [B, T, K] (sum to 1), mu [B, T, K, 3], sigma [B, T, K]; K = 1: weight 1
 
+A run trained with `model.heading` also answers which way to face in each region (per mode
+for K > 1), a von Mises over the yaw in each image's egocentric frame:
+
+    mean, kappa = run.predict_heading(images_uint8, texts)
+    # mean [B, T] (radians, (-pi, pi], 0 = the image's forward x), kappa [B, T] (>= 0);
+    # K > 1: [B, T, K], one per mode of `predict_modes`
+
 Several views of one place, with each camera's pose in one frame of the caller's (a robot
 turning on the spot, T_ref_cam [N, 4, 4]), fused into one answer in that frame
 (`slapjax.fusion`: the product of the views' Gaussians, or for K > 1 their modes merged):
@@ -95,6 +102,17 @@ class Run:
         def _modes(fn):
             return lambda *a: model_lib.mixture_outputs(fn(*a), modes)
 
+        def _heading_outputs(params, images, e_l):
+            e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
+            e_l = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
+            return self.head.apply({"params": params["head"]}, e_v, e_l, with_heading=True)[1]
+
+        def _pair_heading(p, v, t):
+            return (self.head.apply({"params": p}, v, t[:, None, :], with_heading=True)[1],)
+
+        self.heading = bool(self.head.heading)  # whether the run answers headings
+        self._predict_heading = jax.jit(_heading_outputs)
+        self._pairs_heading = jax.jit(_pair_heading)
         self._predict = jax.jit(_regions(_outputs))
         self._predict_modes = jax.jit(_modes(_outputs))
         self._pairs = jax.jit(_regions(_pair_outputs))
@@ -137,6 +155,24 @@ class Run:
         """
         out = self._predict_modes(self.params, *self._inputs(images_uint8, texts))
         return tuple(np.asarray(x, np.float32) for x in out)
+
+    def predict_heading(self, images_uint8, texts) -> tuple[np.ndarray, np.ndarray]:
+        """Which way to face in every region: mean yaw [B, T] (ego frame, radians in
+        (-pi, pi]) and kappa [B, T] of a von Mises; [B, T, K] for a mixture run (per mode, as
+        `predict_modes`). The inputs as `predict`'s; RunError for a run without a heading.
+        """
+        self._require_heading()
+        heading = self._predict_heading(self.params, *self._inputs(images_uint8, texts))
+        mean, kappa = model_lib.heading_angles(np.asarray(heading, np.float32))
+        return mean.astype(np.float32), kappa.astype(np.float32)
+
+    def _require_heading(self) -> None:
+        if not self.heading:
+            where = f"{self.workdir}: " if self.workdir else ""
+            raise RunError(
+                f"{where}this run has no heading (trained without model.heading); retrain "
+                "with --set model.heading=true on a dataset with headings"
+            )
 
     def predict_fused(
         self, images_uint8, poses, texts, *, rule: str = "product", confidence=None
@@ -184,6 +220,13 @@ class Run:
         """`pairs`' mixtures: weights [P, K], mu [P, K, 3], sigma [P, K] (K = 1: weight 1)."""
         k = self.modes
         return self._chunked(self._pairs_modes, e_v, e_l, ((k,), (k, 3), (k,)))
+
+    def pairs_heading(self, e_v, e_l) -> np.ndarray:
+        """`pairs`' headings: [P, 3] (cos, sin, kappa) per pair, [P, K, 3] for a mixture run
+        (per mode of `pairs_modes`). RunError for a run without a heading."""
+        self._require_heading()
+        shape = (3,) if self.modes == 1 else (self.modes, 3)
+        return self._chunked(self._pairs_heading, e_v, e_l, (shape,))[0]
 
     def _chunked(self, fn, e_v, e_l, shapes, head=None):
         """`fn`'s outputs on the pairs, PAIR_CHUNK at a time (each call padded to it, so it

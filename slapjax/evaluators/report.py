@@ -19,7 +19,7 @@ import numpy as np
 from slapjax import files
 from slapjax import model as model_lib
 from slapjax.evaluators import finetune as fine_tuning  # `finetune` is evaluate's flag
-from slapjax.evaluators import grounding, localization, maps, online, rephrasing
+from slapjax.evaluators import grounding, heading, localization, maps, online, rephrasing
 from slapjax.evaluators import modes as multimode  # `modes` is evaluate's flag
 from slapjax.evaluators import navigation as nav_section  # beside slapjax.navigation
 from slapjax.evaluators.methods import ClipNN, Slap
@@ -28,7 +28,17 @@ from slapjax.selection import Selection
 
 # In report order. Each has compute(ctx, report) -> {key: entry},
 # plot(ctx, report) -> {plot name: file(s)} and markdown(report) -> lines.
-SECTIONS = (grounding, localization, rephrasing, fine_tuning, online, multimode, nav_section, maps)
+SECTIONS = (
+    grounding,
+    localization,
+    heading,
+    rephrasing,
+    fine_tuning,
+    online,
+    multimode,
+    nav_section,
+    maps,
+)
 
 
 def section_name(section) -> str:
