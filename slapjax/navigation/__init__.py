@@ -48,6 +48,14 @@ Metrics (navigation.json, navigation.md):
     disc (on the same grid, so the grid's metric cancels).
   * path ratio p / l over successful episodes, final distance to the true mean,
     the predicted region's error, and collisions (must be 0).
+  * heading (a run trained with model.heading, on a task table with headings): the robot
+    ends turned to its predicted heading of the goal (`facing`); success with heading is
+    success with that heading within 30 degrees of the true one (the task table's heading
+    of the task's mode nearest the path's end), beside success; the same for the path's
+    arrival direction, what a robot without a heading faces (summary
+    `heading_success_rate`, `heading_success_ratio` of success, `path_heading_success_rate`,
+    median errors in degrees over the successes; each episode's `heading`). Runs without a
+    heading report exactly as before.
 
 A task obstacle (`slapjax.obstacles`, built by `task_obstacles`) can be passed
 as a region to avoid: the cells within the robot radius (plus margin) of it are
@@ -65,7 +73,7 @@ run's summary and episodes). A unimodal run alone on kitchens without
 multi-station tasks navigates and reports exactly as before.
 
 The package: grid, planner, episodes (views, episodes, starts, summary), modes
-(mixture goals, true stations, the comparison), task_obstacles, plots, report
+(mixture goals, true stations, the comparison), facing (headings), task_obstacles, plots, report
 (navigation.json and .md), cli (the command); `navigate(workdir, ...)` runs it
 all and returns the episodes and the summary.
 """

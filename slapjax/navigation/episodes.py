@@ -9,6 +9,11 @@ defined in `slapjax.navigation`'s docstring; `summarize` computes them.
 A mixture run predicts several modes: the goal is the nearest reachable heavy one
 (`modes.choose_goal`). A task done at several stations (`true_modes`) succeeds at
 any of them (`modes`' docstring).
+
+A run with a heading (`facing.has_heading`) ends turned to its predicted heading of the goal
+(`facing.goal_heading`); with the task table's headings, each episode then records that
+heading, the direction of the path's last step (what a robot without a heading faces), the
+true heading at the place reached and whether each is within 30 degrees (`facing`).
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from slapjax import fusion, geometry, obstacles
-from slapjax.navigation import modes
+from slapjax.navigation import facing, modes
 from slapjax.navigation.grid import ROBOT_RADIUS, NavigationError, grid_from_kitchen
 from slapjax.navigation.planner import Planner, PlanResult, collides, path_clearance
 from slapjax.sim import ground_truth, motion
@@ -75,6 +80,21 @@ class Episode:
     true_modes: np.ndarray | None = None
     look_around: int = 1  # views fused before planning (1: the start's view alone)
     fusion_rule: str = "product"  # which views entered the fusion (`fusion.RULES`)
+    # A run with a heading, on a task table with headings (`facing`): its world heading of the
+    # goal (mean, kappa), the arrival direction of the path, and the true heading where the
+    # path ends (None: no heading, or the path was not reachable).
+    pred_heading: tuple | None = None
+    path_yaw: float | None = None
+    true_heading: float | None = None
+
+    def heading_errors(self) -> tuple[float, float] | None:
+        """(predicted, path-direction) heading error at the end (rad), or None."""
+        if self.pred_heading is None or self.true_heading is None or self.path_yaw is None:
+            return None
+        return (
+            facing.error(self.pred_heading[0], self.true_heading),
+            facing.error(self.path_yaw, self.true_heading),
+        )
 
     def pred_error(self) -> float:
         """Distance from the predicted mean navigated to, to the (nearest) true centre."""
@@ -125,6 +145,19 @@ class Episode:
         if self.true_modes is not None:
             row["true_stations"] = list(self.true_stations)
             row["true_modes"] = np.round(self.true_modes, 3).tolist()
+        errors = self.heading_errors()
+        if errors is not None:
+            tol = facing.HEADING_TOLERANCE
+            row["heading"] = {
+                "pred_mean": round(self.pred_heading[0], 4),
+                "pred_kappa": round(self.pred_heading[1], 4),
+                "true": round(self.true_heading, 4),
+                "error_deg": round(float(np.degrees(errors[0])), 2),
+                "success": bool(self.success and errors[0] <= tol),
+                "path_yaw": round(self.path_yaw, 4),
+                "path_error_deg": round(float(np.degrees(errors[1])), 2),
+                "path_success": bool(self.success and errors[1] <= tol),
+            }
         return row
 
 
@@ -159,6 +192,7 @@ def run_episode(
     look_around: int = 1,
     fusion_rule: str = "product",
     familiarity=None,
+    task_row: dict | None = None,
 ) -> Episode:
     """One episode: view(s) -> predicted region(s) -> goal -> path -> checks.
 
@@ -171,6 +205,8 @@ def run_episode(
     Gaussians, K > 1 every view's modes merged); 1 is one view, exactly as before.
     fusion_rule: which of the N views enter the fusion (`fusion.RULES`; "product": all);
     "familiar" needs `familiarity(images [N, S, S, 3]) -> [N]` (`familiar.Familiarity`).
+    task_row: the task-table row (its `heading` and modes' headings: the truth a run with a
+    heading is measured against, `facing.true_heading`).
     """
     render = render_view if render is None else render
     if look_around < 1:
@@ -183,6 +219,7 @@ def run_episode(
         means = np.stack(
             [geometry.ego_to_world(np.asarray(m, np.float64), origin, yaw)[:2] for m in mu[0]]
         )
+        images, view_yaws, view_means = image[None], np.array([yaw]), means[None]
     else:
         # N views at equal headings from the start, fused in the world frame.
         poses = look_around_cameras(start_xy, start_yaw, look_around, camera_height)
@@ -193,13 +230,14 @@ def run_episode(
             if familiarity is None:
                 raise NavigationError("--fusion familiar needs a familiarity score per view")
             confidence = familiarity(views)
-        weights, mu, sigma = fusion.fuse(
-            *modes.predicted_views(model, views, [task]),
-            poses,
-            rule=fusion_rule,
-            confidence=confidence,
-        )
+        per_view = modes.predicted_views(model, views, [task])
+        weights, mu, sigma = fusion.fuse(*per_view, poses, rule=fusion_rule, confidence=confidence)
         means = np.asarray(mu[0, :, :2], np.float64)
+        origins, view_yaws = fusion.ego_poses(poses)
+        view_means = geometry.ego_to_world(
+            np.asarray(per_view[1][:, 0], np.float64), origins[:, None], view_yaws[:, None]
+        )[..., :2]
+        images = views
     true_mean = np.asarray(true_mean, np.float64)[:2]
 
     # The goal: the reachable cell nearest the predicted mean (inside the region when one is)
@@ -241,6 +279,16 @@ def run_episode(
         clearance = path_clearance(plan.path, planner.grid)
     else:
         final, collision, clearance, success = float("inf"), False, float("nan"), False
+
+    # Which way it faces at the end: its predicted heading of the goal (a run with one).
+    pred_heading = path_yaw = true_heading = None
+    if facing.has_heading(model) and plan.reachable:
+        mean_h, kappa_h = facing.view_headings(model, images, [task])
+        pred_heading = facing.goal_heading(
+            mean_h[:, 0], kappa_h[:, 0], view_yaws, view_means, pred_mean
+        )
+        path_yaw = facing.arrival_yaw(plan.path, start_yaw)
+        true_heading = None if task_row is None else facing.true_heading(task_row, plan.path[-1])
     return Episode(
         kitchen=kitchen.key,
         task_index=int(task_index),
@@ -266,6 +314,9 @@ def run_episode(
         fusion_rule=fusion_rule if look_around > 1 else "product",
         true_stations=None if true_modes is None else tuple(n for n, _ in true_modes),
         true_modes=None if true_modes is None else np.stack([t[0] for t in targets]),
+        pred_heading=pred_heading,
+        path_yaw=path_yaw,
+        true_heading=true_heading,
     )
 
 
@@ -418,6 +469,7 @@ def run_episodes(
                 look_around=look_around,
                 fusion_rule=fusion_rule,
                 familiarity=familiarity,
+                task_row=t,
             )
         )
         bar.update(1)
@@ -447,4 +499,27 @@ def summarize(episodes: list[Episode]) -> dict:
         "pred_error_mean": float(np.mean(errors)) if n else None,
         "collisions": int(sum(r["collision"] for r in rows)),
         "min_clearance": float(np.nanmin([r["clearance"] for r in rows])) if finals.size else None,
+        **_heading_summary(rows),
+    }
+
+
+def _heading_summary(rows: list[dict]) -> dict:
+    """The heading metrics (`facing`), for a run with a heading on a task table with headings:
+    success with the heading within 30 degrees (over every episode, as success_rate), its
+    ratio to position success, the same for the path's arrival direction, and the median
+    errors (degrees) over the position successes. Empty for any other run."""
+    if not any("heading" in r for r in rows):
+        return {}
+    n = len(rows)
+    ok = [r["heading"] for r in rows if r["success"] and "heading" in r]
+    rate = sum(h["success"] for h in ok) / n
+    success = sum(r["success"] for r in rows) / n
+    return {
+        "heading_success_rate": rate,
+        "heading_success_ratio": rate / success if success else None,
+        "path_heading_success_rate": sum(h["path_success"] for h in ok) / n,
+        "heading_error_median_deg": float(np.median([h["error_deg"] for h in ok])) if ok else None,
+        "path_heading_error_median_deg": (
+            float(np.median([h["path_error_deg"] for h in ok])) if ok else None
+        ),
     }

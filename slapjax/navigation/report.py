@@ -13,8 +13,10 @@ from __future__ import annotations
 import json
 import os
 
+import numpy as np
+
 from slapjax import files
-from slapjax.navigation import modes
+from slapjax.navigation import facing, modes
 from slapjax.navigation.episodes import SUCCESS_RADIUS
 
 TASK_WORDS = {
@@ -63,6 +65,34 @@ def _modes_lines(modes: dict) -> list[str]:
         mcnemar = "n/a" if p is None else f"{p['mcnemar_p']:.3g}"
         lines.append(f"| {label} | {cell['unimodal']['n']} | {values} | {pair} | {mcnemar} |")
     return lines + [""]
+
+
+def _heading_lines(s: dict) -> list[str]:
+    """navigation.md's heading table: the predicted heading against the arrival direction."""
+    tol = f"{np.degrees(facing.HEADING_TOLERANCE):.0f}°"
+    return [
+        "## Facing the task",
+        "",
+        f"The robot ends turned to its predicted heading of the goal. Success with heading: "
+        f"position success and the heading within {tol} of the true one (the demonstrations' "
+        "facing where the path ends). Without a heading a robot faces along its last step "
+        "(arrival direction), shown for the same episodes. Errors: median over the position "
+        "successes.",
+        "",
+        "| heading | success with heading | of position success | error, median (°) |",
+        "|---|---|---|---|",
+        f"| predicted | {_f(s['heading_success_rate'])} | "
+        f"{_f(s['heading_success_ratio'], '{:.0%}')} | "
+        f"{_f(s['heading_error_median_deg'], '{:.1f}')} |",
+        f"| arrival direction | {_f(s['path_heading_success_rate'])} | "
+        f"{_f(_ratio(s['path_heading_success_rate'], s['success_rate']), '{:.0%}')} | "
+        f"{_f(s['path_heading_error_median_deg'], '{:.1f}')} |",
+        "",
+    ]
+
+
+def _ratio(a, b):
+    return a / b if a is not None and b else None
 
 
 def write_report(
@@ -120,6 +150,8 @@ def write_report(
         f"| smallest clearance along any path (m) | {f(s['min_clearance'])} |",
         "",
     ]
+    if "heading_success_rate" in s:
+        lines += _heading_lines(s)
     if modes is not None:
         lines += _modes_lines(modes)
     lines += [f"![{os.path.basename(p)}]({os.path.basename(p)})" for p in figures]
@@ -144,6 +176,11 @@ def _cell(eps: list, summary: dict, sub: str | None, tasks: str, start: str, n: 
         "collisions": summary["collisions"],
         "min_clearance": summary["min_clearance"],
     }
+    if "heading_success_rate" in summary:  # a run with a heading (`facing`)
+        out["heading_success"] = summary["heading_success_rate"]
+        out["heading_success_ratio"] = summary["heading_success_ratio"]
+        out["path_heading_success"] = summary["path_heading_success_rate"]
+        out["heading_error"] = summary["heading_error_median_deg"]
     if sub is not None:
         out["report"] = f"{sub}/{TABLE_MD}"
     return out
@@ -186,6 +223,7 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
     report link (another folder's report.md links them from there)."""
     setup, tables = report["setup"], report["tables"]
     ns = list(tables)
+    heading = any("heading_success" in c for n in ns for c in tables[n].values())
     names = list(dict.fromkeys(name for n in ns for name in tables[n]))  # a partial table too
     head = "".join(f" success, SPL, error (N = {n}) |" for n in ns)
     paired_ns = [n for n in ns if n != "1" and "1" in tables]
@@ -213,7 +251,13 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
         f"Success: the path ends within max(σ_true, {SUCCESS_RADIUS} m) of the true region's "
         "mean (for a task done at several stations, of any of them); SPL: success weighted "
         "by shortest / max(path, shortest); error: the median distance of the predicted "
-        "mean from the truth (m).",
+        "mean from the truth (m)."
+        + (
+            " Facing: success with the robot's final heading (its predicted one) within "
+            f"{np.degrees(facing.HEADING_TOLERANCE):.0f}° of the true heading."
+            if heading
+            else ""
+        ),
         "",
         f"| tasks | start | episodes |{head} collisions |",
         "|---|---|---|" + "---|" * (len(ns) + len(paired_ns)) + "---|",
@@ -227,6 +271,8 @@ def table_lines(report: dict, link_prefix: str = "") -> list[str]:
                 row.append("not yet")
                 continue
             text = f"{_f(c['success'], '{:.0%}')}, {_f(c['spl'], '{:.2f}')}, {_f(c['pred_error'])}"
+            if "heading_success" in c:
+                text += f" (facing {_f(c['heading_success'], '{:.0%}')})"
             if "report" in c:
                 text = f"[{text}]({link_prefix}{c['report']})"
             row.append(text)
