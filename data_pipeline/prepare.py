@@ -14,7 +14,8 @@ to its take (by take_uid, then by name), selects the takes and prepares each
 one (`data_pipeline.take_to_scene`: its images, the still frames or with
 `--images all` every frame with a pose, moving or not; one region per task and
 its modes, the places it is done in: visits of one segment each, merged within
-`--mode-radius` m, at most `--max-modes`) into
+`--mode-radius` m, at most `--max-modes`; each with its heading, which way the
+person faced there) into
 `DATA_DIR/scenes/<take_name>/` = `scene.json` (schema: `data_pipeline.scene`)
 + `frames/<index:06d>.jpg`.
 
