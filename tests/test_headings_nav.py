@@ -181,3 +181,31 @@ def test_true_heading_and_arrival_direction():
     assert facing.true_heading({"mean": [0, 0, 0]}, [0, 0]) is None
     assert facing.arrival_yaw([[0, 0], [1, 0], [1, 1], [1, 1]], 2.0) == pytest.approx(np.pi / 2)
     assert facing.arrival_yaw([[0, 0]], 4.0) == pytest.approx(headings.wrap(4.0))
+
+
+class MixtureHeadingOracle(HeadingOracle):
+    """A K = 2 run: the true region (weight 0.9) and a light decoy 2 m off (weight 0.1, never a
+    goal) that faces the other way; each mode's heading in the view's frame."""
+
+    modes = 2
+
+    def predict_modes(self, images, texts):
+        mu, _ = self.predict(images, texts)
+        decoy = mu + np.array([2.0, 0.0, 0.0], np.float32)
+        w = np.broadcast_to(np.array([0.1, 0.9], np.float32), mu.shape[:2] + (2,))
+        sigma = np.full(mu.shape[:2] + (2,), 0.05, np.float32)
+        return w, np.stack([decoy, mu], axis=2), sigma
+
+    def predict_heading(self, images, texts):
+        mean, kappa = super().predict_heading(images, texts)
+        other = headings.wrap(mean + np.pi).astype(np.float32)
+        return np.stack([other, mean], -1), np.stack([kappa, kappa], -1)
+
+
+@pytest.mark.parametrize("look_around", [1, 4])
+def test_a_mixture_faces_as_its_goal_mode_says(kitchen, look_around):
+    tasks = station_tasks(kitchen)
+    eps = episodes(MixtureHeadingOracle(truth_of(tasks)), kitchen, tasks, look_around)
+    s = navigation.summarize(eps)
+    assert s["success_rate"] == 1.0 and s["heading_success_rate"] == 1.0
+    assert s["heading_error_median_deg"] < 1e-3
