@@ -76,6 +76,12 @@ BACKEND_FILES = {"torch": REQUIRED_FILES, "onnx": ONNX_FILES}
 MODE_LAYOUT = (
     "out(h).reshape(..., K, 5): [..., k, 0] logit, [..., k, 1:4] mean, [..., k, 4] raw sigma"
 )
+# head.json's "heading" (a run trained with `model.heading`): the layer "heading" beside "out",
+# 3 outputs per region (per mode for K > 1). Exports without the field have no heading.
+HEADING_LAYOUT = (
+    "heading(h).reshape(..., K, 3) (K = 1: one region): [..., 0:2] the mean direction (x, y), "
+    "normalised as (x, y) / sqrt(x^2 + y^2 + eps^2); [..., 2] kappa before the softplus"
+)
 
 
 class ExportError(ValueError):
@@ -191,6 +197,22 @@ def head_modes(spec: dict, source: Path) -> int:
             f"{source}: mode_layout {spec['mode_layout']!r}, this predictor reads {MODE_LAYOUT!r}"
         )
     return modes
+
+
+def head_heading(spec: dict, source: Path) -> float | None:
+    """head.json's "heading": None when absent (no heading: every export before headings),
+    else the direction's eps; another layout is refused, not misread."""
+    if "heading" not in spec:
+        return None
+    heading = spec["heading"]
+    if not isinstance(heading, dict):
+        raise ExportError(f"{source}: field 'heading' must be an object, got {heading!r}")
+    if field(heading, "layout", str, source) != HEADING_LAYOUT:
+        raise ExportError(
+            f"{source}: heading layout {heading['layout']!r}, this predictor reads "
+            f"{HEADING_LAYOUT!r}"
+        )
+    return float(field(heading, "eps", (int, float), source))
 
 
 # =============================================================================

@@ -49,6 +49,11 @@ weight (ties keep the head's order). `predict` returns, for K > 1, the mixture's
 moment-matched single region (`moment_match`), in today's shapes; for K = 1 it is the head's
 region itself, exactly as before.
 
+Heading exports (head.json `"heading"`, a run trained with `model.heading`): the head also
+says which way to face in each region, a von Mises over the yaw in the image's egocentric
+frame. `predict_heading(images, tasks)` gives (mean [B, T], kappa [B, T]), [B, T, K] per mode
+for a mixture; `heading` says whether the export has one. Everything else answers as without.
+
 `predict_each(images, task_lists)` is the service's batched entry point: one forward pass for
 images that each ask their own list, of any length. `text_cache` (any mutable mapping, e.g. a
 bounded LRU) replaces the default unbounded dict of task embeddings.
@@ -80,6 +85,7 @@ from slapjax.export.export_folder import (  # noqa: F401
     FORMAT_VERSION,
     HEAD_JSON,
     HEAD_WEIGHTS,
+    HEADING_LAYOUT,
     MANIFEST,
     MODE_LAYOUT,
     PREPROCESS_JSON,
@@ -94,6 +100,7 @@ from slapjax.export.export_folder import (  # noqa: F401
     check_tasks,
     clean_text,
     field,
+    head_heading,
     head_modes,
     read_images,
     read_json,
@@ -116,6 +123,8 @@ class AffordanceHead(torch.nn.Module):
 
     `modes` = 1: `out` has 4 outputs, forward gives (mean, sigma). `modes` = K > 1: `out` has
     K * 5 outputs (`MODE_LAYOUT`), forward gives (weight, mean, sigma) with a mode axis.
+    `heading_eps` (head.json's "heading"; None: none): a Linear `heading` of 3 outputs per
+    region (`HEADING_LAYOUT`), answered by forward(..., with_heading=True).
     """
 
     def __init__(
@@ -127,10 +136,12 @@ class AffordanceHead(torch.nn.Module):
         layer_norm_eps: float,
         activation: str = "gelu_tanh",
         modes: int = 1,
+        heading_eps: float | None = None,
     ):
         super().__init__()
         self.sigma_min = float(sigma_min)
         self.modes = int(modes)
+        self.heading_eps = heading_eps
         self.act = ACTIVATIONS[activation]
         # One Linear over [e_v, e_l], split: the image part holds the bias.
         self.in_image = torch.nn.Linear(embedding_dim, width)
@@ -141,11 +152,14 @@ class AffordanceHead(torch.nn.Module):
             self.add_module(f"dense_{i}", torch.nn.Linear(width, width))
             self.add_module(f"norm_{i}", torch.nn.LayerNorm(width, eps=layer_norm_eps))
         self.out = torch.nn.Linear(width, 4 if self.modes == 1 else 5 * self.modes)
+        if heading_eps is not None:
+            self.heading = torch.nn.Linear(width, 3 * self.modes)
 
-    def forward(self, e_v: torch.Tensor, e_l: torch.Tensor):
+    def forward(self, e_v: torch.Tensor, e_l: torch.Tensor, with_heading: bool = False):
         """e_v [B, D], e_l [B, T, D] (normalised) -> mean [B, T, 3], sigma [B, T].
 
         With K > 1 modes: weight [B, T, K] (softmax), mean [B, T, K, 3], sigma [B, T, K].
+        `with_heading`: (those outputs, heading [B, T, 2] or [B, T, K, 2] of (mean yaw, kappa)).
         """
         h = self.in_image(e_v)[:, None, :] + self.in_text(e_l)
         h = self.act(self.norm_0(h))
@@ -153,10 +167,21 @@ class AffordanceHead(torch.nn.Module):
             h = self.act(getattr(self, f"norm_{i}")(getattr(self, f"dense_{i}")(h)))
         out = self.out(h)
         if self.modes == 1:
-            return out[..., :3], F.softplus(out[..., 3]) + self.sigma_min
-        out = out.reshape(*out.shape[:-1], self.modes, 5)
-        weight = torch.softmax(out[..., 0], dim=-1)
-        return weight, out[..., 1:4], F.softplus(out[..., 4]) + self.sigma_min
+            outputs = (out[..., :3], F.softplus(out[..., 3]) + self.sigma_min)
+        else:
+            out = out.reshape(*out.shape[:-1], self.modes, 5)
+            weight = torch.softmax(out[..., 0], dim=-1)
+            outputs = (weight, out[..., 1:4], F.softplus(out[..., 4]) + self.sigma_min)
+        if not with_heading:
+            return outputs
+        if self.heading_eps is None:
+            raise ValueError("with_heading: this export has no heading (head.json)")
+        raw = self.heading(h).reshape(*h.shape[:-1], self.modes, 3)
+        # The direction's angle is that of (x, y) however it is scaled: atan2 of the raw pair
+        # is the normalised pair's (the JAX head normalises by sqrt(x^2 + y^2 + eps^2)).
+        mean = torch.atan2(raw[..., 1], raw[..., 0])
+        heading = torch.stack([mean, F.softplus(raw[..., 2])], dim=-1)
+        return outputs, heading[..., 0, :] if self.modes == 1 else heading
 
 
 def moment_match(weight, mean, sigma) -> tuple[torch.Tensor, torch.Tensor]:
@@ -216,6 +241,7 @@ def load_head(folder: Path, spec: dict) -> AffordanceHead:
         layer_norm_eps=field(spec, "layer_norm_eps", (int, float), source),
         activation=activation,
         modes=head_modes(spec, source),
+        heading_eps=head_heading(spec, source),
     )
     path = folder / HEAD_WEIGHTS
     try:
@@ -388,16 +414,22 @@ class SlapPredictor:
         """K, the regions the head gives per (image, task): head.json's "modes", else 1."""
         return self.head.modes
 
-    def _head_grid(self, images, tasks) -> tuple[torch.Tensor, ...]:
-        """The head on the [B, T] grid of `predict` (its outputs, checked finite)."""
+    def _head_grid(self, images, tasks, with_heading: bool = False) -> tuple:
+        """The head on the [B, T] grid of `predict` (its outputs, checked finite; with
+        `with_heading`, (outputs, heading))."""
         images = read_images(images)
         grid = task_grid(tasks, len(images))
         e_v = self.image_embeddings([array for array, _ in images])
         flat = [t for row in grid for t in row]
         e_l = self.text_embeddings(flat).view(len(grid), len(grid[0]), -1)
-        out = self.head(e_v, e_l)
+        if not with_heading:
+            out = self.head(e_v, e_l)
+            _refuse_non_finite(out, grid, [path for _, path in images])
+            return out
+        out, heading = self.head(e_v, e_l, with_heading=True)
+        # The heading reads the regions' last hidden layer: finite regions, finite heading.
         _refuse_non_finite(out, grid, [path for _, path in images])
-        return out
+        return out, heading
 
     @torch.inference_mode()
     def predict(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor]:
@@ -410,6 +442,22 @@ class SlapPredictor:
         """
         out = self._head_grid(images, tasks)
         return out if self.modes == 1 else moment_match(*out)
+
+    @property
+    def heading(self) -> bool:
+        """Whether the export answers headings (head.json's "heading")."""
+        return self.head.heading_eps is not None
+
+    @torch.inference_mode()
+    def predict_heading(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which way to face in every region: mean yaw [B, T] (radians in (-pi, pi], the
+        image's egocentric frame: 0 is forward, pi / 2 left) and the von Mises kappa [B, T]
+        (>= 0); [B, T, K] per mode for a mixture export. ValueError for an export without
+        a heading; `tasks` and the other errors as for `predict`."""
+        if not self.heading:
+            raise ValueError("predict_heading: this export has no heading (head.json)")
+        _, heading = self._head_grid(images, tasks, with_heading=True)
+        return heading[..., 0], heading[..., 1]
 
     @torch.inference_mode()
     def predict_modes(self, images, tasks) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -456,7 +504,7 @@ class SlapPredictor:
 
     @torch.inference_mode()
     def predict_each(
-        self, images, task_lists: Sequence[Sequence[str]]
+        self, images, task_lists: Sequence[Sequence[str]], with_heading: bool = False
     ) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """One forward pass for B images, image b asking its own `task_lists[b]` (any length).
 
@@ -465,6 +513,8 @@ class SlapPredictor:
         mixture export (K > 1) gives B triples (weight [T_b, K], mean [T_b, K, 3], sigma
         [T_b, K]) instead: `predict_modes`' rows, in the head's order.
         The same errors as `predict` (the first bad pair of the batch is named).
+        `with_heading` (a heading export): each tuple ends with heading [T_b, 2] (or
+        [T_b, K, 2]): (mean yaw, kappa) per region (mode), as `predict_heading`.
         """
         rows = [[row] if isinstance(row, str) else list(row) for row in task_lists]
         if any(not row for row in rows):
@@ -479,8 +529,12 @@ class SlapPredictor:
         # their own first task (already embedded) and the padding is cut off again.
         grid = [row + row[:1] * (width - len(row)) for row in rows]
         e_l = self.text_embeddings([t for row in grid for t in row]).view(len(grid), width, -1)
-        out = self.head(e_v, e_l)
-        _refuse_non_finite(out, rows, [path for _, path in images])
+        out, heading = (
+            self.head(e_v, e_l, with_heading=True) if with_heading else (self.head(e_v, e_l), None)
+        )
+        _refuse_non_finite(out, rows, [path for _, path in images])  # heading: as _head_grid
+        if heading is not None:
+            out = (*out, heading)
         return [tuple(t[b, : len(row)] for t in out) for b, row in enumerate(rows)]
 
 

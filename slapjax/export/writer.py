@@ -24,6 +24,12 @@ A mixture head (`model.modes` = K > 1) is written with `"modes": K` and `"mode_l
 gets neither field and today's 4 outputs, so its folder is byte for byte what it was and
 every earlier reader reads it (readers take a head.json without "modes" as K = 1).
 
+A head with a heading (`model.heading`) is written with `"heading"` in head.json (its layout,
+`export_folder.HEADING_LAYOUT`, and eps) and its Linear `heading` in head.safetensors; the
+check compares the torch predictor's heading with JAX's too (mean yaw and kappa). A head
+without one gets neither, so its folder is byte for byte what it was. The ONNX graphs do not
+carry a heading yet: a heading run exports as "torch" only (ExportError otherwise).
+
 Conversions (Flax -> torch), one line each in `head_tensors`: a Dense kernel [in, out] becomes
 a Linear weight [out, in]; a LayerNorm scale becomes its weight. The CLIP towers go through
 `slapjax.clip.save_hf`, whose names are transformers' own.
@@ -64,6 +70,8 @@ FORMATS = {"torch": ("torch",), "onnx": ("onnx",), "both": ("torch", "onnx")}
 def head_tensors(head_params, depth: int) -> dict[str, np.ndarray]:
     """Flax head params -> torch-named float32 tensors (Linear weight [out, in])."""
     dense = ["in_image", "in_text", *[f"dense_{i}" for i in range(1, depth - 1)], "out"]
+    if "heading" in head_params:  # model.heading: the Linear beside `out`
+        dense.append("heading")
     norms = [f"norm_{i}" for i in range(depth - 1)]
     unknown = sorted(set(head_params) - set(dense) - set(norms))
     if unknown:
@@ -139,6 +147,8 @@ def head_spec(config, clip_config, source: dict) -> dict:
         },
         "source": source,
     }
+    if model_lib.config_heading(config):
+        _add_heading(spec, width, modes)
     if modes == 1:
         return spec
     # A mixture head: K regions and their weights.
@@ -161,6 +171,26 @@ def head_spec(config, clip_config, source: dict) -> dict:
     }
     spec.update(modes=modes, mode_layout=tp.MODE_LAYOUT)
     return spec
+
+
+def _add_heading(spec: dict, width: int, modes: int) -> None:
+    """head.json's heading: the Linear `heading` beside `out`, its layout and output."""
+    spec["layers"].append(
+        dict(name="heading", type="linear", in_features=width, out_features=3 * modes, bias=True)
+    )
+    per = "" if modes == 1 else f", {modes}"
+    spec["heading"] = {
+        "layout": tp.HEADING_LAYOUT,
+        "eps": model_lib.HEADING_EPS,
+        "forward": [
+            f"r = heading(h).reshape(..., {modes}, 3)",
+            "mean = atan2(r[..., 1], r[..., 0])",
+            "kappa = softplus(r[..., 2])",
+        ],
+        "output": f"[B, T{per}] mean: the yaw to face, radians in (-pi, pi], in the image's "
+        "egocentric frame (0 = x forward, pi / 2 = y left); kappa >= 0: the concentration "
+        "of a von Mises distribution over that yaw",
+    }
 
 
 def preprocess_spec(clip_config) -> dict:
@@ -241,6 +271,14 @@ the mixture's moment-matched single region.
 """
 
 
+README_HEADING = """
+With a heading (head.json `"heading"`): `predictor.predict_heading(images, tasks)` gives the
+yaw to face in each region, mean [B, T] (radians, the image's egocentric frame: 0 forward,
+pi / 2 left) and kappa [B, T], the concentration of a von Mises over it ([B, T, K] per mode
+for a mixture head).
+"""
+
+
 README_ONNX = """
 ## ONNX
 
@@ -310,7 +348,8 @@ def jax_predictions(
     """The JAX model's embeddings and regions for every image x every task (float32).
 
     The same functions the trainer uses, in one jitted call: one compile, not one per op.
-    With `modes` > 1 the regions are every mode's: weight, mean and sigma (head order).
+    With `modes` > 1 the regions are every mode's: weight, mean and sigma (head order). A
+    head with a heading adds heading_mean and heading_kappa ([B, T] or [B, T, K]).
     """
     clip_config = clip_config.replace(dtype="float32")
     ids = clip_lib.tokenize(list(tasks), clip_config.text.max_position_embeddings)
@@ -320,12 +359,17 @@ def jax_predictions(
         e_v = model_lib.image_embeddings(params["clip"], clip_config, images)
         e_l = model_lib.text_embeddings(params["clip"], clip_config, ids)
         grid = jnp.broadcast_to(e_l[None], (images.shape[0], *e_l.shape))
-        out = head.apply({"params": params["head"]}, e_v, grid)
+        extra = {}
+        if head.heading:
+            out, heading = head.apply({"params": params["head"]}, e_v, grid, with_heading=True)
+            extra["heading_mean"], extra["heading_kappa"] = model_lib.heading_angles(heading)
+        else:
+            out = head.apply({"params": params["head"]}, e_v, grid)
         if modes == 1:
             mu, sigma = out
-            return dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma)
+            return dict(e_v=e_v, e_l=e_l, mean=mu, sigma=sigma, **extra)
         weight, mu, sigma = model_lib.mixture_outputs(out, modes)
-        return dict(e_v=e_v, e_l=e_l, weight=weight, mean=mu, sigma=sigma)
+        return dict(e_v=e_v, e_l=e_l, weight=weight, mean=mu, sigma=sigma, **extra)
 
     out = run(params, jnp.asarray(images_uint8), jnp.asarray(ids))
     return {k: np.asarray(v) for k, v in out.items()}
@@ -369,7 +413,22 @@ def verify(
         got["weight"], got["mean"], got["sigma"] = predictor.predict_modes(
             images, list(VERIFY_TASKS)
         )
+    if "heading_mean" in ref:
+        if not getattr(predictor, "heading", False):
+            raise ExportError(f"{folder / tp.HEAD_JSON}: {name} reads no heading")
+        got["heading_mean"], got["heading_kappa"] = predictor.predict_heading(
+            images, list(VERIFY_TASKS)
+        )
     diffs = {k: float(np.abs(_numpy(got[k]) - ref[k]).max()) for k in ref}
+    if "heading_mean" in ref:
+        # Angles compared on the circle (a mean near +-pi may land on either side), kappa
+        # relative to its size where it is large (a von Mises' kappa of 50 is 50 +- 5e-5).
+        turn = _numpy(got["heading_mean"]) - ref["heading_mean"]
+        diffs["heading_mean"] = float(np.abs(np.angle(np.exp(1j * turn))).max())
+        kappa = ref["heading_kappa"]
+        diffs["heading_kappa"] = float(
+            (np.abs(_numpy(got["heading_kappa"]) - kappa) / np.maximum(np.abs(kappa), 1.0)).max()
+        )
     bad = {k: v for k, v in diffs.items() if not v <= atol}
     if bad:
         raise ExportError(
@@ -466,6 +525,11 @@ def write_export(
         "trained_compute_dtype": str(run.clip_config.dtype),
     }
     modes = run.modes
+    if run.heading and "onnx" in formats:
+        raise ExportError(
+            f"format {format!r}: the ONNX graphs carry no heading yet and this run has one "
+            "(model.heading); export it with --format torch"
+        )
 
     from safetensors.numpy import save_file
 
@@ -484,6 +548,7 @@ def write_export(
         (tmp / tp.HEAD_JSON).write_text(json.dumps(spec, indent=2) + "\n")
         (tmp / tp.PREPROCESS_JSON).write_text(json.dumps(pre, indent=2) + "\n")
         readme = README_TEXT + (README_MODES.format(modes=modes) if modes > 1 else "")
+        readme += README_HEADING if run.heading else ""
         (tmp / tp.README).write_text(
             readme.format(
                 dim=spec["embedding_dim"],

@@ -93,6 +93,7 @@ class Service:
         self.check_tasks = None  # export_folder.check_tasks, once imported
         self.non_finite: type[Exception] = _NotYet  # then export_folder.NonFiniteError
         self.modes = 1
+        self.heading = False  # whether the export answers headings (head.json "heading")
         self.warmup_s: float | None = None
         self.cache = TextCache(options.text_cache)
         self.batcher: Batcher | None = None
@@ -109,6 +110,7 @@ class Service:
 
             predictor = self._load_predictor()
             self.modes = predictor.modes  # head.json's "modes"; 1 without it
+            self.heading = bool(getattr(predictor, "heading", False))
             self.predictor, self.crop = predictor, export_folder.square_crop
             self.check_tasks = export_folder.check_tasks
             self.non_finite = export_folder.NonFiniteError
@@ -180,7 +182,7 @@ class Service:
         """
         hits, misses = self.cache.hits, self.cache.misses
         try:
-            outputs = self.predictor.predict_each(np.stack(images), task_lists)
+            outputs = self._predict_each(np.stack(images), task_lists)
         except self.non_finite:
             pairs = zip(images, task_lists, strict=True)
             outputs = [self._alone(image, tasks) for image, tasks in pairs]
@@ -189,9 +191,14 @@ class Service:
         self.metrics.cache_entries.set(len(self.cache))
         return [out if isinstance(out, Exception) else tuple(map(_numpy, out)) for out in outputs]
 
+    def _predict_each(self, images, task_lists):
+        if self.heading:  # then each image's outputs end with its heading
+            return self.predictor.predict_each(images, task_lists, with_heading=True)
+        return self.predictor.predict_each(images, task_lists)
+
     def _alone(self, image: np.ndarray, tasks: list[str]):
         try:
-            return self.predictor.predict_each(image[None], [tasks])[0]
+            return self._predict_each(image[None], [tasks])[0]
         except self.non_finite as e:
             return e
 
@@ -300,6 +307,7 @@ def create_app(options: Options) -> tuple[MetricsMiddleware, Service]:
                 device=options.device,
                 image_size=service.predictor.image_size,
                 modes=service.modes,
+                **({"heading": True} if service.heading else {}),
                 max_batch=options.max_batch,
                 warmup_seconds=service.warmup_s,
             )
@@ -317,12 +325,13 @@ def create_app(options: Options) -> tuple[MetricsMiddleware, Service]:
     @app.post("/v1/predict")
     async def predict(request: Request):
         tasks, output, _ = await service.answer(request, PREDICT_FIELDS)
-        return JSONResponse({"frame": answers.FRAME, "regions": answers.regions(tasks, output)})
+        regions = answers.regions(tasks, output, service.heading)
+        return JSONResponse({"frame": answers.FRAME, "regions": regions})
 
     @app.post("/v1/task-obstacle")
     async def task_obstacle(request: Request):
         tasks, output, sigma_bound = await service.answer(request, OBSTACLE_FIELDS)
-        return JSONResponse(answers.task_obstacle(tasks, output, sigma_bound))
+        return JSONResponse(answers.task_obstacle(tasks, output, sigma_bound, service.heading))
 
     service.traffic = MetricsMiddleware(app, metrics)
     return service.traffic, service
