@@ -38,6 +38,12 @@ answers exactly as before, without `modes`. For example, K = 2:
      "modes": [{"weight": 0.6, "mean": [1.0, 1.0, 0.2], "sigma": 0.3},
                {"weight": 0.4, "mean": [1.0, -1.5, 0.4], "sigma": 0.3}]}
 
+Heading exports (a run trained with `model.heading`; head.json `"heading"`): each region
+(and each mode of a mixture) also carries `"heading": {"mean", "kappa"}`, the yaw to face in
+the image's egocentric frame (radians, 0 = x forward, pi / 2 = y left) and the concentration
+of a von Mises over it; a mixture region's is its heaviest mode's. `/healthz` then says
+`"heading": true`. Exports without one answer exactly as before.
+
 Batching: requests are decoded and centre-cropped as they arrive; the batcher puts up to
 `--max-batch` images in one forward pass, waiting at most `--max-wait-ms` for companions and
 only while other requests are on their way, so a lone client waits for nobody. Each request
