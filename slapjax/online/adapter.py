@@ -149,7 +149,9 @@ class Adapter:
                 cached_images=not config.train_vision,
                 mode_assignment=model_lib.config_mode_assignment(run.config),
                 mode_assignment_single=model_lib.config_mode_assignment_single(run.config),
-                heading_weight=model_lib.config_heading_weight(run.config),
+                # No heading term: the stream's targets are positions alone (a heading run's
+                # heading head is left as trained).
+                heading_weight=0.0,
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
