@@ -168,6 +168,12 @@ def init_params(config, head, rng) -> tuple[clip_lib.ClipConfig, dict]:
                 f"{model.config_modes(parent)}, this config model.modes={head.modes}: fine-tune "
                 "with the parent's recipe (e.g. parent=synthetic_modes for a mixture run)"
             )
+        if model.config_heading(parent) != head.heading:
+            raise TrainingError(
+                f"init_from {config.init_from!r} has a head of model.heading="
+                f"{model.config_heading(parent)}, this config model.heading={head.heading}: "
+                "fine-tune with the parent's model.heading"
+            )
         clip_config = clip_config.replace(**model.clip_options(config))
         if clip_config.scan_layers:
             params = {**params, "clip": clip_lib.stack_layers(params["clip"], clip_config)}
