@@ -3,6 +3,7 @@
 prepare   Ego-Exo4D takes (or the synthetic kitchens) -> prepared scenes
 synth     write the synthetic kitchens in the Ego-Exo4D layout
 build     prepared scenes -> TFDS dataset (array_record) of rectified examples
+robot-views   render robot views into prepared synthetic scenes (training frames)
 """
 
 from __future__ import annotations
@@ -16,6 +17,10 @@ COMMANDS = {
     "prepare": ("data_pipeline.prepare", "Ego-Exo4D takes -> prepared scenes"),
     "synth": ("data_pipeline.synth.cli", "write the synthetic kitchens (Ego-Exo4D layout)"),
     "build": ("data_pipeline.builder", "prepared scenes -> TFDS array_record dataset"),
+    "robot-views": (
+        "data_pipeline.rendered_views",
+        "render robot views into prepared synthetic scenes (training frames)",
+    ),
 }
 
 

@@ -30,6 +30,10 @@ scene.json (every position in the world frame, metres, +z up):
       speed                float m/s, device speed
       still                bool, speed < velocity_threshold (only in scenes
                            prepared with --images all; absent: the frame is still)
+      rendered             true for a view rendered by `python -m data_pipeline
+                           robot-views` (synthetic kitchens only; absent in
+                           prepared frames): still false, task null, its index
+                           above every video frame's, never held out
       task                 str id of the task whose segment covers the frame
                            (several: the segment that starts first), or null
   tasks                    kept tasks, by first segment start:
@@ -58,12 +62,15 @@ scene.json (every position in the world frame, metres, +z up):
                            (= the smaller two), frames_without_pose,
                            still_frames, kept_frames, frame_stride,
                            velocity_threshold, min_still_frames, and
-                           images ("all"; only in scenes prepared with --images all)
+                           images ("all"; only in scenes prepared with --images all),
+                           rendered_frames (only after robot-views)
+  robot_views              how robot-views rendered the `rendered` frames (only then)
 
 What the builder needs is checked (`check_scene`): the fields take_name,
 take_uid, kitchen, image_size, frames and tasks; per frame index, file (a
 path inside the scene folder), position and yaw (and still, when present, a
-bool); per task id, description,
+bool; rendered, when present, true, with still false and an index above
+every other frame's); per task id, description,
 mean and sigma (rephrasings and modes optional; modes, when present, as
 above). Every other field is informative.
 """
@@ -177,11 +184,17 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
             problems.append(f"{path}: {where}.yaw must be a finite number, got {f['yaw']!r}")
         if "still" in f and not isinstance(f["still"], bool):
             problems.append(f"{path}: {where}.still must be true or false, got {f['still']!r}")
+        if "rendered" in f and (f["rendered"] is not True or f.get("still") is not False):
+            problems.append(
+                f"{path}: {where}.rendered must be true, with still false, got rendered="
+                f"{f['rendered']!r}, still={f.get('still')!r}"
+            )
         if f.get("task") is not None and not isinstance(f["task"], str):
             problems.append(
                 f"{path}: {where}.task must be a task id string or null, got {f['task']!r}"
             )
 
+    problems.extend(_check_rendered_last(scene["frames"], path))
     ids = set()
     for where, t in entries("tasks", ("id", "description", "mean", "sigma")):
         if not isinstance(t["id"], str) or not t["id"]:
@@ -202,6 +215,26 @@ def check_scene(scene, path: pathlib.Path) -> list[str]:
         if "modes" in t:
             problems.extend(check_modes(t["modes"], f"{path}: {where}.modes"))
     return problems
+
+
+def _check_rendered_last(frames, path) -> list[str]:
+    """Rendered frames must follow every video frame in index order: the held-out block is
+    drawn over the video frames, the first ones (`data_pipeline.splits`)."""
+    if not isinstance(frames, list):
+        return []
+    index = [
+        (f["index"], f.get("rendered") is True)
+        for f in frames
+        if isinstance(f, dict) and isinstance(f.get("index"), int)
+    ]
+    video = [i for i, rendered in index if not rendered]
+    rendered = [i for i, r in index if r]
+    if video and rendered and min(rendered) <= max(video):
+        return [
+            f"{path}: a rendered frame's index {min(rendered)} is not above every video "
+            f"frame's (largest {max(video)})"
+        ]
+    return []
 
 
 def frame_still(frame: dict) -> bool:

@@ -12,7 +12,10 @@ the others' splits unchanged:
   * images: the take's kept images, ordered by frame index, lose one
     consecutive block of round(heldout_fraction * n) images (at least one when
     the fraction is positive and the take has two or more), starting at a
-    random position.
+    random position. n counts the video's frames only: rendered frames
+    (`rendered: true`, `data_pipeline.rendered_views`; their indices follow
+    every video frame's) are never held out, and the block is the same with
+    or without them.
 
 The task table (`Plan.table`, written as tasks.json inside the dataset
 folder) is the side table of task texts: {"kitchens": [...],
@@ -115,7 +118,9 @@ def make_plan(
     takes, tasks, task_indices, seen_all, blocks = [], [], [], [], []
     for take_index, s in enumerate(kept):
         seen = seen_tasks(len(s["tasks"]), s["take_name"], seed, seen_fraction)
-        start, stop = heldout_block(len(s["frames"]), s["take_name"], seed, heldout_fraction)
+        # Over the video's frames: rendered frames (`robot-views`) come last and train only.
+        num_video = sum(not f.get("rendered", False) for f in s["frames"])
+        start, stop = heldout_block(num_video, s["take_name"], seed, heldout_fraction)
         indices = list(range(len(tasks), len(tasks) + len(s["tasks"])))
         for k, t in enumerate(s["tasks"]):
             tasks.append(

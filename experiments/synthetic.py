@@ -19,7 +19,15 @@ Fréchet loss, 80/20 task split, 10% held-out image block.
 from the same kitchens; `images=still` on the still frames only (the paper's
 images, data/synthetic/tfds). The regions are the same in both. `epochs=0` is the
 recipe's budget for the chosen images (`EPOCHS`: the same number of steps).
+
+`robot_views=N` adds N rendered robot views per take of the held-in kitchens to the
+training images (`python -m data_pipeline robot-views`: the free floor, any heading,
+the demonstrators' pitch; a pose stream apart from the evaluation's), in
+data/synthetic_all_rv<N>/; `epochs=0` then shrinks the epochs so the steps stay the
+same (`epochs`). Domain-specific: only a renderer can make them; real data has none.
 """
+
+import math
 
 import ml_collections
 
@@ -35,10 +43,25 @@ HELDOUT_KITCHENS = "synth/1011,synth/1012"
 EPOCHS = {"still": 60, "all": 42}
 
 
-def data_root(root: str, images: str) -> str:
+# The held-in kitchens' training images (not held out) of the demo's data, per `images`, and
+# its held-in takes: what `epochs` scales by when rendered views are added.
+TRAIN_IMAGES = {"still": 2906, "all": 4175}
+HELD_IN_TAKES = 30
+
+
+def epochs(images: str, robot_views: int = 0) -> int:
+    """The recipe's epochs: EPOCHS[images], fewer over the rendered views' extra images so the
+    number of steps stays about the same."""
+    n = TRAIN_IMAGES[images]
+    return max(1, math.floor(EPOCHS[images] * n / (n + HELD_IN_TAKES * robot_views)))
+
+
+def data_root(root: str, images: str, robot_views: int = 0) -> str:
     """Where the prepared scenes and the TFDS dataset of `images` go: ROOT for the still frames,
-    ROOT_all for every posed frame (both prepared from the one ROOT/egoexo)."""
-    return root if images == "still" else f"{root}_{images}"
+    ROOT_all for every posed frame (both prepared from the one ROOT/egoexo), with `_rv<N>`
+    when N rendered robot views per take are added."""
+    out = root if images == "still" else f"{root}_{images}"
+    return f"{out}_rv{robot_views}" if robot_views else out
 
 
 def get_config(arg=None):
@@ -50,14 +73,24 @@ def get_config(arg=None):
         kitchens=12,
         image_size=64,
         images="all",
+        robot_views=0,
     )
     if arg.images not in base.IMAGES:
         raise ConfigError(f"--arg images={arg.images!r}: expected one of {', '.join(base.IMAGES)}")
+    rv = arg.robot_views
+    if isinstance(rv, bool) or not isinstance(rv, int) or rv < 0:
+        raise ConfigError(f"--arg robot_views={rv!r}: expected a non-negative integer")
     c = base.get_config(f"images={arg.images}")
     c.synthetic = ml_collections.ConfigDict(
-        dict(root=arg.root, clip_run=arg.clip_run, kitchens=arg.kitchens, takes_per_kitchen=3)
+        dict(
+            root=arg.root,
+            clip_run=arg.clip_run,
+            kitchens=arg.kitchens,
+            takes_per_kitchen=3,
+            robot_views=rv,
+        )
     )
-    c.data.dir = f"{data_root(arg.root, arg.images)}/tfds"
+    c.data.dir = f"{data_root(arg.root, arg.images, rv)}/tfds"
     c.data.image_size = arg.image_size
     c.data.exclude_kitchens = HELDOUT_KITCHENS
     c.data.worker_count = 0
@@ -67,7 +100,7 @@ def get_config(arg=None):
     c.optim.vision_lr_mult = 0.1
     # 0: the recipe's budget, the same ~5400 steps either way: 60 epochs over the still frames,
     # 42 over every posed frame (43% more images).
-    c.train.epochs = arg.epochs or EPOCHS[arg.images]
+    c.train.epochs = arg.epochs or epochs(arg.images, rv)
     c.train.batch_size = 32
     c.train.log_every = 10
     c.train.checkpoint_every = 200
@@ -86,7 +119,11 @@ def prepare(config):
         image_size=config.data.image_size,
         seed=config.seed,
         images=config.data.images,
-        out=data_root(config.synthetic.root, config.data.images),
+        out=data_root(
+            config.synthetic.root, config.data.images, config.synthetic.get("robot_views", 0)
+        ),
         robot_views=True,
+        train_views=config.synthetic.get("robot_views", 0),
+        exclude_kitchens=HELDOUT_KITCHENS,
     )
     synthetic_data.ensure_clip(config.synthetic.root, config.synthetic.clip_run)

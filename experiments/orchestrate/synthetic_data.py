@@ -11,7 +11,10 @@ Each step runs only when its output is missing, so a second `make demo` or
 
 With `images="all"` (every posed frame, `prepare --images all`) the prepared
 scenes and the dataset go to another folder (`out`, e.g. ROOT_all/), prepared
-from the same ROOT/egoexo/.
+from the same ROOT/egoexo/. With `train_views=N` the prepared scenes of the
+held-in kitchens also get N rendered robot views per take as training frames
+(`python -m data_pipeline robot-views`, `data_pipeline.rendered_views`), before the
+build; `out/prepared/robot_views.json` records that the step ran.
 
 The data steps call the functions behind those commands
 (`data_pipeline.synth.dataset.generate`, `data_pipeline.prepare.prepare`,
@@ -25,12 +28,12 @@ from __future__ import annotations
 import os
 import time
 
-from data_pipeline import builder, egoexo
+from data_pipeline import builder, egoexo, rendered_views
 from data_pipeline import egoexo_layout as layout
 from data_pipeline import prepare as prepare_lib
 from data_pipeline.scene import SCENES_DIR
 from data_pipeline.synth import dataset as synth
-from slapjax import clip_pretrain, input_pipeline
+from slapjax import clip_pretrain, files, input_pipeline
 from slapjax.train import TrainingError
 
 
@@ -95,12 +98,36 @@ def prepare_scenes(raw: str, prepared: str, *, image_size: int, images: str = "s
         )
 
 
-def build_dataset(prepared: str, tfds_dir: str, *, seed: int) -> None:
+TRAIN_VIEWS_DONE = "robot_views.json"  # in prepared/: the robot-views step ran, with what
+
+
+def add_train_views(prepared: str, raw: str, *, per_take: int, seed: int, exclude: str) -> None:
+    """`python -m data_pipeline robot-views` on `prepared`: rendered training views."""
+    what = "render robot views into the training scenes"
+    flags = ["--data", prepared, "--ground-truth", raw, "--per-take", str(per_take)]
+    flags += ["--seed", str(seed)] + (["--exclude-kitchens", exclude] if exclude else [])
+    _announce(what, flags)
+    t0 = time.time()
+    try:
+        n = rendered_views.add_robot_views(
+            prepared, raw, per_take=per_take, seed=seed, exclude_kitchens=exclude
+        )
+    except ValueError as e:  # SceneError and GroundTruthError are ValueErrors
+        raise TrainingError(f"{what} failed: {e}") from e
+    files.atomic_write_json(
+        os.path.join(prepared, TRAIN_VIEWS_DONE),
+        {"per_take": per_take, "seed": seed, "exclude_kitchens": exclude, "frames": n},
+    )
+    print(f"{what}: {n} frames in {time.time() - t0:.0f} s")
+
+
+def build_dataset(prepared: str, tfds_dir: str, *, seed: int, overwrite: bool = False) -> None:
     """`python -m data_pipeline build` of `prepared` into `tfds_dir`."""
     what = "build TFDS dataset"
-    _announce(what, ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)])
+    flags = ["--data", prepared, "--out", tfds_dir, "--seed", str(seed)]
+    _announce(what, flags + (["--overwrite"] if overwrite else []))
     try:
-        path = builder.build(prepared, tfds_dir, seed=seed)
+        path = builder.build(prepared, tfds_dir, seed=seed, overwrite=overwrite)
     except (FileExistsError, ValueError) as e:  # builder.SceneError is a ValueError
         raise TrainingError(f"{what} failed: {e}") from e
     print(builder.summary_line(path))
@@ -127,11 +154,15 @@ def ensure_data(
     images: str = "still",
     out: str | None = None,
     robot_views: bool = False,
+    train_views: int = 0,
+    exclude_kitchens: str = "",
 ) -> str:
     """Generates, prepares and builds the synthetic kitchens under `root`; returns the TFDS dir.
 
     `images`: prepare's `--images`; `out` (default `root`) holds prepared/ and tfds/;
-    `robot_views`: also render the evaluation's robot views (`render_robot_views`).
+    `robot_views`: also render the evaluation's robot views (`render_robot_views`);
+    `train_views`: rendered training views per take of the kitchens not in
+    `exclude_kitchens` (`add_train_views`; 0: none, the scenes as prepared).
     """
     raw = os.path.join(root, "egoexo")
     prepared, tfds_dir = (os.path.join(out or root, d) for d in ("prepared", "tfds"))
@@ -145,8 +176,12 @@ def ensure_data(
         )
     if not os.path.exists(os.path.join(prepared, SCENES_DIR)):
         prepare_scenes(raw, prepared, image_size=image_size, images=images)
-    if not _has_dataset(tfds_dir):
-        build_dataset(prepared, tfds_dir, seed=seed)
+    stale = False
+    if train_views and not os.path.exists(os.path.join(prepared, TRAIN_VIEWS_DONE)):
+        add_train_views(prepared, raw, per_take=train_views, seed=seed, exclude=exclude_kitchens)
+        stale = True  # a dataset built before the step lacks the views
+    if stale or not _has_dataset(tfds_dir):
+        build_dataset(prepared, tfds_dir, seed=seed, overwrite=stale and _has_dataset(tfds_dir))
     if robot_views and not os.path.isdir(os.path.join(tfds_dir, "robot_views")):
         render_robot_views(tfds_dir, raw)
     return tfds_dir
