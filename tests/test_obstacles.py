@@ -106,3 +106,17 @@ def test_from_image_runs_algorithm_1_on_a_model():
     )
     assert obs.contains([[1.0, 1.0], [3.0, -1.0], [2.0, 0.0]]).all()
     np.testing.assert_allclose(obs.hull_world, obs.hull, atol=1e-12)
+
+
+def test_a_planned_path_of_one_point_is_a_geometry_the_obstacle_demo_can_measure():
+    # The goal in the start's own cell plans a path of one point, which shapely's LineString
+    # refuses (GEOSException: the obstacle demo crashed on such a run).
+    from slapjax.navigation import task_obstacles
+
+    box = shapely.box(0, 0, 3, 3)
+    point = task_obstacles._line(np.array([[1.0, 2.0]]))
+    assert point.intersection(box).length == 0.0 and point.intersects(box)
+    line = task_obstacles._line(np.array([[1.0, 2.0], [5.0, 2.0]]))
+    assert line.intersection(box).length == pytest.approx(2.0)
+    with pytest.raises(shapely.errors.GEOSException):
+        shapely.LineString(np.array([[1.0, 2.0]]))

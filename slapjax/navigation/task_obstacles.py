@@ -134,7 +134,7 @@ def obstacle_demo(
         around = avoid.plan(start, goal)
         if not (direct.reachable and around.reachable):
             continue
-        crossing = shapely.LineString(direct.path).intersection(obstacle.polygon_world).length
+        crossing = _line(direct.path).intersection(obstacle.polygon_world).length
         if best is None or crossing > best[0]:
             best = (crossing, direct, around)
     if best is not None and best[0] <= 0:
@@ -153,13 +153,20 @@ def obstacle_demo(
         "collision": None if best is None else collides(best[2].path, grid),
         "enters_obstacle": None
         if best is None
-        else bool(shapely.LineString(best[2].path).intersects(obstacle.polygon_world)),
+        else bool(_line(best[2].path).intersects(obstacle.polygon_world)),
     }
     if modes.num_modes(model) > 1:
         out["modes"] = modes.num_modes(model)
     if true_modes is not None and any(m is not None for m in true_modes):
         out["true_modes"] = [None if m is None else np.asarray(m, np.float64) for m in true_modes]
     return out
+
+
+def _line(path):
+    """A planned path as a shapely geometry: a path of one point (the goal is the start's
+    cell) is a Point, which shapely's LineString refuses."""
+    path = np.asarray(path, np.float64).reshape(-1, 2)
+    return shapely.Point(path[0]) if len(path) == 1 else shapely.LineString(path)
 
 
 def demo_summary(demo: dict, task_set=TASK_SET) -> dict:
