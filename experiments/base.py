@@ -86,6 +86,9 @@ def get_config(arg=None):
         # point where the term spreads the components over an uncertain target (measured on
         # the kitchens: second modes on 21% of one-mode pairs instead of 94%)
         mode_assignment_single=0.0,
+        # whether the term's gradient reaches the head's trunk and E_V (False: only the
+        # head's output layer; the trunk and E_V then learn from MW2 alone, issue 26)
+        mode_assignment_trunk=True,
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

@@ -118,6 +118,13 @@ def config_mode_assignment_single(config) -> float:
     return float(config.model.get("mode_assignment_single", 1.0))
 
 
+def config_mode_assignment_trunk(config) -> bool:
+    """`config.model.mode_assignment_trunk`: whether the assignment term's gradient reaches
+    the head's trunk and E_V (False: its output layer only); run folders written before the
+    field existed had it everywhere (True)."""
+    return bool(config.model.get("mode_assignment_trunk", True))
+
+
 def head_from_config(config) -> AffordanceHead:
     return AffordanceHead(
         width=config.model.head_width,

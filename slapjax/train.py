@@ -374,6 +374,7 @@ def compile_update(
             augment=augment,
             mode_assignment=model.config_mode_assignment(config),
             mode_assignment_single=model.config_mode_assignment_single(config),
+            mode_assignment_trunk=model.config_mode_assignment_trunk(config),
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),

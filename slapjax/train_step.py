@@ -329,16 +329,25 @@ def mode_assignment(outputs, batch, modes: int):
     return jnp.sum(v * distance, axis=-1) + kl
 
 
-def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
+def pair_objective(
+    outputs,
+    batch,
+    modes: int = 1,
+    assignment: float = 0.0,
+    single: float = 1.0,
+    term_outputs=None,
+):
     """What training minimises per pair [B, T]: `pair_distances`, plus `assignment` x
     `mode_assignment` for K > 1 when `assignment` > 0 (`model.mode_assignment`), times
     `single` on the pairs whose target has one mode (`model.mode_assignment_single`: on an
     uncertain one-mode target the term spreads the components over the uncertainty, as
-    winner-takes-all does, where MW2 alone keeps one point). K = 1 and `assignment` = 0 are
+    winner-takes-all does, where MW2 alone keeps one point). `term_outputs`: the same
+    outputs by another path for the term alone (`head_outputs`' copy whose gradient reaches
+    only the head's output layer); None: `outputs`. K = 1 and `assignment` = 0 are
     `pair_distances` itself, the same program."""
     d = pair_distances(outputs, batch, modes)
     if modes > 1 and assignment > 0:
-        term = mode_assignment(outputs, batch, modes)
+        term = mode_assignment(outputs if term_outputs is None else term_outputs, batch, modes)
         if single != 1.0:
             several = jnp.sum((target_mixture(batch)[0] > 0).astype(jnp.float32), -1) > 1
             term = jnp.where(several, term, single * term)
@@ -346,13 +355,35 @@ def pair_objective(outputs, batch, modes: int = 1, assignment: float = 0.0, sing
     return d
 
 
-def pair_loss(outputs, batch, modes: int = 1, assignment: float = 0.0, single: float = 1.0):
+def pair_loss(
+    outputs,
+    batch,
+    modes: int = 1,
+    assignment: float = 0.0,
+    single: float = 1.0,
+    term_outputs=None,
+):
     """Mean objective (`pair_objective`: the distance `pair_distances`, and for K > 1 the
     `assignment` term) over the valid pairs, and the number of pairs."""
-    d = pair_objective(outputs, batch, modes, assignment, single)
+    d = pair_objective(outputs, batch, modes, assignment, single, term_outputs)
     m = batch["pair_mask"].astype(jnp.float32)
     count = jnp.sum(m)
     return jnp.sum(d * m) / jnp.maximum(count, 1.0), count
+
+
+def head_outputs(head, head_params, e_v, e_l, term_trunk: bool = True):
+    """(the head's outputs, the outputs the assignment term reads, or None: the same).
+
+    `term_trunk` False (`model.mode_assignment_trunk`, K > 1): the term reads a second
+    application of the head whose trunk and image embeddings are behind a stop-gradient,
+    so its gradient reaches only the output layer ("out") and the trunk and E_V learn from
+    MW2 alone, as a K = 1 model's learn from d_F. Its values are the outputs' own.
+    """
+    outputs = head.apply({"params": head_params}, e_v, e_l)
+    if term_trunk or head.modes == 1:
+        return outputs, None
+    frozen = {k: v if k == "out" else jax.lax.stop_gradient(v) for k, v in head_params.items()}
+    return outputs, head.apply({"params": frozen}, jax.lax.stop_gradient(e_v), e_l)
 
 
 def make_loss(
@@ -363,11 +394,13 @@ def make_loss(
     cached_images: bool,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    mode_assignment_trunk: bool = True,
 ):
     """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
 
     d_F is MW2 when `head.modes` > 1 (`pair_distances`), plus `mode_assignment` x the
-    assignment term (`pair_objective`).
+    assignment term (`pair_objective`), whose gradient reaches the trunk and E_V unless
+    `mode_assignment_trunk` is False (`head_outputs`).
     """
 
     def loss_fn(train_params, state: TrainState, batch, rng):
@@ -377,8 +410,8 @@ def make_loss(
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
-        outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        return pair_loss(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
+        outputs, term = head_outputs(head, params["head"], e_v, e_l, mode_assignment_trunk)
+        return pair_loss(outputs, batch, head.modes, mode_assignment, mode_assignment_single, term)
 
     return loss_fn
 
@@ -390,6 +423,7 @@ def make_sum_loss(
     cached_images: bool,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    mode_assignment_trunk: bool = True,
 ):
     """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
     pairs, pair count): one micro-batch's share of an accumulated step."""
@@ -401,8 +435,10 @@ def make_sum_loss(
         else:
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
-        outputs = head.apply({"params": params["head"]}, e_v, e_l)
-        d = pair_objective(outputs, batch, head.modes, mode_assignment, mode_assignment_single)
+        outputs, term = head_outputs(head, params["head"], e_v, e_l, mode_assignment_trunk)
+        d = pair_objective(
+            outputs, batch, head.modes, mode_assignment, mode_assignment_single, term
+        )
         m = batch["pair_mask"].astype(jnp.float32)
         return jnp.sum(d * m), jnp.sum(m)
 
@@ -445,6 +481,7 @@ def make_update(
     augment=None,
     mode_assignment: float = 0.0,
     mode_assignment_single: float = 1.0,
+    mode_assignment_trunk: bool = True,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
     micro-batches whose gradients are summed (`accumulated_grads`) before one update.
@@ -453,7 +490,8 @@ def make_update(
     its own stream of the step's rng, so the rest of the step draws what it drew without it.
     `mode_assignment` (`model.mode_assignment`) weighs the assignment term of a mixture
     head's loss (`pair_objective`), `mode_assignment_single` its share on one-mode pairs
-    (`model.mode_assignment_single`); they do nothing for K = 1.
+    (`model.mode_assignment_single`), `mode_assignment_trunk` whether its gradient reaches
+    the trunk and E_V (`model.mode_assignment_trunk`); they do nothing for K = 1.
     """
     loss_fn = make_loss(
         clip_config,
@@ -462,6 +500,7 @@ def make_update(
         cached_images=cached_images,
         mode_assignment=mode_assignment,
         mode_assignment_single=mode_assignment_single,
+        mode_assignment_trunk=mode_assignment_trunk,
     )
     sum_loss = make_sum_loss(
         clip_config,
@@ -469,6 +508,7 @@ def make_update(
         cached_images=cached_images,
         mode_assignment=mode_assignment,
         mode_assignment_single=mode_assignment_single,
+        mode_assignment_trunk=mode_assignment_trunk,
     )
 
     def update(state: TrainState, batch, rng):

@@ -228,17 +228,17 @@ def test_one_mode_loss_and_gradients_are_the_papers_bit_for_bit():
     head = model.AffordanceHead(width=32, depth=3, modes=1)
     params = head.init(jax.random.PRNGKey(1), e_v, e_l)["params"]
 
-    def new(p, assignment, single=1.0):
-        outputs = head.apply({"params": p}, e_v, e_l)
-        return train_step.pair_loss(outputs, batch, 1, assignment, single)[0]
+    def new(p, assignment, single=1.0, trunk=True):
+        outputs, term = train_step.head_outputs(head, p, e_v, e_l, trunk)
+        return train_step.pair_loss(outputs, batch, 1, assignment, single, term)[0]
 
     def old(p):
         return reference_pair_loss(head.apply({"params": p}, e_v, e_l), batch)
 
     want, want_grad = jax.jit(jax.value_and_grad(old))(params)
-    for assignment, single in ((0.0, 1.0), (1.0, 1.0), (1.0, 0.0)):
-        got, got_grad = jax.jit(jax.value_and_grad(new), static_argnums=(1, 2))(
-            params, assignment, single
+    for assignment, single, trunk in ((0.0, 1.0, True), (1.0, 1.0, True), (1.0, 0.0, False)):
+        got, got_grad = jax.jit(jax.value_and_grad(new), static_argnums=(1, 2, 3))(
+            params, assignment, single, trunk
         )
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         jax.tree.map(
@@ -263,3 +263,31 @@ def test_the_terms_share_on_one_mode_pairs():
         np.testing.assert_array_equal(got[:, [1, 3]], (mw2 + 2.0 * term)[:, [1, 3]])
         want = mw2 + 2.0 * single * term
         np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], rtol=1e-6)
+
+
+def test_the_term_behind_a_stop_gradient_reaches_only_the_output_layer():
+    """`model.mode_assignment_trunk` False: the loss is the same, the output layer gets the
+    term's gradient as before, and the trunk and the image embeddings get MW2's alone."""
+    rng = np.random.default_rng(6)
+    e_v, e_l, batch, _ = task_batch(rng, images=4, tasks=6, two_mode=(1, 4))
+    head = model.AffordanceHead(width=32, depth=3, modes=K)
+    params = head.init(jax.random.PRNGKey(2), e_v, e_l)["params"]
+
+    def loss(p, v, assignment, trunk):
+        outputs, term = train_step.head_outputs(head, p, v, e_l, trunk)
+        return train_step.pair_loss(outputs, batch, K, assignment, 0.0, term)[0]
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=(2, 3))
+    full, (full_p, full_v) = grad(params, e_v, 1.0, True)
+    cut, (cut_p, cut_v) = grad(params, e_v, 1.0, False)
+    mw2, (mw2_p, mw2_v) = grad(params, e_v, 0.0, True)
+    np.testing.assert_allclose(float(cut), float(full), rtol=1e-6)
+    assert float(full) > float(mw2) + 0.1  # the term is there, and large enough to matter
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-4, atol=1e-6)
+    jax.tree.map(close, cut_p["out"], full_p["out"])
+    trunk = [k for k in params if k != "out"]
+    for k in trunk:
+        jax.tree.map(close, cut_p[k], mw2_p[k])
+    close(cut_v, mw2_v)
+    # ... where the term's own gradient into the trunk is not small (the test can fail).
+    assert np.linalg.norm(np.asarray(full_v - mw2_v)) > 0.1 * np.linalg.norm(np.asarray(mw2_v))

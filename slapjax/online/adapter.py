@@ -149,6 +149,7 @@ class Adapter:
                 cached_images=not config.train_vision,
                 mode_assignment=model_lib.config_mode_assignment(run.config),
                 mode_assignment_single=model_lib.config_mode_assignment_single(run.config),
+                mode_assignment_trunk=model_lib.config_mode_assignment_trunk(run.config),
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
