@@ -1,7 +1,9 @@
-"""Navigation and task obstacles with mixture regions: the nearest heavy mode is the goal, light
-modes are ignored, obstacles bound every mode, multi-station tasks succeed at any station, and
-K = 1 gives what the unimodal code path gives."""
+"""Navigation and task obstacles with mixture regions: the heaviest reachable mode is the goal
+(the rule before, the nearest heavy mode, on request), obstacles bound every mode and leave
+out light ones, multi-station tasks succeed at any station, and K = 1 gives what the
+unimodal code path gives."""
 
+import functools
 import json
 
 import numpy as np
@@ -26,33 +28,52 @@ BEHIND_WALL = (2.5, 0.5)  # nearer in a straight line, far by path (through the 
 SAME_SIDE = (0.5, 2.6)  # farther in a straight line, nearer by path
 
 
-def test_the_goal_is_the_nearest_heavy_mode_by_path_length():
+def test_the_goal_is_the_heaviest_mode_wherever_it_is():
     planner = navigation.Planner(wall_grid())
+    assert modes.GOAL_RULE == "heaviest"
+    # The heavier mode is behind the wall: it is the goal, far as it is by path.
+    k, goal, d = modes.choose_goal(planner, START, [BEHIND_WALL, SAME_SIDE], [0.7, 0.3])
+    want = planner.nearest_reachable(START, BEHIND_WALL)
+    assert k == 0 and np.array_equal(goal, want[0]) and d == want[1]
+    k, _, _ = modes.choose_goal(planner, START, [SAME_SIDE, BEHIND_WALL], [0.45, 0.55])
+    assert k == 1
+    # Equal weights: the first.
+    k, _, _ = modes.choose_goal(planner, START, [BEHIND_WALL, SAME_SIDE], [0.5, 0.5])
+    assert k == 0
+    # Nothing reachable from a start inside the wall: None.
+    assert modes.choose_goal(planner, (2.0, 0.5), [BEHIND_WALL, SAME_SIDE], [0.5, 0.5]) is None
+    with pytest.raises(ValueError, match="goal rule"):
+        modes.choose_goal(planner, START, [BEHIND_WALL], [1.0], rule="closest")
+
+
+def test_the_nearest_rule_takes_the_nearest_heavy_mode_by_path_length():
+    planner = navigation.Planner(wall_grid())
+    choose_goal = functools.partial(modes.choose_goal, rule="nearest")
     dist = planner.distances_from(START)
     straight = [np.linalg.norm(np.subtract(m, START)) for m in (BEHIND_WALL, SAME_SIDE)]
     by_path = [dist[planner.grid.cell(m)] for m in (BEHIND_WALL, SAME_SIDE)]
     assert straight[0] < straight[1] and by_path[0] > by_path[1] + 0.5  # the premise
     # The heavier mode is behind the wall: the nearer (by path) one of weight >= 0.2 wins.
-    k, goal, d = modes.choose_goal(planner, START, [BEHIND_WALL, SAME_SIDE], [0.7, 0.3])
+    k, goal, d = choose_goal(planner, START, [BEHIND_WALL, SAME_SIDE], [0.7, 0.3])
     assert k == 1 and np.linalg.norm(goal - SAME_SIDE) < RES and d < RES
     # A light mode next to the start is ignored, whatever its order.
     light = (0.8, 0.6)
-    k, goal, _ = modes.choose_goal(planner, START, [light, BEHIND_WALL, SAME_SIDE], [0.1, 0.5, 0.4])
+    k, goal, _ = choose_goal(planner, START, [light, BEHIND_WALL, SAME_SIDE], [0.1, 0.5, 0.4])
     assert k == 2
     # ... and counts once its weight reaches the threshold.
-    k, _, _ = modes.choose_goal(planner, START, [light, BEHIND_WALL, SAME_SIDE], [0.2, 0.4, 0.4])
+    k, _, _ = choose_goal(planner, START, [light, BEHIND_WALL, SAME_SIDE], [0.2, 0.4, 0.4])
     assert k == 0
     # No mode heavy enough: the heaviest one.
-    k, _, _ = modes.choose_goal(
+    k, _, _ = choose_goal(
         planner, START, [light, BEHIND_WALL, SAME_SIDE], [0.1, 0.15, 0.05], min_weight=0.2
     )
     assert k == 1
     # One mode: the reachable cell nearest its mean, as the unimodal goal always was.
-    k, goal, d = modes.choose_goal(planner, START, [BEHIND_WALL], [1.0])
+    k, goal, d = choose_goal(planner, START, [BEHIND_WALL], [1.0])
     want = planner.nearest_reachable(START, BEHIND_WALL)
     assert k == 0 and np.array_equal(goal, want[0]) and d == want[1]
     # Nothing reachable from a start inside the wall: None.
-    assert modes.choose_goal(planner, (2.0, 0.5), [BEHIND_WALL, SAME_SIDE], [0.5, 0.5]) is None
+    assert choose_goal(planner, (2.0, 0.5), [BEHIND_WALL, SAME_SIDE], [0.5, 0.5]) is None
 
 
 def test_an_unreachable_heavy_mode_is_passed_over():
@@ -123,7 +144,7 @@ def two_stations(kitchen):
     return planner, a, b, [n for n in names if n not in (a, b)]
 
 
-def test_a_mixture_robot_goes_to_the_nearest_heavy_mode_and_succeeds_at_either_station(kitchen):
+def test_a_mixture_robot_goes_to_the_heaviest_mode_and_succeeds_at_either_station(kitchen):
     planner, a, b, others = two_stations(kitchen)
     A, B = (stand3(kitchen, n) for n in (a, b))
     stations = [(a, A[:2]), (b, B[:2])]
@@ -148,8 +169,12 @@ def test_a_mixture_robot_goes_to_the_nearest_heavy_mode_and_succeeds_at_either_s
         model, kitchen, planner, true_mean=table_mean, image_size=8, render=model.render,
         true_modes=stations, **kwargs,
     )  # fmt: skip
-    assert e.goal_mode == 1 and np.linalg.norm(e.pred_mean - close[:2]) < 1e-5
+    assert e.goal_mode == 0 and np.linalg.norm(e.pred_mean - far[:2]) < 1e-5
     assert e.success and e.final_distance <= navigation.SUCCESS_RADIUS
+    # The rule before goes to the nearer heavy mode, at the other station: a success too.
+    near_goal = modes.choose_goal(planner, start, [far[:2], close[:2], start], [0.5, 0.35, 0.15],
+                                  rule="nearest")  # fmt: skip
+    assert near_goal[0] == 1
     assert e.shortest == pytest.approx(
         min(planner.shortest_to_disc(start, c, navigation.SUCCESS_RADIUS) for _, c in stations)
     )

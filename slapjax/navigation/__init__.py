@@ -53,8 +53,8 @@ A task obstacle (`slapjax.obstacles`, built by `task_obstacles`) can be passed
 as a region to avoid: the cells within the robot radius (plus margin) of it are
 blocked.
 
-Mixture regions (`modes`): a run with model.modes = K > 1 goes to the nearest
-(by path length) reachable mode of weight >= 0.2, and its task obstacle bounds
+Mixture regions (`modes`): a run with model.modes = K > 1 goes to its heaviest
+mode with a reachable cell (`modes.choose_goal`), and its task obstacle bounds
 every mode of weight >= 0.05. A task whose take did it at two or more stations
 (the ground truth's takes[].modes) succeeds at any of them (within 0.3 m of
 where the person stood there). `--mixture-workdir RUN2` navigates a second run

@@ -6,8 +6,8 @@ task's region, the goal is the reachable cell nearest the predicted mean, and
 the planner finds a path to it. Success, SPL and the other metrics are
 defined in `slapjax.navigation`'s docstring; `summarize` computes them.
 
-A mixture run predicts several modes: the goal is the nearest reachable heavy one
-(`modes.choose_goal`). A task done at several stations (`true_modes`) succeeds at
+A mixture run predicts several modes: the goal is the heaviest one with a reachable
+cell (`modes.choose_goal`). A task done at several stations (`true_modes`) succeeds at
 any of them (`modes`' docstring).
 """
 
@@ -203,7 +203,7 @@ def run_episode(
     true_mean = np.asarray(true_mean, np.float64)[:2]
 
     # The goal: the reachable cell nearest the predicted mean (inside the region when one is)
-    # of the nearest reachable heavy mode.
+    # of the heaviest mode with a reachable cell (`modes.GOAL_RULE`).
     found = modes.choose_goal(planner, start_xy, means, weights[0], min_weight)
     k_goal = int(np.argmax(weights[0])) if found is None else found[0]
     pred_mean, pred_sigma = means[k_goal], float(sigma[0, k_goal])

@@ -4,10 +4,14 @@ comparison of a unimodal run with a mixture run.
   * Predicted modes (`predicted_modes`): a run with `modes` = K > 1 answers with its K
     modes (`predict_modes`); any other model (K = 1) with its one region from `predict`,
     as a mode of weight 1, so a unimodal run navigates exactly as it always did.
-  * The goal (`choose_goal`): among the modes with weight >= MIN_WEIGHT (0.2), the one
-    nearest by path length from the robot's start (to the reachable cell nearest the
-    mode's mean, as a unimodal goal is); when no mode that heavy is reachable, the
-    heaviest reachable mode. For one mode: the reachable cell nearest its mean.
+  * The goal (`choose_goal`, rule GOAL_RULE): the heaviest mode that has a reachable cell
+    (the reachable cell nearest the mode's mean, as a unimodal goal is). The rule before,
+    "nearest": among the modes with weight >= MIN_WEIGHT (0.2), the one nearest by path
+    length from the robot's start (the heaviest reachable one when none is that heavy).
+    From a robot's view the lighter modes are the wrong ones more often than the heaviest:
+    on the demo's 100 multi-station episodes from station starts, going to the heaviest
+    mode ends at a station in 26, the nearest heavy one in 10 (issue 26; README). For one
+    mode: the reachable cell nearest its mean, either way.
   * True stations (`true_stations`): the stations a task's take did it at, from the
     synthetic kitchens' ground truth (`takes[take].modes[str(step id)]`, else the
     stations of the take's segments of that step); each station's true region is where
@@ -28,7 +32,9 @@ from scipy import stats
 from slapjax.navigation.grid import NavigationError
 from slapjax.navigation.planner import Planner
 
-MIN_WEIGHT = 0.2  # a mode lighter than this is not a goal (unless no heavier one is reachable)
+MIN_WEIGHT = 0.2  # "nearest": a lighter mode is not a goal (unless no heavier one is reachable)
+GOAL_RULES = ("heaviest", "nearest")
+GOAL_RULE = "heaviest"  # choose_goal's default (module docstring)
 
 
 def num_modes(model) -> int:
@@ -60,12 +66,21 @@ def predicted_views(model, images, texts) -> tuple[np.ndarray, np.ndarray, np.nd
     return np.ones(sigma.shape + (1,), np.float32), mu[:, :, None], sigma[:, :, None]
 
 
-def choose_goal(planner: Planner, start_xy, means_xy, weights, min_weight: float = MIN_WEIGHT):
+def choose_goal(
+    planner: Planner,
+    start_xy,
+    means_xy,
+    weights,
+    min_weight: float = MIN_WEIGHT,
+    rule: str = GOAL_RULE,
+):
     """(mode index, goal cell centre [2], its distance to the mode's mean) or None.
 
-    means_xy [K, 2] world, weights [K]; see the module docstring. None: no cell is
-    reachable from the start.
+    means_xy [K, 2] world, weights [K]; `rule` one of GOAL_RULES (the module docstring;
+    `min_weight` is the "nearest" rule's). None: no cell is reachable from the start.
     """
+    if rule not in GOAL_RULES:
+        raise ValueError(f"goal rule must be one of {', '.join(GOAL_RULES)}, got {rule!r}")
     means_xy = np.asarray(means_xy, np.float64).reshape(-1, 2)
     weights = np.asarray(weights, np.float64).reshape(-1)
     if len(means_xy) != len(weights) or len(weights) == 0:
@@ -81,6 +96,9 @@ def choose_goal(planner: Planner, start_xy, means_xy, weights, min_weight: float
             found.append((k, hit[0], hit[1], float(dist[planner.grid.cell(hit[0])])))
     if not found:
         return None
+    if rule == "heaviest":
+        k, goal, d, _ = max(found, key=lambda f: (weights[f[0]], -f[0]))
+        return k, goal, d
     heavy = [f for f in found if weights[f[0]] >= min_weight]
     if heavy:
         k, goal, d, _ = min(heavy, key=lambda f: (f[3], -weights[f[0]], f[0]))
@@ -162,7 +180,7 @@ def compare(unimodal: list, mixture: list | None, info: dict) -> dict:
     """
     if mixture is not None and len(mixture) != len(unimodal):
         raise ValueError(f"{len(unimodal)} unimodal episodes but {len(mixture)} mixture ones")
-    out = {"min_weight": MIN_WEIGHT, "runs": info}
+    out = {"goal_rule": GOAL_RULE, "min_weight": MIN_WEIGHT, "runs": info}
     for kind, multi in (("multi_station", True), ("single_station", False)):
         idx = [i for i, e in enumerate(unimodal) if (e.true_modes is not None) == multi]
         a = [unimodal[i] for i in idx]

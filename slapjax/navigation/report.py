@@ -35,6 +35,17 @@ def _f(v, fmt="{:.3f}"):
     return "n/a" if v is None else fmt.format(v)
 
 
+def _goal_text(modes: dict) -> str:
+    """How a mixture's goal was chosen (`modes.GOAL_RULE`; reports written before the rule
+    was recorded used "nearest")."""
+    if modes.get("goal_rule", "nearest") == "heaviest":
+        return "Goal: the heaviest predicted mode with a reachable cell."
+    return (
+        f"Goal: the nearest (path length) reachable predicted mode of weight ≥ "
+        f"{modes['min_weight']}."
+    )
+
+
 def _modes_lines(modes: dict) -> list[str]:
     runs = modes["runs"]
     names = [k for k in ("unimodal", "mixture") if k in runs]
@@ -42,8 +53,7 @@ def _modes_lines(modes: dict) -> list[str]:
     lines = [
         "## Multi-station tasks",
         "",
-        f"Goal: the nearest (path length) reachable predicted mode of weight ≥ "
-        f"{modes['min_weight']}. A multi-station task (its take did it at two or more "
+        _goal_text(modes) + " A multi-station task (its take did it at two or more "
         f"stations) succeeds at any of them (within {SUCCESS_RADIUS} m of where the person "
         "stood). Both runs navigate the same episodes.",
         "",
