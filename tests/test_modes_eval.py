@@ -210,6 +210,8 @@ def test_the_section_compares_the_runs_on_the_two_mode_tasks(setup, both):
     change = single["cells"][mm.MAIN]["slap_modes"]["mean"] / s1["mean"] - 1
     assert single["relative_change"][mm.MAIN] == pytest.approx(change)
     assert single["within_5_percent"] == (change <= 0.05)
+    every = all(v <= 0.05 for v in single["relative_change"].values())
+    assert single["within_5_percent_every_cell"] == every
     # Table I's K = 1 numbers are the same pairs' d_F: the single-mode cell is a subset.
     assert s1["n"] <= both["localization"]["cells"][mm.MAIN]["slap"]["n"]
     line = mm.headline(entry)

@@ -36,7 +36,8 @@ rates averaged over its multi-mode pairs in the three cells; scipy.stats.ttest_r
 the same test within each cell (`cell_tests`). On the single-mode pairs the section
 repeats the cells of Table I (d_F of the one predicted region) for both runs, the
 relative change and Table I's paired t-test over unseen tasks, to show what the mixture
-costs there (the check: the mean d_F of the first cell no more than 5% above K = 1's).
+costs there (the check: the mean d_F of the first cell no more than 5% above K = 1's,
+`within_5_percent`; and of every cell, `within_5_percent_every_cell`).
 """
 
 from __future__ import annotations
@@ -284,6 +285,10 @@ def compare(records: Records, preds: dict, test_rows, obstacles=None) -> dict:
         single["test"] = common.paired_test(*per)
         change = single["relative_change"][MAIN]
         single["within_5_percent"] = bool(np.isfinite(change) and change <= MAX_CHANGE)
+        # The issue's goal is every cell; the seen tasks' cell is where a cost shows first.
+        single["within_5_percent_every_cell"] = all(
+            bool(np.isfinite(c) and c <= MAX_CHANGE) for c in single["relative_change"].values()
+        )
     out["single_mode"] = single
     return out
 
@@ -429,8 +434,23 @@ def headline(entry: dict) -> str:
                 parts.append(f"{key} t({t['dof']}) = {t['t']:.2f}, p {_p(t['p'])}")
     if "within_5_percent" in single:
         change = _fmt(single["relative_change"][MAIN], "+.1%")
-        parts.append(f"single-mode d_F change {change} (within 5%: {single['within_5_percent']})")
+        every = single.get("within_5_percent_every_cell")
+        parts.append(
+            f"single-mode d_F change {change} (within 5%: {single['within_5_percent']}"
+            + ("" if every is None else f"; in every cell: {every}")
+            + ")"
+        )
     return "modes: " + ("; ".join(parts) or "nothing to compare")
+
+
+def _every_cell_text(single: dict) -> str:
+    """'; in every cell: ...' (nothing for reports written before the per-cell check)."""
+    if "within_5_percent_every_cell" not in single:
+        return ""
+    if single["within_5_percent_every_cell"]:
+        return f", and within {MAX_CHANGE:.0%} in every cell"
+    over = [c for c, v in single["relative_change"].items() if not (v <= MAX_CHANGE)]
+    return f"; NOT within {MAX_CHANGE:.0%} in {', '.join(over)}"
 
 
 def _modes_used_text(s: dict) -> str:
@@ -567,7 +587,9 @@ def markdown(r: dict) -> list[str]:
             tt = f"t({t['dof']}) = {t['t']:.3f}, p {_p(t['p'])} over {t['n']} tasks"
         out += [
             f"Across the single-mode unseen tasks (Table I's test): {tt}. The mixture's d_F on "
-            f"unseen images × unseen tasks is {verdict} {MAX_CHANGE:.0%} of K = 1's.",
+            f"unseen images × unseen tasks is {verdict} {MAX_CHANGE:.0%} of K = 1's"
+            + _every_cell_text(single)
+            + ".",
             "",
         ]
     return out
