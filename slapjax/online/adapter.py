@@ -152,6 +152,7 @@ class Adapter:
                 # No heading term: the stream's targets are positions alone (a heading run's
                 # heading head is left as trained).
                 heading_weight=0.0,
+                mode_assignment_trunk=model_lib.config_mode_assignment_trunk(run.config),
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
