@@ -31,12 +31,16 @@ $(STAMP): pyproject.toml Makefile
 	$(BIN)/pip install --quiet --no-deps $(OPEN_CLIP)
 	touch $(STAMP)
 
+# Two workers; tests/conftest.py groups the tests (a file's, or those sharing module fixtures)
+# and puts the long ones first, which loadgroup keeps in that order.
+PYTEST_XDIST := -n 2 --dist loadgroup --no-loadscope-reorder
+
 test: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n 2 --dist loadfile
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_XDIST)
 
 # The developer loop: every test but the long end-to-end ones (marked slow).
 test-fast: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q -n 2 --dist loadfile -m "not slow"
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_XDIST) -m "not slow"
 
 demo: install
 	$(BIN)/python -m slapjax demo

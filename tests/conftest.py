@@ -16,6 +16,15 @@
 - `egoexo_root`: the generated Ego-Exo4D takes of tests/egoexo_fixture.py, pristine
   (`egoexo_copy`, per test: a copy of them to break).
 
+Compiled programs are shared too: the session runs with JAX's persistent compilation cache
+in a folder of its own (`JAX_COMPILATION_CACHE_DIR`, made before any worker starts, so every
+worker and every subprocess a test starts inherits it; removed at the end), so that the many
+tests that train the same tiny config compile its step once. A cached program is the same
+executable XLA would compile again, so bit-equality tests are unchanged; a test whose point is
+the compile itself (tests/test_determinism_under_load.py) takes the variables out of its
+children's environment. A folder set before pytest starts is used and kept (the developer
+loop's cache across sessions).
+
 They are shared: a test reads them and never changes them. A test that damages, extends or
 re-exports one works on its own copy (`shutil.copytree(x, tmp_path / ...)`).
 
@@ -34,6 +43,7 @@ import fcntl
 import os
 import pathlib
 import shutil
+import tempfile
 
 import egoexo_fixture
 import online_fixture
@@ -45,6 +55,86 @@ from data_pipeline import builder
 from slapjax import checkpoints, train
 from slapjax import config as cfg
 from slapjax.export import cli as export_cli
+
+# ------------------------------------------------------------------------------ compiles
+
+_XLA_CACHE = {"made": None}
+
+
+def pytest_configure(config):
+    """The session's compilation cache: a folder made before the xdist workers start (they and
+    every subprocess a test starts inherit the variables), set in this process's JAX too.
+
+    Every compile is kept (by default only those over 1 s are); the size limit makes JAX lock
+    the folder while it reads or writes, since two workers may write the same program at once.
+    """
+    if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        _XLA_CACHE["made"] = tempfile.mkdtemp(prefix="slapjax-xla-cache-")
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = _XLA_CACHE["made"]
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    min_s = float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
+    max_size = int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"])
+    jax.config.update("jax_compilation_cache_max_size", max_size)
+
+
+def _module_fixtures(item) -> set[str]:
+    """The module-, class- or package-scoped fixtures `item` uses (built once per worker)."""
+    info = getattr(item, "_fixtureinfo", None)  # a pytest.Function's
+    if info is None:
+        return set()
+    wide = ("module", "class", "package")
+    return {name for name, defs in info.name2fixturedefs.items() if defs[-1].scope in wide}
+
+
+def pytest_collection_modifyitems(config, items):
+    """How `make test` (pytest-xdist's `--dist loadgroup --no-loadscope-reorder`) spreads the
+    tests over its workers, in groups that one worker runs.
+
+    The tests of a file that share module- or class-scoped fixtures (directly or through a
+    chain of others) are one group, so that each fixture is built once; a slow test without any
+    is a group of its own, free to run beside another slow one of its file; every other test is
+    in its file's group (what `--dist loadfile` did: a module's caches are built once). The slow
+    tests (the long ones) go first: a long group started last would leave one worker running it
+    while the other idles.
+    """
+    parent: dict[str, str] = {}  # union-find over "file::fixture"
+
+    def root(x):
+        while parent.setdefault(x, x) != x:
+            x = parent[x]
+        return x
+
+    uses = {}
+    for item in items:
+        if item.get_closest_marker("xdist_group"):
+            continue
+        names = [f"{item.path.name}::{n}" for n in sorted(_module_fixtures(item))]
+        for a in names[1:]:
+            parent[root(a)] = root(names[0])
+        uses[item] = names
+    for item, names in uses.items():
+        if names:
+            group = f"{item.path.name}[{root(names[0]).split('::')[1]}]"
+        elif item.get_closest_marker("slow"):
+            continue
+        else:
+            group = item.path.name
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)  # stable
+
+
+def pytest_unconfigure(config):
+    """Removes the session's compilation cache, in the process that made it."""
+    if _XLA_CACHE["made"]:
+        shutil.rmtree(_XLA_CACHE["made"], ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ sharing
 
 
 @contextlib.contextmanager

@@ -4,8 +4,9 @@ second beside a CPU hog, gives bit-equal losses (metrics.jsonl) and final parame
 The usual way for load to leak into numbers is a multi-threaded reduction whose split
 follows timing (a thread pool that hands out work as threads come free), or a loader whose
 order follows which worker answers first. Each run is a fresh process (`python -m slapjax
-train` minus its data-making `prepare` hook: the data here is the test's own), so XLA
-compiles the step again in each, under different load.
+train` minus its data-making `prepare` hook: the data is the session's `tfds_dir`,
+tests/conftest.py), so XLA compiles the step again in each, under different load (the
+session's compilation cache is taken out of their environment).
 """
 
 from __future__ import annotations
@@ -18,8 +19,6 @@ import sys
 import numpy as np
 import pytest
 
-from data_pipeline import builder, fake_scenes
-
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TRAIN = """
 import sys
@@ -28,6 +27,7 @@ cfg = config.load_experiment("smoke", None, sys.argv[2:])
 train.train_and_evaluate(cfg, sys.argv[1], progress=False)
 """
 HOG = "while True: pass"
+UNCACHED = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 
 
 def train_smoke(workdir, data_dir, *overrides) -> None:
@@ -35,7 +35,7 @@ def train_smoke(workdir, data_dir, *overrides) -> None:
     subprocess.run(
         [sys.executable, "-c", TRAIN, str(workdir), *sets],
         cwd=ROOT,
-        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        env={**{k: v for k, v in os.environ.items() if k not in UNCACHED}, "JAX_PLATFORMS": "cpu"},
         check=True,
         capture_output=True,
     )
@@ -60,21 +60,13 @@ def final_params(workdir) -> dict:
     }
 
 
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("determinism")
-    fake_scenes.write_scenes(root / "prepared")
-    builder.build(root / "prepared", root / "tfds")
-    return root / "tfds"
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("overrides", [(), ("data.cache=device",)], ids=["grain", "device"])
-def test_the_same_run_beside_a_cpu_hog_is_equal_to_the_bit(tmp_path, data_dir, overrides):
-    train_smoke(tmp_path / "quiet", data_dir, *overrides)
+def test_the_same_run_beside_a_cpu_hog_is_equal_to_the_bit(tmp_path, tfds_dir, overrides):
+    train_smoke(tmp_path / "quiet", tfds_dir, *overrides)
     hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(os.cpu_count() or 2)]
     try:
-        train_smoke(tmp_path / "loaded", data_dir, *overrides)
+        train_smoke(tmp_path / "loaded", tfds_dir, *overrides)
     finally:
         for hog in hogs:
             hog.kill()
