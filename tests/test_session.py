@@ -1,0 +1,57 @@
+"""What tests/conftest.py sets up for the whole session: one compilation cache that this
+process and the processes it starts write to and read from, and the groups `make test`'s
+workers take."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+# A program no other test compiles (its constant is this file's), then the same in a child.
+PROGRAM = """
+import jax, jax.numpy as jnp
+print(float(jax.jit(lambda x: (x * 30.0303).sum())(jnp.arange(7.0))))
+"""
+
+
+def _entries(folder) -> set[str]:
+    return {name for name in os.listdir(folder) if name.endswith("-cache")}
+
+
+def test_a_compile_lands_in_the_session_cache_and_a_child_reads_it():
+    folder = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    assert folder, "the session has no compilation cache (tests/conftest.py)"
+    assert jax.config.jax_compilation_cache_dir == folder
+    before = _entries(folder)
+    got = float(jax.jit(lambda x: (x * 30.0303).sum())(jnp.arange(7.0)))
+    new = _entries(folder) - before
+    assert new, f"no compile written to {folder}"
+    # A child inherits the folder: it finds the program there and writes nothing new.
+    res = subprocess.run([sys.executable, "-c", PROGRAM], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert float(res.stdout.split()[-1]) == got  # the same program
+    assert _entries(folder) - before == new
+
+
+@pytest.fixture(scope="module")
+def shared():
+    return np.arange(3)
+
+
+@pytest.mark.slow
+def test_a_slow_test_without_module_fixtures_is_free(request):
+    assert request.node.get_closest_marker("xdist_group") is None
+
+
+@pytest.mark.slow
+def test_a_slow_test_with_module_fixtures_is_grouped_with_them(request, shared):
+    mark = request.node.get_closest_marker("xdist_group")
+    assert mark.args == ("test_session.py[shared]",)
+
+
+def test_any_other_test_is_grouped_with_its_file(request):
+    assert request.node.get_closest_marker("xdist_group").args == ("test_session.py",)
