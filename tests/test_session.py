@@ -11,10 +11,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-# A program no other test compiles (its constant is this file's), then the same in a child.
+# A program no other test and no earlier session compiled (its constant is drawn each time),
+# then the same in a child.
 PROGRAM = """
+import sys
 import jax, jax.numpy as jnp
-print(float(jax.jit(lambda x: (x * 30.0303).sum())(jnp.arange(7.0))))
+c = float(sys.argv[1])
+print(float(jax.jit(lambda x: (x * c).sum())(jnp.arange(7.0))))
 """
 
 
@@ -27,11 +30,12 @@ def test_a_compile_lands_in_the_session_cache_and_a_child_reads_it():
     assert folder, "the session has no compilation cache (tests/conftest.py)"
     assert jax.config.jax_compilation_cache_dir == folder
     before = _entries(folder)
-    got = float(jax.jit(lambda x: (x * 30.0303).sum())(jnp.arange(7.0)))
+    c = float(np.random.default_rng().integers(1, 2**20))
+    got = float(jax.jit(lambda x: (x * c).sum())(jnp.arange(7.0)))
     new = _entries(folder) - before
     assert new, f"no compile written to {folder}"
     # A child inherits the folder: it finds the program there and writes nothing new.
-    res = subprocess.run([sys.executable, "-c", PROGRAM], capture_output=True, text=True)
+    res = subprocess.run([sys.executable, "-c", PROGRAM, str(c)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     assert float(res.stdout.split()[-1]) == got  # the same program
     assert _entries(folder) - before == new
