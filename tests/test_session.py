@@ -16,8 +16,13 @@ import pytest
 PROGRAM = """
 import sys
 import jax, jax.numpy as jnp
+x = jnp.arange(7.0)
+hits = []
+jax.monitoring.register_event_listener(
+    lambda event, **kw: hits.append(1) if event == "/jax/compilation_cache/cache_hits" else None
+)
 c = float(sys.argv[1])
-print(float(jax.jit(lambda x: (x * c).sum())(jnp.arange(7.0))))
+print(float(jax.jit(lambda x: (x * c).sum())(x)), len(hits))
 """
 
 
@@ -34,11 +39,12 @@ def test_a_compile_lands_in_the_session_cache_and_a_child_reads_it():
     got = float(jax.jit(lambda x: (x * c).sum())(jnp.arange(7.0)))
     new = _entries(folder) - before
     assert new, f"no compile written to {folder}"
-    # A child inherits the folder: it finds the program there and writes nothing new.
+    # A child inherits the folder and finds the program there (the other worker may write
+    # to the folder meanwhile, so the child's hit is counted, not the folder's files).
     res = subprocess.run([sys.executable, "-c", PROGRAM, str(c)], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert float(res.stdout.split()[-1]) == got  # the same program
-    assert _entries(folder) - before == new
+    value, hits = res.stdout.split()[-2:]
+    assert float(value) == got and int(hits) == 1, res.stdout
 
 
 @pytest.fixture(scope="module")
