@@ -456,7 +456,7 @@ class MetricWriter:
         self.enabled = jax.process_index() == 0
         self.path = os.path.join(workdir, METRICS)
         if self.enabled:
-            from tensorboardX import SummaryWriter
+            from slapjax.summaries import SummaryWriter
 
             cut_metrics(self.path, start)
             with files.writing(self.path, "opening it"):

@@ -330,6 +330,8 @@ CLOSURE = {
     "slapjax.export.onnx_predictor": ("jax", "torch", "transformers"),
     "slapjax.export.export_folder": ("jax", "torch", "transformers", "onnxruntime"),
     "slapjax.export.serving": ("jax",),  # the service's modules (a package: all of them)
+    # The trainer's TensorBoard writer: tensorboardX without the torch it would import.
+    "slapjax.summaries": ("torch",),
 }
 
 # Imports the module (a package: with every module in it) and prints what that loaded.
