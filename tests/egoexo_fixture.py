@@ -205,6 +205,18 @@ TAKE2_SEGMENTS = [
 REPHRASINGS = {"Boil water": ["bring water to a boil", "Boil some water"]}
 
 
+def phase_spans(phases) -> list[tuple[int, int]]:
+    """[first, last] frame index of each (kind, frames, spot) phase of a take."""
+    ends = np.cumsum([p[1] for p in phases])
+    return [(int(e - p[1]), int(e - 1)) for e, p in zip(ends, phases, strict=True)]
+
+
+def phase_segment(phases, phase: int, fps: float) -> tuple[float, float]:
+    """A keystep segment (s) around one phase, clipped to the video as prepare clips it."""
+    first, last = phase_spans(phases)[phase]
+    return max(0.0, first / fps - 0.05), last / fps + 0.05
+
+
 def truths() -> list[TruthTake]:
     """The two takes' truth, without writing anything (tests/conftest.py writes them once)."""
     take1 = _make_take(

@@ -35,14 +35,8 @@ TAKE = "headings_k1_1"
 ONE = {"process_index": 0, "process_count": 1}
 
 
-def _spans():
-    ends = np.cumsum([p[1] for p in PHASES])
-    return [(int(e - p[1]), int(e - 1)) for e, p in zip(ends, PHASES, strict=True)]
-
-
 def _segment(phase: int) -> tuple[float, float]:
-    first, last = _spans()[phase]
-    return max(0.0, first / FPS - 0.05), last / FPS + 0.05
+    return fx.phase_segment(PHASES, phase, FPS)
 
 
 SEGMENTS = [  # (start, end, step_unique_id, step_id, name, description)
