@@ -1,4 +1,25 @@
-"""Checks of navigation reports shared by test_navigation and test_smoke."""
+"""Navigation helpers shared by the tests: episodes in one kitchen (test_navigation,
+test_headings_nav) and the checks of navigation reports (test_navigation, test_smoke)."""
+
+from slapjax import navigation
+
+
+def kitchen_episodes(model, kitchen, tasks, *, episodes: int = 5, seed: int = 0, **options):
+    """`navigation.run_episodes` in one kitchen, the camera 1.6 m up, 8-pixel views drawn by
+    the model's own `render`, no progress bar; `options` are run_episodes' own."""
+    return navigation.run_episodes(
+        model,
+        {kitchen.key: kitchen},
+        {kitchen.key: 1.6},
+        tasks,
+        episodes=episodes,
+        seed=seed,
+        image_size=8,
+        render=model.render,
+        progress=False,
+        **options,
+    )
+
 
 CELL_FIELDS = ("episodes", "success", "spl", "pred_error", "collisions")
 

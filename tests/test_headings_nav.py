@@ -2,6 +2,7 @@
 
 import json
 
+import navigation_checks
 import numpy as np
 import pytest
 
@@ -74,16 +75,12 @@ def station_tasks(kitchen):
 
 
 def episodes(model, kitchen, tasks, look_around=1, start_mode="free"):
-    return navigation.run_episodes(
+    return navigation_checks.kitchen_episodes(
         model,
-        {kitchen.key: kitchen},
-        {kitchen.key: 1.6},
+        kitchen,
         tasks,
         episodes=6,
         seed=0,
-        image_size=8,
-        render=model.render,
-        progress=False,
         start_mode=start_mode,
         look_around=look_around,
     )

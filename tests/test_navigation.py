@@ -3,6 +3,7 @@ figures and the report."""
 
 import json
 
+import navigation_checks
 import numpy as np
 import pytest
 import shapely
@@ -176,17 +177,13 @@ def test_episode_loop_with_an_oracle_predictor(kitchen, tmp_path):
 
 
 def check_oracle_episodes(model, kitchen, tasks, start_mode):
-    episodes = navigation.run_episodes(
+    episodes = navigation_checks.kitchen_episodes(
         model,
-        {kitchen.key: kitchen},
-        {kitchen.key: 1.6},
+        kitchen,
         tasks,
         episodes=6,
         seed=0,
-        image_size=8,
-        render=model.render,
         keep_images=1,
-        progress=False,
         start_mode=start_mode,
     )
     if start_mode == "station":
@@ -253,16 +250,12 @@ def station_tasks(kitchen):
 
 
 def oracle_episodes(model, kitchen, tasks, look_around, seed=0, start_mode="free"):
-    return navigation.run_episodes(
+    return navigation_checks.kitchen_episodes(
         model,
-        {kitchen.key: kitchen},
-        {kitchen.key: 1.6},
+        kitchen,
         tasks,
         episodes=5,
         seed=seed,
-        image_size=8,
-        render=model.render,
-        progress=False,
         start_mode=start_mode,
         look_around=look_around,
     )
@@ -313,16 +306,12 @@ def test_the_fusion_rule_reaches_the_episodes(kitchen):
     model = SightOracle({t["description"]: t["mean"] for t in tasks})
 
     def episodes(rule):
-        return navigation.run_episodes(
+        return navigation_checks.kitchen_episodes(
             model,
-            {kitchen.key: kitchen},
-            {kitchen.key: 1.6},
+            kitchen,
             tasks,
             episodes=5,
             seed=0,
-            image_size=8,
-            render=model.render,
-            progress=False,
             start_mode="free",
             look_around=4,
             fusion_rule=rule,
@@ -347,16 +336,12 @@ def test_the_fusion_rule_reaches_the_episodes(kitchen):
         ]
         return np.array([abs(np.arctan2(p[1], p[0])) <= np.pi / 4 for p in ego], float)
 
-    familiar = navigation.run_episodes(
+    familiar = navigation_checks.kitchen_episodes(
         model,
-        {kitchen.key: kitchen},
-        {kitchen.key: 1.6},
+        kitchen,
         one,
         episodes=3,
         seed=0,
-        image_size=8,
-        render=model.render,
-        progress=False,
         start_mode="free",
         look_around=4,
         fusion_rule="familiar",
