@@ -30,9 +30,10 @@ from slapjax import config as cfg
 # ------------------------------------------------------------------ random runs, untrained
 
 
-def tiny(seed=0, **clip_changes):
-    """(config, clip_config, params) of a random tiny SLAP model."""
-    config = cfg.load_experiment("smoke", None, [])
+def tiny(seed=0, overrides=(), **clip_changes):
+    """(config, clip_config, params) of a random tiny SLAP model: the smoke experiment with
+    `overrides` ("a.b=value"), the tiny CLIP with `clip_changes`."""
+    config = cfg.load_experiment("smoke", None, list(overrides))
     clip_config = clip_lib.preset("tiny").replace(**clip_changes)
     head = model.head_from_config(config)
     x = np.zeros((1, clip_config.projection_dim), np.float32)
@@ -41,6 +42,14 @@ def tiny(seed=0, **clip_changes):
         "head": jax.tree.map(np.asarray, head.init(jax.random.key(seed), x, x[:, None])["params"]),
     }
     return config, clip_config, params
+
+
+def tiny_run(*overrides):
+    """A `Run` of the smoke experiment (with `overrides`, "a.b=value") on the tiny CLIP, its
+    head freshly initialised: a run in memory, no folder, for the prediction APIs."""
+    from slapjax.run import Run
+
+    return Run(*tiny(overrides=overrides))
 
 
 def write_run(workdir, config, clip_config, steps: dict):

@@ -2,29 +2,15 @@
 `pairs_heading` answer the head's heading, a run without one refuses clearly, and the report's
 `heading` section scores angular errors, the paired test and the arcs' calibration."""
 
-import jax
 import numpy as np
 import pytest
 import scipy.stats
+from run_fixture import tiny_run
 
-from slapjax import clip as clip_lib
-from slapjax import config as cfg
 from slapjax import model
 from slapjax.evaluators import heading as heading_eval
 from slapjax.evaluators import report
-from slapjax.run import Run, RunError
-
-
-def tiny_run(*overrides):
-    config = cfg.load_experiment("smoke", None, list(overrides))
-    clip_config = clip_lib.preset("tiny")
-    head = model.head_from_config(config)
-    x = np.zeros((1, clip_config.projection_dim), np.float32)
-    params = {
-        "clip": clip_lib.init_params(clip_config, jax.random.key(0)),
-        "head": head.init(jax.random.key(0), x, x[:, None])["params"],
-    }
-    return Run(config, clip_config, params)
+from slapjax.run import RunError
 
 
 @pytest.mark.parametrize("modes", [1, 3])

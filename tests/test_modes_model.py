@@ -15,7 +15,6 @@ import pytest
 import run_fixture
 
 from slapjax import checkpoints, input_pipeline, model, regions, train, train_step
-from slapjax import clip as clip_lib
 from slapjax import config as cfg
 from slapjax.run import Run
 
@@ -345,15 +344,7 @@ def test_a_three_mode_run_loads_and_predicts_its_modes(trained):
 
 
 def test_one_mode_run_predicts_one_mode():
-    config = cfg.load_experiment("smoke")
-    clip_config = clip_lib.preset("tiny")
-    head = model.head_from_config(config)
-    x = np.zeros((1, clip_config.projection_dim), np.float32)
-    params = {
-        "clip": clip_lib.init_params(clip_config, jax.random.key(0)),
-        "head": head.init(jax.random.key(0), x, x[:, None])["params"],
-    }
-    run = Run(config, clip_config, params)
+    run = run_fixture.tiny_run()
     images = np.random.default_rng(1).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
     mu, sigma = run.predict(images, ["open the fridge"])
     w, mu_m, sigma_m = run.predict_modes(images, ["open the fridge"])
