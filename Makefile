@@ -35,8 +35,9 @@ $(STAMP): pyproject.toml Makefile
 # and puts the long ones first, which loadgroup keeps in that order.
 PYTEST_XDIST := -n 2 --dist loadgroup --no-loadscope-reorder
 
+# --durations: the 25 slowest tests at the end of every run, so a CI log says where the time goes.
 test: install
-	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_XDIST)
+	JAX_PLATFORMS=cpu $(BIN)/python -m pytest -q $(PYTEST_XDIST) --durations=25
 
 # The developer loop: every test but the long end-to-end ones (marked slow).
 test-fast: install
