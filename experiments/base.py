@@ -94,6 +94,9 @@ def get_config(arg=None):
         # whether the term's gradient reaches the head's trunk and E_V (False: only the
         # head's output layer; the trunk and E_V then learn from MW2 alone, issue 26)
         mode_assignment_trunk=True,
+        # whether it reaches E_V (False: the whole head learns from the term, E_V from MW2
+        # alone; with mode_assignment_trunk False E_V never gets it)
+        mode_assignment_image=True,
         train_vision=True,  # False: the paper's E_V-frozen ablation
         # compute dtype of the towers and the head: "auto" = bfloat16 on a GPU or TPU, float32
         # on a CPU; or "float32" | "bfloat16". Parameters, optimizer state, LayerNorm

@@ -181,6 +181,13 @@ def config_mode_assignment_trunk(config) -> bool:
     return bool(config.model.get("mode_assignment_trunk", True))
 
 
+def config_mode_assignment_image(config) -> bool:
+    """`config.model.mode_assignment_image`: whether the assignment term's gradient reaches
+    E_V's image embeddings (False: the head alone learns from it); run folders written before
+    the field existed had it (True)."""
+    return bool(config.model.get("mode_assignment_image", True))
+
+
 def head_from_config(config) -> AffordanceHead:
     return AffordanceHead(
         width=config.model.head_width,

@@ -383,6 +383,7 @@ def compile_update(
             mode_assignment_single=model.config_mode_assignment_single(config),
             heading_weight=model.config_heading_weight(config) if head.heading else 0.0,
             mode_assignment_trunk=model.config_mode_assignment_trunk(config),
+            mode_assignment_image=model.config_mode_assignment_image(config),
         ),
         in_shardings=(state_sharding, sharding.batch_sharding(mesh, accum), replicated),
         out_shardings=(state_sharding, replicated),

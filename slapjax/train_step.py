@@ -443,23 +443,31 @@ def apply_head(head, head_params, e_v, e_l, heading_weight: float = 0.0):
     return head.apply({"params": head_params}, e_v, e_l), None
 
 
-def head_outputs(head, head_params, e_v, e_l, term_trunk: bool = True):
+def head_outputs(
+    head, head_params, e_v, e_l, term_trunk: bool = True, term_image: bool = True
+):
     """(the head's outputs, the outputs the assignment term reads, or None: the same).
 
     `term_trunk` False (`model.mode_assignment_trunk`, K > 1): the term reads a second
     application of the head whose trunk and image embeddings are behind a stop-gradient,
     so its gradient reaches only the output layer ("out") and the trunk and E_V learn from
-    MW2 alone, as a K = 1 model's learn from d_F. Its values are the outputs' own.
+    MW2 alone, as a K = 1 model's learn from d_F. `term_image` False
+    (`model.mode_assignment_image`) with the trunk's gradient on: only the image
+    embeddings are behind the stop-gradient, so the whole head learns from the term and
+    E_V from MW2 alone. Its values are the outputs' own.
     """
     outputs = head.apply({"params": head_params}, e_v, e_l)
-    return outputs, term_outputs(head, head_params, e_v, e_l, term_trunk)
+    return outputs, term_outputs(head, head_params, e_v, e_l, term_trunk, term_image)
 
 
-def term_outputs(head, head_params, e_v, e_l, term_trunk: bool = True):
+def term_outputs(head, head_params, e_v, e_l, term_trunk: bool = True, term_image: bool = True):
     """`head_outputs`' second value: None (the term reads the outputs themselves), or for
-    `term_trunk` False and K > 1 the head applied behind a stop-gradient but for "out"."""
-    if term_trunk or head.modes == 1:
+    K > 1 the head applied again with a stop-gradient on its trunk and the image embeddings
+    (`term_trunk` False) or on the image embeddings alone (`term_image` False)."""
+    if head.modes == 1 or (term_trunk and term_image):
         return None
+    if term_trunk:
+        return head.apply({"params": head_params}, jax.lax.stop_gradient(e_v), e_l)
     frozen = {k: v if k == "out" else jax.lax.stop_gradient(v) for k, v in head_params.items()}
     return head.apply({"params": frozen}, jax.lax.stop_gradient(e_v), e_l)
 
@@ -474,13 +482,15 @@ def make_loss(
     mode_assignment_single: float = 1.0,
     heading_weight: float = 0.0,
     mode_assignment_trunk: bool = True,
+    mode_assignment_image: bool = True,
 ):
     """(trainable params, state, batch, rng) -> (mean d_F over valid pairs, pair count).
 
     d_F is MW2 when `head.modes` > 1 (`pair_distances`), plus `mode_assignment` x the
     assignment term and `heading_weight` x the heading term (`pair_objective`); the
     assignment term's gradient reaches the trunk and E_V unless
-    `mode_assignment_trunk` is False (`head_outputs`).
+    `mode_assignment_trunk` is False, E_V unless `mode_assignment_image` is False
+    (`head_outputs`).
     """
 
     def loss_fn(train_params, state: TrainState, batch, rng):
@@ -491,7 +501,9 @@ def make_loss(
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], rng, rephrase)
         outputs, heading = apply_head(head, params["head"], e_v, e_l, heading_weight)
-        term = term_outputs(head, params["head"], e_v, e_l, mode_assignment_trunk)
+        term = term_outputs(
+            head, params["head"], e_v, e_l, mode_assignment_trunk, mode_assignment_image
+        )
         return pair_loss(
             outputs,
             batch,
@@ -515,6 +527,7 @@ def make_sum_loss(
     mode_assignment_single: float = 1.0,
     heading_weight: float = 0.0,
     mode_assignment_trunk: bool = True,
+    mode_assignment_image: bool = True,
 ):
     """(trainable params, state, micro-batch, text choice) -> (sum of d_F over its valid
     pairs, pair count): one micro-batch's share of an accumulated step."""
@@ -527,7 +540,9 @@ def make_sum_loss(
             e_v = model.image_embeddings(params["clip"], clip_config, batch["image"])
         e_l = lookup_text(state.text, batch["task_index"], None, False, choice=choice)
         outputs, heading = apply_head(head, params["head"], e_v, e_l, heading_weight)
-        term = term_outputs(head, params["head"], e_v, e_l, mode_assignment_trunk)
+        term = term_outputs(
+            head, params["head"], e_v, e_l, mode_assignment_trunk, mode_assignment_image
+        )
         d = pair_objective(
             outputs,
             batch,
@@ -582,6 +597,7 @@ def make_update(
     mode_assignment_single: float = 1.0,
     heading_weight: float = 0.0,
     mode_assignment_trunk: bool = True,
+    mode_assignment_image: bool = True,
 ):
     """`update(state, batch, rng)`; with `accum_steps` > 1 the batch is [accum_steps, B, ...]
     micro-batches whose gradients are summed (`accumulated_grads`) before one update.
@@ -591,7 +607,8 @@ def make_update(
     `mode_assignment` (`model.mode_assignment`) weighs the assignment term of a mixture
     head's loss (`pair_objective`), `mode_assignment_single` its share on one-mode pairs
     (`model.mode_assignment_single`), `mode_assignment_trunk` whether its gradient reaches
-    the trunk and E_V (`model.mode_assignment_trunk`); they do nothing for K = 1.
+    the trunk and E_V (`model.mode_assignment_trunk`), `mode_assignment_image` whether it
+    reaches E_V (`model.mode_assignment_image`); they do nothing for K = 1.
     `heading_weight` (`model.heading_weight`) weighs the von Mises term of a head with a
     heading.
     """
@@ -604,6 +621,7 @@ def make_update(
         mode_assignment_single=mode_assignment_single,
         heading_weight=heading_weight,
         mode_assignment_trunk=mode_assignment_trunk,
+        mode_assignment_image=mode_assignment_image,
     )
     sum_loss = make_sum_loss(
         clip_config,
@@ -613,6 +631,7 @@ def make_update(
         mode_assignment_single=mode_assignment_single,
         heading_weight=heading_weight,
         mode_assignment_trunk=mode_assignment_trunk,
+        mode_assignment_image=mode_assignment_image,
     )
 
     def update(state: TrainState, batch, rng):

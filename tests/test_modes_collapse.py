@@ -291,3 +291,29 @@ def test_the_term_behind_a_stop_gradient_reaches_only_the_output_layer():
     close(cut_v, mw2_v)
     # ... where the term's own gradient into the trunk is not small (the test can fail).
     assert np.linalg.norm(np.asarray(full_v - mw2_v)) > 0.1 * np.linalg.norm(np.asarray(mw2_v))
+
+
+def test_the_term_behind_a_stop_gradient_on_the_image_reaches_the_whole_head_only():
+    """`model.mode_assignment_image` False (the trunk's gradient on): the loss is the same,
+    every head parameter gets the term's gradient as before, and the image embeddings get
+    MW2's alone."""
+    rng = np.random.default_rng(7)
+    e_v, e_l, batch, _ = task_batch(rng, images=4, tasks=6, two_mode=(1, 4))
+    head = model.AffordanceHead(width=32, depth=3, modes=K)
+    params = head.init(jax.random.PRNGKey(3), e_v, e_l)["params"]
+
+    def loss(p, v, assignment, image):
+        outputs, term = train_step.head_outputs(head, p, v, e_l, True, image)
+        return train_step.pair_loss(outputs, batch, K, assignment, 0.0, term_outputs=term)[0]
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=(2, 3))
+    full, (full_p, full_v) = grad(params, e_v, 1.0, True)
+    cut, (cut_p, cut_v) = grad(params, e_v, 1.0, False)
+    mw2, (_, mw2_v) = grad(params, e_v, 0.0, True)
+    np.testing.assert_allclose(float(cut), float(full), rtol=1e-6)
+    close = functools.partial(np.testing.assert_allclose, rtol=1e-4, atol=1e-6)
+    jax.tree.map(close, cut_p, full_p)
+    close(cut_v, mw2_v)
+    assert np.linalg.norm(np.asarray(full_v - mw2_v)) > 0.1 * np.linalg.norm(np.asarray(mw2_v))
+    # Both switches on is the one application of the head, as before.
+    assert train_step.term_outputs(head, params, e_v, e_l, True, True) is None

@@ -153,6 +153,7 @@ class Adapter:
                 # heading head is left as trained).
                 heading_weight=0.0,
                 mode_assignment_trunk=model_lib.config_mode_assignment_trunk(run.config),
+                mode_assignment_image=model_lib.config_mode_assignment_image(run.config),
             )
             rng_key = jax.random.PRNGKey(config.seed)
 
