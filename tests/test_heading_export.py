@@ -140,3 +140,32 @@ def test_a_heading_run_refuses_an_onnx_export(tmp_path):
     with pytest.raises(ExportError, match="ONNX graphs carry no heading"):
         writer.write_export(run, tmp_path / "export", format="onnx")
     assert not (tmp_path / "export").exists()
+
+
+def test_the_predict_command_says_which_way_to_face(exported, tmp_path, capsys):
+    """`python -m slapjax predict` with a heading export: every line (every mode's) ends with
+    the way to face, the JSON carries the service's heading per region and mode, and the plot
+    is written."""
+    from slapjax.export import predict_cli
+
+    array = np.random.default_rng(21).integers(0, 256, (48, 40, 3), dtype=np.uint8)
+    Image.fromarray(array).save(tmp_path / "photo.png")
+    flags = ["--export", str(exported["export"]), "--image", str(tmp_path / "photo.png")]
+    flags += ["--out", str(tmp_path / "plot.png"), "--json", str(tmp_path / "answer.json")]
+    assert predict_cli.main([*flags, "--task", TASKS[0], "--task", TASKS[1]]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    k = exported["modes"]
+    said = [line for line in lines if line.startswith("      mode" if k > 1 else "  '")]
+    assert len(said) == 2 * k and all("deg" in line.split("; face ")[1] for line in said)
+    regions = json.loads((tmp_path / "answer.json").read_text())["regions"]
+    predictor = tp.SlapPredictor.from_export(exported["export"])
+    mean, kappa = (t[0].numpy() for t in predictor.predict_heading(array, TASKS[:2]))
+    for t, region in enumerate(regions):
+        if k == 1:
+            assert region["heading"]["mean"] == pytest.approx(float(mean[t]), abs=1e-5)
+            assert region["heading"]["kappa"] == pytest.approx(float(kappa[t]), rel=1e-5)
+            assert f"face {abs(np.degrees(mean[t])):.0f} deg" in said[t]
+        else:
+            got = sorted(m["heading"]["mean"] for m in region["modes"])
+            np.testing.assert_allclose(got, np.sort(mean[t]), atol=1e-5)
+    assert (tmp_path / "plot.png").stat().st_size > 10_000

@@ -18,6 +18,13 @@ with it) and marks the moment-matched mean with an x; in the JSON each region al
 "modes": [{"weight", "mean", "sigma"}, ...], heaviest first. A one-mode export prints,
 plots and writes exactly what it did before mixtures.
 
+A heading export (head.json "heading", `--set model.heading=true` at training) also says
+which way to face where one stands: each line (each mode's line) ends with the yaw in the
+egocentric frame, as "face N deg left/right of the camera's forward" and its von Mises
+kappa; the plot draws it as an arrow from each mean (each mode's); the JSON adds
+"heading": {"mean", "kappa"} (radians) per region and per mode, as `/v1/predict` does (a
+mixture's region carries its heaviest mode's). Exports without a heading answer as before.
+
 Every bad input is one line on stderr and exit status 2, checked before the model loads
 where it can be, and nothing is written: an empty or blank --task (its number named), an
 --out or --json that cannot be written (a folder, under a file, an unknown plot format, no
@@ -76,25 +83,55 @@ def place(mean, sigma: float) -> str:
     )
 
 
+def facing(heading: dict) -> str:
+    """Which way to face, in words: the yaw from the camera's forward and its kappa."""
+    degrees = math.degrees(heading["mean"])
+    side = "left" if degrees >= 0 else "right"
+    kappa = heading["kappa"]
+    return f"face {abs(degrees):.0f} deg {side} of the camera's forward (kappa {kappa:.1f})"
+
+
+def _with_facing(text: str, where: dict) -> str:
+    return f"{text}; {facing(where['heading'])}" if "heading" in where else text
+
+
 def describe_region(region: dict) -> list[str]:
-    """A region of the JSON answer as lines: its own, then one per mode for a mixture."""
+    """A region of the JSON answer as lines: its own, then one per mode for a mixture; each
+    ends with which way to face when the answer has a heading."""
     if "modes" not in region:
-        return [describe(region["task"], region["mean"], region["sigma"])]
+        return [_with_facing(describe(region["task"], region["mean"], region["sigma"]), region)]
     lines = [f"{describe(region['task'], region['mean'], region['sigma'])} (moment-matched)"]
     for k, mode in enumerate(region["modes"], 1):
-        lines.append(
-            f"    mode {k}, weight {mode['weight']:.2f}: {place(mode['mean'], mode['sigma'])}"
-        )
+        line = f"    mode {k}, weight {mode['weight']:.2f}: {place(mode['mean'], mode['sigma'])}"
+        lines.append(_with_facing(line, mode))
     return lines
 
 
+def _arrow(ax, u: float, v: float, yaw: float, colour: str, length: float = 0.4) -> None:
+    """An arrow from (u, v) along `yaw` (egocentric: 0 forward, pi / 2 left) on the map,
+    whose axes are u = -y (right) and v = x (forward)."""
+    du, dv = -math.sin(yaw) * length, math.cos(yaw) * length
+    ax.annotate("", xy=(u + du, v + dv), xytext=(u, v),
+                arrowprops=dict(arrowstyle="-|>", color=colour, lw=1.2))  # fmt: skip
+
+
 def plot(
-    path: Path, crop: np.ndarray, image_size: int, tasks, means, sigmas, title: str, modes=None
+    path: Path,
+    crop: np.ndarray,
+    image_size: int,
+    tasks,
+    means,
+    sigmas,
+    title: str,
+    modes=None,
+    headings=None,
 ) -> None:
     """Image crop and top-down map (right to the right, forward up), written atomically.
 
     `modes`: for a mixture, each task's list of {"weight", "mean", "sigma"} (the JSON
     answer's); every mode is drawn and `means` (the moment-matched ones) marked with an x.
+    `headings`: for a one-mode heading export, each task's {"mean", "kappa"}, drawn as an
+    arrow from its mean (a mixture's modes carry their own "heading").
     """
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
@@ -113,6 +150,8 @@ def plot(
             ax.add_patch(Circle((u, v), s, color=c, alpha=0.25, lw=0))
             ax.add_patch(Circle((u, v), 2 * s, fill=False, ec=c, ls="--", lw=1))
             ax.plot([u], [v], "o", color=c, ms=6, label=f"{task} (sigma {s:.2f} m)")
+        for u, v, c, h in zip(us, vs, colours, headings or [], strict=False):
+            _arrow(ax, u, v, h["mean"], c)
         reach = max([1.0, *(np.hypot(us, vs) + 2.2 * sigmas)]) + 0.3
     else:
         reach = 1.0
@@ -127,6 +166,8 @@ def plot(
                 ax.annotate(f"{w:.2f}", (mu, mv), xytext=(4, 4), textcoords="offset points",
                             fontsize=7, color=c)  # fmt: skip
                 reach = max(reach, math.hypot(mu, mv) + 2.2 * s)
+                if "heading" in mode:
+                    _arrow(ax, mu, mv, mode["heading"]["mean"], c)
             ax.plot([u], [v], "x", color=c, ms=7, mew=1.5)
         ax.plot([], [], "kx", ms=7, label="moment-matched mean (may lie between modes)")
         reach = max(reach, *np.hypot(us, vs)) + 0.3
@@ -140,6 +181,8 @@ def plot(
         arrowprops=dict(arrowstyle="-|>", color="k", lw=1.5),
     )
     ax.plot([0], [0], "k^", ms=9, label="viewer (camera), facing up")
+    if headings is not None or (modes and any("heading" in m for row in modes for m in row)):
+        ax.plot([], [], "k", marker=">", ms=5, lw=1.2, label="arrows: which way to face there")
     ax.set_xlim(-reach, reach)
     ax.set_ylim(-reach, reach)
     ax.set_aspect("equal")
@@ -279,8 +322,12 @@ def predict(args) -> int:
     from slapjax.export import export_folder
 
     predictor = load_predictor(args.export, args.backend, args.device)
+    heading = bool(getattr(predictor, "heading", False))  # ONNX exports have none
     try:
-        if predictor.modes == 1:
+        if heading:  # the service's program: the regions' outputs, then (mean yaw, kappa)
+            rows = predictor.predict_each(array, [args.task], with_heading=True)
+            output = tuple(_numpy(t) for t in rows[0])
+        elif predictor.modes == 1:
             output = tuple(_numpy(t[0]) for t in predictor.predict(array, args.task))
         else:
             output = tuple(_numpy(t[0]) for t in predictor.predict_modes(array, args.task))
@@ -288,10 +335,13 @@ def predict(args) -> int:
         raise InputError(f"{args.image}: {e}") from None
     from slapjax.export.serving import answers
 
-    regions = answers.regions(args.task, output)
+    regions = answers.regions(args.task, output, heading)
+    headings = None
     if predictor.modes == 1:
-        means, sigmas = output
+        means, sigmas = output[:2]
         modes = None
+        if heading:
+            headings = [r["heading"] for r in regions]
     else:  # the moment-matched regions, and every mode
         means = np.array([r["mean"] for r in regions])
         sigmas = np.array([r["sigma"] for r in regions])
@@ -299,7 +349,7 @@ def predict(args) -> int:
 
     h, w = array.shape[:2]
     print(f"{args.image} ({w}x{h}) -> {predictor.image_size} px; egocentric frame, metres:")
-    if predictor.modes == 1:
+    if predictor.modes == 1 and not heading:
         for task, m, s in zip(args.task, means, sigmas, strict=True):
             print("  " + describe(task, m, float(s)))
     else:
@@ -311,7 +361,7 @@ def predict(args) -> int:
     crop = array[top : top + short, left : left + short]
     title = f"{Path(args.image).name}, export {args.export}"
     try:
-        plot(out, crop, predictor.image_size, args.task, means, sigmas, title, modes)
+        plot(out, crop, predictor.image_size, args.task, means, sigmas, title, modes, headings)
     except OSError as e:  # e.g. the disk filled up; the atomic write left nothing behind
         raise InputError(f"--out {out}: cannot write the plot ({e})") from None
     print(f"plot: {out}")
