@@ -443,9 +443,7 @@ def apply_head(head, head_params, e_v, e_l, heading_weight: float = 0.0):
     return head.apply({"params": head_params}, e_v, e_l), None
 
 
-def head_outputs(
-    head, head_params, e_v, e_l, term_trunk: bool = True, term_image: bool = True
-):
+def head_outputs(head, head_params, e_v, e_l, term_trunk: bool = True, term_image: bool = True):
     """(the head's outputs, the outputs the assignment term reads, or None: the same).
 
     `term_trunk` False (`model.mode_assignment_trunk`, K > 1): the term reads a second

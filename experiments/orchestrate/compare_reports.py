@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 # Keys (of any object, at any depth) whose values are timings.
 TIMING_KEYS = frozenset(
     {"seconds", "step_seconds", "total_seconds", "stream_seconds", "update_seconds",
-     "update_p99_max", "predict_p99_max", "latency", "predict_ms", "predict_ms_all", "stream_time", "time",
-     "elapsed", "timestamp", "when", "date"}
+     "update_p99_max", "predict_p99_max", "latency", "predict_ms", "predict_ms_all",
+     "stream_time", "time", "elapsed", "timestamp", "when", "date"}
 )  # fmt: skip
 TIMING_SUFFIXES = ("_s", "_ms", "_seconds", "_time", "_timestamp")
 
