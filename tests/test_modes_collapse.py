@@ -265,22 +265,31 @@ def test_the_terms_share_on_one_mode_pairs():
         np.testing.assert_allclose(got[:, [0, 2]], want[:, [0, 2]], rtol=1e-6)
 
 
+def term_gradients(seed: int, key: int, trunk: bool, image: bool):
+    """(params, full, cut, mw2) on a batch with two-mode targets: each of the three a
+    (loss, (head-parameter gradients, image-embedding gradients)) — with the assignment term,
+    with it behind the stop-gradient `head_outputs(..., trunk, image)` puts it, and MW2 alone."""
+    rng = np.random.default_rng(seed)
+    e_v, e_l, batch, _ = task_batch(rng, images=4, tasks=6, two_mode=(1, 4))
+    head = model.AffordanceHead(width=32, depth=3, modes=K)
+    params = head.init(jax.random.PRNGKey(key), e_v, e_l)["params"]
+
+    def loss(p, v, assignment, trunk, image):
+        outputs, term = train_step.head_outputs(head, p, v, e_l, trunk, image)
+        return train_step.pair_loss(outputs, batch, K, assignment, 0.0, term_outputs=term)[0]
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=(2, 3, 4))
+    full = grad(params, e_v, 1.0, True, True)
+    cut = grad(params, e_v, 1.0, trunk, image)
+    mw2 = grad(params, e_v, 0.0, True, True)
+    return params, full, cut, mw2
+
+
 def test_the_term_behind_a_stop_gradient_reaches_only_the_output_layer():
     """`model.mode_assignment_trunk` False: the loss is the same, the output layer gets the
     term's gradient as before, and the trunk and the image embeddings get MW2's alone."""
-    rng = np.random.default_rng(6)
-    e_v, e_l, batch, _ = task_batch(rng, images=4, tasks=6, two_mode=(1, 4))
-    head = model.AffordanceHead(width=32, depth=3, modes=K)
-    params = head.init(jax.random.PRNGKey(2), e_v, e_l)["params"]
-
-    def loss(p, v, assignment, trunk):
-        outputs, term = train_step.head_outputs(head, p, v, e_l, trunk)
-        return train_step.pair_loss(outputs, batch, K, assignment, 0.0, term_outputs=term)[0]
-
-    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=(2, 3))
-    full, (full_p, full_v) = grad(params, e_v, 1.0, True)
-    cut, (cut_p, cut_v) = grad(params, e_v, 1.0, False)
-    mw2, (mw2_p, mw2_v) = grad(params, e_v, 0.0, True)
+    params, *runs = term_gradients(6, 2, trunk=False, image=True)
+    (full, (full_p, full_v)), (cut, (cut_p, cut_v)), (mw2, (mw2_p, mw2_v)) = runs
     np.testing.assert_allclose(float(cut), float(full), rtol=1e-6)
     assert float(full) > float(mw2) + 0.1  # the term is there, and large enough to matter
     close = functools.partial(np.testing.assert_allclose, rtol=1e-4, atol=1e-6)
@@ -297,23 +306,14 @@ def test_the_term_behind_a_stop_gradient_on_the_image_reaches_the_whole_head_onl
     """`model.mode_assignment_image` False (the trunk's gradient on): the loss is the same,
     every head parameter gets the term's gradient as before, and the image embeddings get
     MW2's alone."""
-    rng = np.random.default_rng(7)
-    e_v, e_l, batch, _ = task_batch(rng, images=4, tasks=6, two_mode=(1, 4))
-    head = model.AffordanceHead(width=32, depth=3, modes=K)
-    params = head.init(jax.random.PRNGKey(3), e_v, e_l)["params"]
-
-    def loss(p, v, assignment, image):
-        outputs, term = train_step.head_outputs(head, p, v, e_l, True, image)
-        return train_step.pair_loss(outputs, batch, K, assignment, 0.0, term_outputs=term)[0]
-
-    grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), static_argnums=(2, 3))
-    full, (full_p, full_v) = grad(params, e_v, 1.0, True)
-    cut, (cut_p, cut_v) = grad(params, e_v, 1.0, False)
-    mw2, (_, mw2_v) = grad(params, e_v, 0.0, True)
+    params, *runs = term_gradients(7, 3, trunk=True, image=False)
+    (full, (full_p, full_v)), (cut, (cut_p, cut_v)), (_, (_, mw2_v)) = runs
     np.testing.assert_allclose(float(cut), float(full), rtol=1e-6)
     close = functools.partial(np.testing.assert_allclose, rtol=1e-4, atol=1e-6)
     jax.tree.map(close, cut_p, full_p)
     close(cut_v, mw2_v)
     assert np.linalg.norm(np.asarray(full_v - mw2_v)) > 0.1 * np.linalg.norm(np.asarray(mw2_v))
-    # Both switches on is the one application of the head, as before.
-    assert train_step.term_outputs(head, params, e_v, e_l, True, True) is None
+    # Both switches on is the one application of the head, as before (no second output,
+    # decided from the switches before any input is read).
+    head = model.AffordanceHead(width=32, depth=3, modes=K)
+    assert train_step.term_outputs(head, params, None, None, True, True) is None
