@@ -349,12 +349,8 @@ def predict(args) -> int:
 
     h, w = array.shape[:2]
     print(f"{args.image} ({w}x{h}) -> {predictor.image_size} px; egocentric frame, metres:")
-    if predictor.modes == 1 and not heading:
-        for task, m, s in zip(args.task, means, sigmas, strict=True):
-            print("  " + describe(task, m, float(s)))
-    else:
-        for region in regions:
-            print("\n".join("  " + line for line in describe_region(region)))
+    for region in regions:  # the JSON's numbers, so the lines and the file agree
+        print("\n".join("  " + line for line in describe_region(region)))
     # The region the model saw, at the image's own resolution (it sees it at image_size).
     short = min(h, w)
     top, left = (h - short) // 2, (w - short) // 2
